@@ -1,0 +1,1 @@
+"""Benchmarks (`make bench`): each bench_*.py module has main() and prints lines ending in a ratio NN.Nx."""

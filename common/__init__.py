@@ -1,0 +1,1 @@
+"""Shared pure science core (wave transform, channel, plants, metrics), wire format, logs and CLI."""

@@ -1,0 +1,1 @@
+"""Operator side: master daemon, sigma table and the offline sweeps that build it."""

@@ -1,0 +1,1 @@
+"""Robot side: slave daemon with watchdog and the embedded UDP echo responder."""

@@ -1,0 +1,49 @@
+"""Shared test fixtures.
+
+Tests marked ``@pytest.mark.root`` need root (network namespaces, raw sockets, iptables).
+Off-root they skip with a reason; under CI (``CI`` set) a skip would hide a regression, so
+they fail instead.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+
+IN_CI = os.environ.get("CI", "").lower() not in ("", "0", "false", "no")
+
+
+def _root_problem() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root for network namespaces"
+    if shutil.which("ip") is None:
+        return "needs iproute2 (`ip`)"
+    return None
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("root") is None:
+        return
+    problem = _root_problem()
+    if problem is None:
+        return
+    if IN_CI:
+        pytest.fail(f"CI requires this root test to run, but it {problem}")
+    pytest.skip(problem)
+
+
+@pytest.fixture
+def require(request):
+    """``require("iptables")``: skip (fail under CI) when a system tool is missing."""
+
+    def _need(*tools: str) -> None:
+        missing = [t for t in tools if shutil.which(t) is None]
+        if missing:
+            msg = f"needs system tools: {', '.join(missing)}"
+            if IN_CI:
+                pytest.fail(msg)
+            pytest.skip(msg)
+
+    return _need
