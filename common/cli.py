@@ -66,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # output piped into head & co.
+        sys.stderr.close()
+        return 0
     except UserError as e:
         print(f"teleop {args.command}: error: {e}", file=sys.stderr)
         return 2

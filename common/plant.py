@@ -1,0 +1,183 @@
+"""Simulated plants standing in for hardware (paper Sec. IV, Fig. 1).
+
+Operator: a force source F_h(t) (step as in the seed; ramp, sine, scripted). Master: a mass
+1/(M_m s) with optional local damping/spring (the "PD" of Fig. 1) driven by F_h and the reflected
+force F_m. Slave: a mass with a PD controller tracking the wave-commanded motion, against an
+environment (free space or a spring-damper wall). All step functions are elementwise over numpy
+arrays (or floats) and use arithmetic only, so a batch and a single run are bit-identical.
+
+Discretisation (dt = loop period): the master integrates its velocity implicitly in the wave damping
+b (the channel presents b to the master), which keeps the loop well-posed for any b*dt/M_m; the slave
+solves the algebraic loop between its PD force and the wave transform exactly, then integrates
+semi-implicitly (velocity first, position from the new velocity).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class OperatorProfile:
+    """Operator force F_h(t) in N.
+
+    ``kind``: "step" (``amplitude`` from ``start`` s on), "ramp" (slope ``amplitude``/``period`` N/s from
+    ``start`` up to ``amplitude``), "sine" (``amplitude``*sin(2 pi t/``period``) from ``start``), or
+    "script" (piecewise-linear through ``points`` = ((t_s, F_N), ...), held after the last point).
+    """
+
+    kind: str = "step"
+    amplitude: float = 2.0
+    start: float = 0.1
+    period: float = 1.0
+    points: tuple[tuple[float, float], ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("step", "ramp", "sine", "script"):
+            raise ValueError(f"operator.kind must be step, ramp, sine or script, not {self.kind!r}")
+        if self.kind == "script" and not self.points:
+            raise ValueError("operator.points must list (t_s, F_N) pairs for kind 'script'")
+        if self.period <= 0:
+            raise ValueError("operator.period must be > 0 s")
+
+    def force(self, t):
+        """F_h at time(s) ``t`` (s)."""
+        t = np.asarray(t, dtype=float)
+        on = t >= self.start
+        if self.kind == "step":
+            f = np.where(on, self.amplitude, 0.0)
+        elif self.kind == "ramp":
+            lo, hi = min(0.0, self.amplitude), max(0.0, self.amplitude)
+            f = np.where(on, np.clip((t - self.start) * self.amplitude / self.period, lo, hi), 0.0)
+        elif self.kind == "sine":
+            f = np.where(on, self.amplitude * np.sin(2 * math.pi * (t - self.start) / self.period), 0.0)
+        else:
+            ts = np.array([p[0] for p in self.points], dtype=float)
+            fs = np.array([p[1] for p in self.points], dtype=float)
+            f = np.interp(t, ts, fs, left=0.0, right=fs[-1])
+        return f
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Master and slave dynamics.
+
+    m_master (kg), b_master (N s/m) and k_master (N/m): master mass and its optional local PD to the
+    origin; m_slave (kg), b_slave (N s/m): slave mass and viscous friction; kp (N/m), kd (N s/m): slave
+    PD gains tracking the wave-commanded position/velocity.
+    """
+
+    m_master: float = 1.0
+    b_master: float = 0.0
+    k_master: float = 0.0
+    m_slave: float = 1.0
+    b_slave: float = 0.0
+    kp: float = 400.0
+    kd: float = 40.0
+
+    def __post_init__(self) -> None:
+        for name in ("m_master", "m_slave"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"plant.{name} must be > 0 kg")
+        for name in ("b_master", "k_master", "b_slave", "kp", "kd"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"plant.{name} must be finite and >= 0")
+
+
+@dataclass(frozen=True)
+class Wall:
+    """Environment: a spring-damper wall at ``position`` (m) touched for x > position.
+
+    ``stiffness`` (N/m) 0 means free space; ``damping`` (N s/m) acts only in contact and the wall
+    only pushes (no sticking).
+    """
+
+    stiffness: float = 500.0
+    damping: float = 2.0
+    position: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not (self.stiffness >= 0 and self.damping >= 0 and math.isfinite(self.position)):
+            raise ValueError("wall stiffness/damping must be >= 0 and position finite")
+
+
+def wall_force(x, xdot, wall: Wall | None = None, *, stiffness=None, damping=None, position=None):
+    """Force the environment exerts back on the slave (N, positive opposes +x)."""
+    k = wall.stiffness if stiffness is None else stiffness
+    c = wall.damping if damping is None else damping
+    p = wall.position if position is None else position
+    pen = x - p
+    return np.maximum(k * pen + c * xdot, 0.0) * (pen > 0)
+
+
+class MasterCoeffs(NamedTuple):
+    """Per-configuration constants of :func:`master_step`, computed once (not on the 1 kHz path)."""
+
+    s: np.ndarray | float  # sqrt(2b)
+    b: np.ndarray | float
+    h: np.ndarray | float  # dt/m
+    g: np.ndarray | float  # 1/(1 + dt*(b + c)/m): the implicit damping
+    k: np.ndarray | float
+    dt: float
+
+    @classmethod
+    def make(cls, b, dt, m, c=0.0, k=0.0) -> MasterCoeffs:
+        b = np.asarray(b, float)
+        return cls(np.sqrt(2.0 * b), b, dt / np.asarray(m, float), 1.0 / (1.0 + dt * (b + c) / m),
+                   np.asarray(k, float), dt)
+
+
+def master_step(x, xdot, F_h, v_m, mc: MasterCoeffs):
+    """Advance the master one tick and evaluate its wave port (eq. 1, common.wave.master_transform).
+
+    ``M xddot = F_h - F_m - c*xdot - k*x`` with ``F_m = b*xdot - sqrt(2b)*v_m`` taken implicitly in
+    xdot. Returns ``(x_new, xdot_new, F_m, u_m)``: the force reflected to the operator and the wave to
+    send, both consistent with ``xdot_new`` so ``F_m*xdot_new == (u_m^2 - v_m^2)/2``.
+    """
+    sv = mc.s * v_m
+    xdot_new = (xdot + mc.h * (F_h + sv - mc.k * x)) * mc.g
+    return x + mc.dt * xdot_new, xdot_new, mc.b * xdot_new - sv, mc.s * xdot_new - v_m
+
+
+class SlaveCoeffs(NamedTuple):
+    """Per-configuration constants of :func:`slave_port` / :func:`slave_step`."""
+
+    ku: np.ndarray | float  # kd*sqrt(2b)/b / (1 + kd/b)
+    kv: np.ndarray | float  # kd / (1 + kd/b)
+    kx: np.ndarray | float  # kp / (1 + kd/b)
+    s_b: np.ndarray | float  # sqrt(2b)/b
+    inv_b: np.ndarray | float
+    two_s: np.ndarray | float  # 2/sqrt(2b) = sqrt(2/b)
+    h: np.ndarray | float  # dt/m_s
+    c: np.ndarray | float
+    dt: float
+
+    @classmethod
+    def make(cls, b, dt, m, kp, kd, c=0.0) -> SlaveCoeffs:
+        b = np.asarray(b, float)
+        s = np.sqrt(2.0 * b)
+        den = 1.0 + np.asarray(kd, float) / b
+        return cls(kd * s / b / den, kd / den, kp / den, s / b, 1.0 / b, 2.0 / s,
+                   dt / np.asarray(m, float), np.asarray(c, float), dt)
+
+
+def slave_port(u_s, x_sd, x_s, xdot_s, sc: SlaveCoeffs):
+    """Slave wave port closed by its PD controller: solves F_s = kp*(x_sd - x_s) + kd*(xdot_sd - xdot_s)
+    together with xdot_sd = (sqrt(2b) u_s - F_s)/b (eq. 1, common.wave.slave_transform).
+
+    Returns ``(F_s, xdot_sd, v_s)``: PD force on the slave, commanded velocity and the returned wave.
+    """
+    F_s = sc.ku * u_s - sc.kv * xdot_s + sc.kx * (x_sd - x_s)
+    return F_s, sc.s_b * u_s - sc.inv_b * F_s, u_s - sc.two_s * F_s
+
+
+def slave_step(x_s, xdot_s, x_sd, F_s, xdot_sd, F_env, sc: SlaveCoeffs):
+    """Integrate the slave mass under its PD force and the environment force, and the commanded
+    position. Returns ``(x_s_new, xdot_s_new, x_sd_new)``."""
+    xdot_new = xdot_s + sc.h * (F_s - F_env - sc.c * xdot_s)
+    return x_s + sc.dt * xdot_new, xdot_new, x_sd + sc.dt * xdot_sd

@@ -1,0 +1,56 @@
+"""Wave transform, paper eq. (1): u = (b*xdot + F)/sqrt(2b), v = (b*xdot - F)/sqrt(2b).
+
+Sign convention (one for both ends). ``u`` travels master -> slave, ``v`` slave -> master. At each
+port, ``F * xdot`` is the power flowing *into the channel* at the master and *out of the channel* at
+the slave, with ``F`` the force the port exerts on its side of the line:
+
+    P_m = F_m * xdot_m   = (u_m**2 - v_m**2) / 2      (power the master puts into the channel)
+    P_s = F_s * xdot_sd  = (u_s**2 - v_s**2) / 2      (power the channel delivers to the slave)
+
+so the energy stored in the channel is E(t) = integral of (P_m - P_s) dt. For a pure delay,
+u_s(t) = u_m(t - T) and v_m(t) = v_s(t - T), E(t) is the energy of the waves in flight, >= 0: the
+channel is passive. The identities hold sample by sample (they are algebra), so they hold for the
+discrete loop too. All functions work elementwise on floats or numpy arrays (one live configuration or
+a batch of thousands) and use only arithmetic and sqrt, so a batch and a single run are bit-identical.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def master_transform(xdot_m, v_m, b):
+    """Master port (velocity in, force out), eq. (1) solved for F_m and u_m.
+
+    Returns ``(F_m, u_m)`` with ``F_m = b*xdot_m - sqrt(2b)*v_m`` (force reflected to the operator,
+    N) and ``u_m = sqrt(2b)*xdot_m - v_m`` (wave sent to the slave, sqrt(W)).
+    """
+    s = np.sqrt(2.0 * b)
+    return b * xdot_m - s * v_m, s * xdot_m - v_m
+
+
+def slave_transform(u_s, F_s, b):
+    """Slave port (wave and force in, velocity command and wave out), eq. (1) solved for xdot and v.
+
+    Returns ``(xdot_sd, v_s)``: ``xdot_sd = (sqrt(2b)*u_s - F_s)/b`` (commanded velocity, m/s),
+    ``v_s = u_s - sqrt(2/b)*F_s`` (wave returned to the master).
+    """
+    s = np.sqrt(2.0 * b)
+    return (s * u_s - F_s) / b, u_s - (2.0 / s) * F_s
+
+
+def encode(xdot, F, b):
+    """Eq. (1) forward: ``(u, v)`` from velocity and force."""
+    s = np.sqrt(2.0 * b)
+    return (b * xdot + F) / s, (b * xdot - F) / s
+
+
+def decode(u, v, b):
+    """Eq. (1) inverted: ``(xdot, F)`` from the two waves."""
+    s = np.sqrt(2.0 * b)
+    return s * (u + v) / (2.0 * b), s * (u - v) / 2.0
+
+
+def port_power(u, v):
+    """Power through a port in the direction of ``u``: (u^2 - v^2)/2 (W), equal to F*xdot."""
+    return 0.5 * (u * u - v * v)
