@@ -58,7 +58,8 @@ class TableSpec:
     def __post_init__(self) -> None:
         if len(self.delays_s) < 1 or len(self.sigmas) < 1:
             raise ValueError("need at least one delay and one sigma")
-        if any(not (d >= 0 and math.isfinite(d)) for d in self.delays_s) or list(self.delays_s) != sorted(self.delays_s):
+        d = self.delays_s
+        if any(not (x >= 0 and math.isfinite(x)) for x in d) or list(d) != sorted(d):
             raise ValueError("delays must be finite, >= 0 and increasing")
         if any(not (s >= 0 and math.isfinite(s)) for s in self.sigmas) or list(self.sigmas) != sorted(self.sigmas):
             raise ValueError("sigmas must be finite, >= 0 and increasing")

@@ -1,0 +1,58 @@
+"""Sweep throughput: the default sigma table batched vs one configuration at a time, same code.
+
+Prints configuration-steps per second for (a) one vectorised batch in one process, (b) the same
+batch split over the CPU's processes (what ``teleop table`` does), (c) a loop over configurations
+one by one (a sample of the grid, spread across it), and the table's wall time against its 5 s target.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from common.sim import simulate_batch, simulate_many
+from master.table import TableSpec, build_table
+
+
+def main() -> int:
+    spec = TableSpec()
+    scs = spec.scenarios()
+    steps = scs[0].steps
+    total = len(scs) * steps
+
+    t0 = time.perf_counter()
+    simulate_batch(scs)
+    t_batch = time.perf_counter() - t0
+
+    workers = os.cpu_count() or 1
+    t0 = time.perf_counter()
+    simulate_many(scs, workers=workers)
+    t_par = time.perf_counter() - t0
+
+    sample = scs[:: max(len(scs) // 12, 1)][:12]
+    t0 = time.perf_counter()
+    for sc in sample:
+        simulate_batch([sc])
+    t_single = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    build_table(spec, workers=workers)
+    t_table = time.perf_counter() - t0
+
+    r_batch = total / t_batch
+    r_par = total / t_par
+    r_single = len(sample) * steps / t_single
+    n_d, n_s = len(spec.delays_s), len(spec.sigmas)
+    print(f"per-config loop ({len(sample)} configs of the grid, 1 process): {r_single:,.0f} config-steps/s")
+    print(f"batched ({len(scs)} configs x {steps} steps, 1 process): {r_batch:,.0f} config-steps/s "
+          f"in {t_batch:.2f} s")
+    print(f"sweep batched vs per-config: {r_batch:,.0f} vs {r_single:,.0f} config-steps/s, {r_batch / r_single:.1f}x")
+    print(f"sweep batched x{workers} processes vs per-config: {r_par:,.0f} vs {r_single:,.0f} config-steps/s, "
+          f"{r_par / r_single:.1f}x")
+    print(f"default table {n_d}x{n_s}x{spec.seeds} seeds, {scs[0].duration:g} s at {1 / scs[0].dt:g} Hz: "
+          f"{t_table:.2f} s wall (target <= 5 s), target/actual {5.0 / t_table:.1f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
