@@ -1,0 +1,194 @@
+"""Packet codec: round trips, golden bytes, every rejection reason, and fuzzing (decode never raises)."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import math
+import struct
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common import packet as P
+from common.cli import UserError
+
+GOLDEN = Path(__file__).parent / "golden"
+KEY = bytes(range(32))
+
+
+def pkt(**kw) -> P.Packet:
+    base = dict(session=99, seq=1, send_ns=1000, wave=0.5, integral=1.5, sigma=2.0)
+    base.update(kw)
+    return P.Packet(**base)
+
+
+def test_size_and_layout_offsets():
+    b = P.encode(pkt(seq=0x0102030405060708, send_ns=77, wave=-3.0, echo_dwell_ns=5, flags=P.FLAG_ECHO), KEY)
+    assert len(b) == P.SIZE == 96
+    assert b[:4] == b"WTLP" and b[4] == 1 and b[5] == P.FLAG_ECHO and b[6:8] == b"\0\0"
+    assert struct.unpack_from("<Q", b, 8)[0] == 99
+    assert struct.unpack_from("<Q", b, 16)[0] == 0x0102030405060708
+    assert struct.unpack_from("<Q", b, 24)[0] == 77
+    assert struct.unpack_from("<d", b, 32)[0] == -3.0
+    assert struct.unpack_from("<Q", b, 72)[0] == 5
+    assert b[80:] == hmac.new(KEY, b[:80], hashlib.sha256).digest()[:16]
+
+
+def test_round_trip_keyed_and_insecure():
+    p = pkt(flags=P.FLAG_SAFE | P.FLAG_ECHO, echo_seq=5, echo_send_ns=6, echo_dwell_ns=7)
+    assert P.decode(P.encode(p, KEY), KEY) == p
+    assert P.decode(P.encode(p, None), None) == p
+
+
+def test_golden_files_decode_and_reencode_bytewise():
+    meta = json.loads((GOLDEN / "packets.json").read_text())
+    key = bytes.fromhex(meta["key_hex"])
+    assert len(meta["packets"]) >= 4
+    for name, fields in meta["packets"].items():
+        raw = (GOLDEN / f"{name}.bin").read_bytes()
+        k = key if fields.pop("keyed") else None
+        got = P.decode(raw, k)
+        assert got is not None, name
+        for f, v in fields.items():
+            g = getattr(got, f)
+            assert g == v, (name, f)
+            if isinstance(v, float):
+                assert math.copysign(1, g) == math.copysign(1, v), (name, f)  # -0.0 survives
+        assert P.encode(got, k) == raw, name
+        # the other key setting refuses it
+        assert P.decode(raw, None if k else key) is None
+
+
+def reason(data, key=KEY, **kw):
+    c = P.Counters()
+    assert P.decode(data, key, counters=c, **kw) is None
+    bad = [r for r in P.REASONS if c[r]]
+    assert len(bad) == 1 and c.drops() == 1 and c["ok"] == 0
+    return bad[0]
+
+
+def test_each_rejection_reason():
+    good = P.encode(pkt(), KEY)
+    assert reason(good[:-1]) == "length"
+    assert reason(good + b"x") == "length"
+    assert reason(b"") == "length"
+    assert reason(None) == "length"
+    assert reason("a string") == "length"
+    assert reason(b"XTLP" + good[4:]) == "magic"
+    assert reason(good[:4] + b"\x02" + good[5:]) == "version"
+    assert reason(good[:6] + b"\x01\x00" + good[8:]) == "reserved"
+    assert reason(good[:5] + b"\x80" + good[6:]) == "reserved"
+    assert reason(good[:-1] + bytes([good[-1] ^ 1])) == "bad_tag"
+    assert reason(good[:40] + bytes([good[40] ^ 1]) + good[41:]) == "bad_tag"
+    assert reason(good, key=bytes(32)) == "bad_tag"
+    assert reason(good, key=None) == "bad_tag"  # keyed packet at an insecure receiver
+    assert reason(P.encode(pkt(), None)) == "bad_tag"  # untagged packet at a keyed receiver
+    assert reason(good, session=100) == "session"
+    assert reason(good, s2m=True) == "direction"
+    assert reason(P.encode(pkt(flags=P.FLAG_S2M), KEY), s2m=False) == "direction"
+    for bad in (math.nan, math.inf, -math.inf):
+        for f in ("wave", "integral", "sigma"):
+            assert reason(P.encode(pkt(**{f: bad}), KEY)) == "non_finite"
+
+
+def test_replay_window_duplicates_too_old_and_out_of_order():
+    w = P.ReplayWindow(8)
+    c = P.Counters()
+
+    def dec(seq):
+        return P.decode(P.encode(pkt(seq=seq), KEY), KEY, window=w, counters=c)
+
+    assert dec(10) and dec(12) and dec(11)  # out of order within the window is fine for the codec
+    assert dec(12) is None and c["duplicate"] == 1
+    assert dec(4) is None and c["too_old"] == 1  # 12 - 4 = 8 >= window
+    assert dec(5) is not None  # 12 - 5 = 7: inside, never seen
+    assert dec(5) is None and c["duplicate"] == 2
+    assert dec(1000) is not None and dec(12) is None and c["too_old"] == 2
+    assert dec(0) is None  # far too old
+    assert c["ok"] == 5
+
+
+def test_codec_requires_key_unless_insecure():
+    with pytest.raises(ValueError):
+        P.Codec(1, None)
+    with pytest.raises(ValueError):
+        P.Codec(1, b"short")
+    c = P.Codec(1, None, insecure=True)
+    assert c.decode(c.encode(pkt(session=1))) is not None
+    assert c.counters["tx"] == 1 and c.counters["ok"] == 1
+
+
+def test_encode_rejects_out_of_range_fields():
+    with pytest.raises(ValueError):
+        P.encode(pkt(seq=-1), KEY)
+    with pytest.raises(ValueError):
+        P.encode(pkt(send_ns=1 << 64), KEY)
+    with pytest.raises(ValueError):
+        P.encode(pkt(flags=0x40), KEY)
+
+
+def test_load_key(tmp_path, monkeypatch):
+    kf = tmp_path / "k"
+    kf.write_text(KEY.hex() + "\n")
+    assert P.load_key(kf) == KEY
+    monkeypatch.setenv("TELEOP_KEY", "ab" * 20)
+    assert P.load_key() == bytes([0xAB] * 20)
+    assert P.load_key(kf) == KEY  # the file wins over the env var
+    monkeypatch.delenv("TELEOP_KEY")
+    with pytest.raises(UserError, match="TELEOP_KEY"):
+        P.load_key()
+    with pytest.raises(UserError, match="cannot read"):
+        P.load_key(tmp_path / "missing")
+    kf.write_text("not hex")
+    with pytest.raises(UserError, match="hex"):
+        P.load_key(kf)
+    kf.write_text("abcd")
+    with pytest.raises(UserError, match="too short"):
+        P.load_key(kf)
+
+
+FUZZ = settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@pytest.mark.slow
+@FUZZ
+@given(st.binary(min_size=0, max_size=200))
+def test_fuzz_random_bytes_never_raise(data):
+    c = P.Counters()
+    w = P.ReplayWindow(64)
+    out = P.decode(data, KEY, session=99, window=w, counters=c)
+    assert out is None  # a random 96-byte string passing a 128-bit tag would be a miracle
+    assert c.drops() == 1
+
+
+_GENUINE = [P.encode(pkt(seq=s, wave=s * 0.1, flags=P.FLAG_ECHO, echo_seq=s), KEY) for s in range(4)]
+
+
+@pytest.mark.slow
+@FUZZ
+@given(st.sampled_from(_GENUINE), st.lists(st.tuples(st.integers(0, 95), st.integers(1, 255)), min_size=1,
+                                           unique_by=lambda t: t[0],
+                                           max_size=4), st.integers(-3, 3))
+def test_fuzz_mutated_genuine_packets_are_refused(raw, flips, resize):
+    b = bytearray(raw)
+    for i, x in flips:
+        b[i] ^= x
+    if resize > 0:
+        b += bytes(resize)
+    elif resize < 0:
+        del b[resize:]
+    c = P.Counters()
+    assert P.decode(bytes(b), KEY, session=99, counters=c) is None
+    assert c.drops() == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, P.U64_MAX), st.integers(0, P.U64_MAX), st.floats(allow_nan=False, allow_infinity=False),
+       st.floats(allow_nan=False, allow_infinity=False), st.integers(0, 15))
+def test_fuzz_round_trip(seq, t, wave, sigma, flags):
+    p = pkt(seq=seq, send_ns=t, wave=wave, sigma=sigma, flags=flags)
+    assert P.decode(P.encode(p, KEY), KEY) == p
