@@ -1,0 +1,398 @@
+"""MCAP logging off the control loop, and a reader that survives killed writers.
+
+Writing: ``log = McapLog(path)``; ``ch = log.channel("/master/state", "waveteleop/msg/State",
+[("t_ns", "uint64"), ("x", "float64"), ...])``; ``log.write(ch, t_ns, values)``; ``log.event(t_ns, "kind",
+**fields)``; ``log.close()``. ``write``/``event`` only append a tuple to a bounded deque (well under a
+microsecond; never blocks, never raises); when the deque is full the record is dropped and counted in
+``log.dropped``. A logger thread drains it into an ``mcap`` Writer.
+
+Encodings Foxglove decodes: numeric channels are ``cdr`` with a ``ros2msg`` schema (CDR_LE header
+``00 01 00 00`` + fields at their natural CDR alignment; the padding is computed here, so any field order
+works); events are ``json`` on ``/events`` with a ``jsonschema`` schema.
+
+Crash safety: the writer calls ``flush()`` every ``flush_s`` (default 0.1 s), which closes the current
+chunk and writes it out, so a SIGKILLed process leaves a file readable up to the last flush (no fsync:
+a *power* loss can still lose what the page cache held). ``read_log`` streams records and stops at the
+first broken one, reporting ``truncated``; ``recover`` rewrites such a file into a finished one.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CDR_HEADER = b"\x00\x01\x00\x00"
+EVENTS_TOPIC = "/events"
+EVENT_SCHEMA = json.dumps({"type": "object", "properties": {"t_ns": {"type": "integer"},
+                                                            "kind": {"type": "string"}},
+                           "required": ["t_ns", "kind"]}).encode()
+
+# ros2msg primitive -> (struct code, size == CDR alignment, numpy dtype)
+TYPES: dict[str, tuple[str, int, str]] = {
+    "bool": ("?", 1, "?"), "uint8": ("B", 1, "u1"), "int8": ("b", 1, "i1"),
+    "uint16": ("H", 2, "<u2"), "int16": ("h", 2, "<i2"), "uint32": ("I", 4, "<u4"),
+    "int32": ("i", 4, "<i4"), "uint64": ("Q", 8, "<u8"), "int64": ("q", 8, "<i8"),
+    "float32": ("f", 4, "<f4"), "float64": ("d", 8, "<f8"),
+}
+
+
+def cdr_layout(fields: list[tuple[str, str]]) -> tuple[str, list[int], int]:
+    """(struct format after the 4-byte header, field offsets, payload size) for CDR v1 alignment."""
+    fmt, offs, off = "<", [], 0
+    for name, typ in fields:
+        if typ not in TYPES:
+            raise ValueError(f"field {name}: unsupported type {typ!r} (one of {', '.join(TYPES)})")
+        code, size, _ = TYPES[typ]
+        pad = (-off) % size
+        fmt += "x" * pad + code
+        off += pad
+        offs.append(off)
+        off += size
+    return fmt, offs, off
+
+
+def ros2msg_text(fields: list[tuple[str, str]]) -> str:
+    return "".join(f"{typ} {name}\n" for name, typ in fields)
+
+
+def parse_ros2msg(text: str) -> list[tuple[str, str]]:
+    out = []
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            typ, name = line.split()[:2]
+            out.append((name, typ))
+    return out
+
+
+@dataclass(frozen=True)
+class Channel:
+    """A registered numeric channel (returned by ``McapLog.channel``)."""
+
+    id: int
+    topic: str
+    schema_name: str
+    fields: tuple[tuple[str, str], ...]
+    struct: struct.Struct = field(repr=False, compare=False)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(n for n, _ in self.fields)
+
+
+_STOP = object()
+
+
+class McapLog:
+    """Bounded-queue MCAP writer with a logger thread. See the module docstring.
+
+    ``profile`` goes into the MCAP header; ``flush_s`` bounds what a SIGKILL loses; ``queue_max`` bounds
+    memory (records beyond it are dropped and counted); ``compression`` is ``"zstd"``, ``"lz4"`` or
+    ``"none"``.
+    """
+
+    def __init__(self, path: str | Path, profile: str = "", *, flush_s: float = 0.1, queue_max: int = 100_000,
+                 compression: str = "zstd", chunk_size: int = 1 << 20, library: str = "waveteleop"):
+        from mcap.writer import CompressionType, Writer
+
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        if compression not in comp:
+            raise ValueError(f"compression must be one of {sorted(comp)}")
+        self.path = Path(path)
+        self._fh = open(self.path, "wb")  # noqa: SIM115 -- owned until close()
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp[compression])
+        self._w.start(profile=profile, library=library)
+        self._w.flush()  # the header is on disk even if we die before the first tick
+        self._q: deque = deque()
+        self._qmax = int(queue_max)
+        self.flush_s = float(flush_s)
+        self.dropped = 0  # records refused because the queue was full
+        self.errors = 0  # records the logger thread could not encode (wrong arity, bad type)
+        self.written = 0
+        self.last_error: str | None = None
+        self._channels: dict[str, Channel] = {}
+        self._next_id = 0
+        self._events: Channel | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="mcaplog", daemon=True)
+        self._thread.start()
+        self._events = self._register(EVENTS_TOPIC, "waveteleop.Event", (), json_channel=True)
+
+    # -- producer side (control loop) -------------------------------------------------------------------
+    def channel(self, topic: str, schema_name: str, fields: list[tuple[str, str]] | tuple) -> Channel:
+        """Register a CDR channel of numeric ``fields`` [(name, ros2 type)]; same topic -> same channel."""
+        fields = tuple((str(n), str(t)) for n, t in fields)
+        old = self._channels.get(topic)
+        if old is not None:
+            if old.fields != fields:
+                raise ValueError(f"{topic}: already registered with other fields")
+            return old
+        return self._register(topic, schema_name, fields)
+
+    def _register(self, topic: str, schema_name: str, fields: tuple, json_channel: bool = False) -> Channel:
+        if self._closed:
+            raise RuntimeError("log is closed")
+        fmt, _, _ = cdr_layout(list(fields)) if fields else ("<", [], 0)
+        ch = Channel(self._next_id, topic, schema_name, fields, struct.Struct(fmt))
+        self._next_id += 1
+        self._channels[topic] = ch
+        self._q.append(("reg", ch, json_channel))  # never dropped
+        return ch
+
+    def write(self, ch: Channel, t_ns: int, values: tuple) -> bool:
+        """Queue one message (``values`` in field order; the log time is ``t_ns``). False if dropped."""
+        if len(self._q) >= self._qmax or self._closed:
+            self.dropped += 1
+            return False
+        self._q.append((ch, t_ns, values))
+        return True
+
+    def event(self, t_ns: int, kind: str, **fields: Any) -> bool:
+        """Queue a JSON event on ``/events`` (fields must be JSON-serialisable). False if dropped."""
+        if len(self._q) >= self._qmax or self._closed:
+            self.dropped += 1
+            return False
+        self._q.append((self._events, t_ns, (kind, fields)))
+        return True
+
+    def metadata(self, name: str, data: dict[str, Any]) -> None:
+        """Queue an MCAP metadata record (values stringified; e.g. the run's config)."""
+        self._q.append(("meta", name, {str(k): str(v) for k, v in data.items()}))
+
+    @property
+    def queued(self) -> int:
+        return len(self._q)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Drain the queue, finish the file (summary, indexes) and close it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._q.append(_STOP)
+        self._thread.join(timeout)
+
+    def __enter__(self) -> McapLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- logger thread ------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        w, q = self._w, self._q
+        ids: dict[int, int] = {}
+        last_flush = time.monotonic()
+        burst = 0
+        try:
+            while True:
+                try:
+                    item = q.popleft()
+                except IndexError:
+                    now = time.monotonic()
+                    if now - last_flush >= self.flush_s:
+                        w.flush()
+                        last_flush = now
+                    time.sleep(0.002)
+                    continue
+                if item is _STOP:
+                    break
+                head = item[0]
+                if head == "reg":
+                    _, ch, is_json = item
+                    if is_json:
+                        sid = w.register_schema(ch.schema_name, "jsonschema", EVENT_SCHEMA)
+                        ids[ch.id] = w.register_channel(ch.topic, "json", sid)
+                    else:
+                        text = ros2msg_text(list(ch.fields)).encode()
+                        sid = w.register_schema(ch.schema_name, "ros2msg", text)
+                        ids[ch.id] = w.register_channel(ch.topic, "cdr", sid)
+                    continue
+                if head == "meta":
+                    w.add_metadata(item[1], item[2])
+                    continue
+                ch, t_ns, values = item
+                try:
+                    if ch is self._events:
+                        kind, extra = values
+                        data = json.dumps({"t_ns": t_ns, "kind": kind, **extra}, default=str).encode()
+                    else:
+                        data = CDR_HEADER + ch.struct.pack(*values)
+                    w.add_message(ids[ch.id], log_time=int(t_ns), publish_time=int(t_ns), data=data)
+                    self.written += 1
+                except Exception as e:  # noqa: BLE001 -- a bad record must not kill the logger
+                    self.errors += 1
+                    self.last_error = f"{ch.topic}: {type(e).__name__}: {e}"
+                burst += 1
+                if burst >= 32:
+                    # Hand the GIL back now and then: otherwise a control loop waking from its sleep waits
+                    # for the interpreter's switch interval (5 ms) while we encode a backlog.
+                    burst = 0
+                    time.sleep(0)
+                now = time.monotonic()
+                if now - last_flush >= self.flush_s:
+                    w.flush()
+                    last_flush = now
+            w.finish()
+        except Exception as e:  # noqa: BLE001 -- disk full etc.: stop logging, keep the loop alive
+            self.last_error = f"logger thread: {type(e).__name__}: {e}"
+            self._closed = True
+        finally:
+            try:
+                self._fh.close()
+            except OSError:
+                pass
+
+
+# -- reading -----------------------------------------------------------------------------------------------
+@dataclass
+class LogData:
+    """What ``read_log`` found: per-topic structured arrays, events, and whether the file was cut short."""
+
+    path: Path
+    channels: dict[str, np.ndarray]
+    events: list[dict]
+    schemas: dict[str, str]  # topic -> schema name
+    truncated: bool
+    error: str | None
+    metadata: dict[str, dict[str, str]]
+    log_times: dict[str, np.ndarray]
+    other: dict[str, int]  # topic -> count of messages in encodings we do not decode
+
+    def __getitem__(self, topic: str) -> np.ndarray:
+        return self.channels[topic]
+
+
+def _dtype(fields: list[tuple[str, str]], size: int) -> np.dtype:
+    _, offs, _ = cdr_layout(fields)
+    return np.dtype({"names": [n for n, _ in fields], "formats": [TYPES[t][2] for _, t in fields],
+                     "offsets": offs, "itemsize": size})
+
+
+def iter_records(path: str | Path):
+    """Yield MCAP records in file order; at a broken/truncated record yield ``("error", msg)`` and stop."""
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as fh:
+        try:
+            yield from StreamReader(fh, skip_magic=False).records
+        except Exception as e:  # noqa: BLE001 -- truncated chunk, bad CRC, partial record
+            yield ("error", f"{type(e).__name__}: {e}")
+
+
+def read_log(path: str | Path) -> LogData:
+    """Read every message of an MCAP file we wrote (or any CDR/ros2msg + JSON file), tolerating truncation.
+
+    Raises ``common.cli.UserError`` only if the file is missing or not MCAP at all.
+    """
+    from mcap.records import Channel as RChannel
+    from mcap.records import DataEnd, Footer, Message, Metadata, Schema
+
+    from common.cli import UserError
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"no such log file: {p}")
+    with open(p, "rb") as fh:
+        head = fh.read(8)
+    if head != b"\x89MCAP0\r\n":
+        raise UserError(f"{p}: not an MCAP file" + (" (empty)" if not head else ""))
+    schemas: dict[int, Schema] = {}
+    chans: dict[int, RChannel] = {}
+    buf: dict[int, list[bytes]] = {}
+    times: dict[int, list[int]] = {}
+    events: list[dict] = []
+    meta: dict[str, dict[str, str]] = {}
+    other: dict[str, int] = {}
+    error = None
+    finished = False
+    for rec in iter_records(p):
+        if isinstance(rec, tuple):
+            error = rec[1]
+            break
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, RChannel):
+            chans[rec.id] = rec
+        elif isinstance(rec, Message):
+            ch = chans.get(rec.channel_id)
+            if ch is None:
+                continue
+            if ch.message_encoding == "json":
+                try:
+                    events.append(json.loads(rec.data))
+                except ValueError:
+                    other[ch.topic] = other.get(ch.topic, 0) + 1
+            elif ch.message_encoding == "cdr" and rec.data[:4] == CDR_HEADER:
+                buf.setdefault(rec.channel_id, []).append(rec.data[4:])
+                times.setdefault(rec.channel_id, []).append(rec.log_time)
+            else:
+                other[ch.topic] = other.get(ch.topic, 0) + 1
+        elif isinstance(rec, Metadata):
+            meta[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, (DataEnd, Footer)):
+            finished = True
+    out: dict[str, np.ndarray] = {}
+    ltimes: dict[str, np.ndarray] = {}
+    names: dict[str, str] = {}
+    for cid, ch in chans.items():
+        sch = schemas.get(ch.schema_id)
+        names[ch.topic] = sch.name if sch else ""
+        if ch.message_encoding != "cdr" or sch is None or sch.encoding != "ros2msg":
+            continue
+        fields = parse_ros2msg(sch.data.decode())
+        try:
+            _, _, size = cdr_layout(fields)
+        except ValueError:
+            continue
+        dt = _dtype(fields, size)
+        rows = [b for b in buf.get(cid, []) if len(b) >= size]
+        data = b"".join(b[:size] for b in rows)
+        out[ch.topic] = np.frombuffer(data, dtype=dt).copy() if data else np.zeros(0, dtype=dt)
+        ltimes[ch.topic] = np.asarray(times.get(cid, [])[: len(rows)], dtype=np.int64)
+    events.sort(key=lambda e: e.get("t_ns", 0))
+    truncated = error is not None or not finished
+    if truncated and error is None:
+        error = "file ends before the MCAP footer (writer did not finish)"
+    return LogData(p, out, events, names, truncated, error, meta, ltimes, other)
+
+
+def recover(src: str | Path, dst: str | Path) -> tuple[int, str | None]:
+    """Copy every readable schema/channel/message of a (possibly truncated) MCAP into a finished file.
+
+    Returns (messages copied, error that ended the source or None).
+    """
+    from mcap.records import Channel as RChannel
+    from mcap.records import Message, Metadata, Schema
+    from mcap.writer import CompressionType, Writer
+
+    n, err = 0, None
+    smap: dict[int, int] = {}
+    cmap: dict[int, int] = {}
+    with open(dst, "wb") as fo:
+        w = Writer(fo, compression=CompressionType.ZSTD)
+        w.start(library="waveteleop-recover")
+        for rec in iter_records(src):
+            if isinstance(rec, tuple):
+                err = rec[1]
+                break
+            if isinstance(rec, Schema) and rec.id not in smap:
+                smap[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, RChannel) and rec.id not in cmap:
+                cmap[rec.id] = w.register_channel(rec.topic, rec.message_encoding, smap.get(rec.schema_id, 0),
+                                                  dict(rec.metadata))
+            elif isinstance(rec, Message) and rec.channel_id in cmap:
+                w.add_message(cmap[rec.channel_id], log_time=rec.log_time, data=rec.data,
+                              publish_time=rec.publish_time, sequence=rec.sequence)
+                n += 1
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+        w.finish()
+    return n, err
