@@ -1,0 +1,241 @@
+"""The thin Zenoh adapter: one session, one publisher, one polled subscriber, liveliness. No control logic.
+
+``with ZenohTransport(cfg, role="master") as t: t.send(b); t.poll() -> list[bytes]; t.poll_liveliness()``.
+
+Settings and why (zenoh-python 1.10, see ../shared/guides/zenoh-mcap.md, re-checked where noted):
+
+- peer mode with explicit ``listen``/``connect`` endpoints, multicast and gossip scouting off: the two
+  daemons find each other only where told (udp/ by default; tcp/; tls/ and quic/ with cert/key/CA).
+- ``transport/link/tx/lease`` (ms) on both sides: a silently dead or hung peer is detected after *its own*
+  lease (~0.75 x lease), so each daemon's lease is what the other side's liveliness waits for.
+- publisher ``express=True``, ``Priority.REAL_TIME``, ``CongestionControl.DROP``: never batch, never block
+  the loop (BLOCK stalled ``put()`` for seconds with a hung peer); DROP+express loses messages with the
+  default 2-slot real-time queue under load, so ``transport/link/tx/queue/size/real_time`` is raised (16).
+- subscriber with a ``RingChannel`` polled by ``try_recv()`` from the loop: no Python callback thread
+  competing for the GIL on the hot path; the ring keeps the newest samples (the link wants the newest).
+- liveliness: a token ``teleop/<session>/alive/<role>`` and a polled subscriber on the peer's token
+  (history on), so each side sees the other appear (PUT) and vanish (DELETE), and appear again.
+
+User Zenoh config (``zenoh_config``: a JSON5 file for routers, TLS, access control, ...) is the base.
+Precedence: the endpoints/TLS paths given explicitly in ``TransportConfig`` > keys the user's file sets >
+our real-time defaults above > Zenoh's defaults. "Sets" means differs from Zenoh's default value (a key the
+user sets *to* Zenoh's default gets our value; that only matters for scouting, which we turn off).
+
+Pitfalls handled: the session is closed on ``close()``/``__exit__`` (an unclosed session hangs the process at
+exit); an object opened in one process refuses to be used in a forked child (zenoh hangs after fork).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.cli import UserError
+
+ROLES = ("master", "slave")
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """Where to listen/connect and how; all optional except the session name."""
+
+    session: str = "default"  # key expressions teleop/<session>/...
+    listen: tuple[str, ...] = ()  # e.g. ("udp/0.0.0.0:7447",)
+    connect: tuple[str, ...] = ()  # e.g. ("udp/192.168.1.10:7447",)
+    lease_ms: int = field(default=1000, metadata={"min": 100})
+    keep_alive: int = field(default=4, metadata={"min": 1})
+    rt_queue: int = field(default=16, metadata={"min": 1, "max": 256})
+    ring: int = field(default=64, metadata={"min": 1})
+    zenoh_config: Path | None = None  # the user's JSON5 file, passed through
+    tls_cert: Path | None = None  # our certificate (used both when listening and connecting)
+    tls_key: Path | None = None
+    tls_ca: Path | None = None  # CA that signed the peer's certificate
+    mtls: bool = False  # require and present client certificates
+
+    def __post_init__(self):
+        if not self.session or any(c in self.session for c in "/*$?#"):
+            raise ValueError(f"session {self.session!r} must be a non-empty key-expression chunk")
+        for ep in (*self.listen, *self.connect):
+            proto = ep.split("/", 1)[0]
+            if proto in ("tls", "quic") and self.tls_ca is None and self.zenoh_config is None:
+                raise ValueError(f"{ep}: {proto}/ needs tls_ca (and tls_cert/tls_key to listen)")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together")
+
+
+def key_exprs(session: str) -> dict[str, str]:
+    base = f"teleop/{session}"
+    return {"m2s": f"{base}/m2s", "s2m": f"{base}/s2m", "alive/master": f"{base}/alive/master",
+            "alive/slave": f"{base}/alive/slave"}
+
+
+def build_zenoh_config(cfg: TransportConfig):
+    """The ``zenoh.Config`` we open (exposed for tests and ``--print-config`` style debugging)."""
+    import zenoh
+
+    default = zenoh.Config()
+    if cfg.zenoh_config is not None:
+        p = Path(cfg.zenoh_config)
+        if not p.is_file():
+            raise UserError(f"zenoh config file not found: {p}")
+        try:
+            c = zenoh.Config.from_file(str(p))
+        except Exception as e:  # noqa: BLE001 -- zenoh raises its own error types
+            raise UserError(f"{p}: invalid Zenoh config: {e}") from None
+    else:
+        c = zenoh.Config()
+
+    def put(key: str, value, force: bool = False) -> None:
+        if not force and c.get_json(key) != default.get_json(key):
+            return  # the user's file set it: keep theirs
+        try:
+            c.insert_json5(key, json.dumps(value))
+        except Exception as e:  # noqa: BLE001
+            raise UserError(f"zenoh config {key}={value!r}: {e}") from None
+
+    put("mode", "peer")
+    put("scouting/multicast/enabled", False)
+    put("scouting/gossip/enabled", False)
+    put("transport/link/tx/lease", cfg.lease_ms)
+    put("transport/link/tx/keep_alive", cfg.keep_alive)
+    put("transport/link/tx/queue/size/real_time", cfg.rt_queue)
+    if cfg.listen:
+        put("listen/endpoints", list(cfg.listen), force=True)
+    elif c.get_json("listen/endpoints") == default.get_json("listen/endpoints"):
+        put("listen/endpoints", [], force=True)  # do not open the default tcp/[::]:0 listener
+    if cfg.connect:
+        put("connect/endpoints", list(cfg.connect), force=True)
+    tls = {}
+    if cfg.tls_ca is not None:
+        tls["root_ca_certificate"] = str(cfg.tls_ca)
+    if cfg.tls_cert is not None:
+        tls.update(listen_certificate=str(cfg.tls_cert), listen_private_key=str(cfg.tls_key))
+        if cfg.mtls:
+            tls.update(connect_certificate=str(cfg.tls_cert), connect_private_key=str(cfg.tls_key))
+    if cfg.mtls:
+        tls["enable_mtls"] = True
+    for k, v in tls.items():
+        if k != "enable_mtls" and not Path(v).is_file():
+            raise UserError(f"TLS file not found: {v}")
+        put(f"transport/link/tls/{k}", v, force=True)
+    return c
+
+
+@dataclass(frozen=True)
+class LivelinessEvent:
+    alive: bool  # True: the peer appeared (PUT); False: it vanished (DELETE)
+    key: str
+    t_ns: int  # our monotonic clock when polled
+
+
+class ZenohTransport:
+    """One daemon's Zenoh session: ``role`` publishes its direction and receives the other."""
+
+    def __init__(self, cfg: TransportConfig, role: str):
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, not {role!r}")
+        import zenoh
+
+        self.cfg, self.role = cfg, role
+        peer = "slave" if role == "master" else "master"
+        ke = key_exprs(cfg.session)
+        self.tx_key = ke["m2s" if role == "master" else "s2m"]
+        self.rx_key = ke["s2m" if role == "master" else "m2s"]
+        self.alive_key, self.peer_alive_key = ke[f"alive/{role}"], ke[f"alive/{peer}"]
+        zc = build_zenoh_config(cfg)
+        self._pid = os.getpid()
+        try:
+            self.session = zenoh.open(zc)
+        except Exception as e:  # noqa: BLE001
+            raise UserError(f"cannot open Zenoh session ({role}): {str(e).splitlines()[0]}") from None
+        self._closed = False
+        try:
+            self._pub = self.session.declare_publisher(
+                self.tx_key, priority=zenoh.Priority.REAL_TIME,
+                congestion_control=zenoh.CongestionControl.DROP, express=True)
+            self._sub = self.session.declare_subscriber(self.rx_key, zenoh.handlers.RingChannel(cfg.ring))
+            self._token = self.session.liveliness().declare_token(self.alive_key)
+            self._live = self.session.liveliness().declare_subscriber(
+                self.peer_alive_key, zenoh.handlers.RingChannel(64), history=True)
+        except BaseException:
+            self.session.close()
+            raise
+        self._put_kind = zenoh.SampleKind.PUT
+        self.peer_alive: bool | None = None  # None until the first liveliness event is polled
+        self.sent = 0
+        self.send_errors = 0
+        self.received = 0
+
+    def _check_pid(self) -> None:
+        if os.getpid() != self._pid:
+            raise RuntimeError("ZenohTransport used in a forked child: open a new one after fork "
+                               "(use multiprocessing's 'spawn' context)")
+
+    def send(self, data: bytes) -> bool:
+        """Publish one datagram; False (counted) if Zenoh refused it. Never blocks (DROP), never raises."""
+        if self._closed:
+            self.send_errors += 1
+            return False
+        try:
+            self._pub.put(data)
+        except Exception:  # noqa: BLE001 -- a transport error must not kill the control loop
+            self.send_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def poll(self, limit: int = 1024) -> list[bytes]:
+        """Every datagram received since the last poll (oldest first), without blocking."""
+        out: list[bytes] = []
+        if self._closed:
+            return out
+        sub = self._sub
+        while len(out) < limit:
+            s = sub.try_recv()
+            if s is None:
+                break
+            out.append(s.payload.to_bytes())
+        self.received += len(out)
+        return out
+
+    def poll_liveliness(self, now_ns: int | None = None) -> list[LivelinessEvent]:
+        """Peer appear/vanish events since the last poll; updates ``peer_alive``."""
+        out: list[LivelinessEvent] = []
+        if self._closed:
+            return out
+        t = time.monotonic_ns() if now_ns is None else now_ns
+        while (s := self._live.try_recv()) is not None:
+            alive = s.kind == self._put_kind
+            self.peer_alive = alive
+            out.append(LivelinessEvent(alive, str(s.key_expr), t))
+        return out
+
+    def links(self) -> list[str]:
+        """Open links as ``src -> dst`` strings (diagnostics)."""
+        try:
+            return [f"{lk.src} -> {lk.dst}" for lk in self.session.info.links()]
+        except BaseException:  # noqa: BLE001 -- PanicException with lowlatency is a BaseException
+            return []
+
+    def close(self) -> None:
+        """Undeclare everything and close the session. Idempotent; the process can exit afterwards."""
+        if self._closed:
+            return
+        self._closed = True
+        if os.getpid() != self._pid:
+            return  # a forked child must not touch the parent's session
+        for ent in (self._live, self._token, self._sub, self._pub):
+            try:
+                ent.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self.session.close()
+
+    def __enter__(self) -> ZenohTransport:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
