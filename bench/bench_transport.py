@@ -73,7 +73,7 @@ def _receiver(kind: str, ep: str, total: int, ready, done, out) -> None:
     out.put((seqs[:n].tolist(), lat[:n].tolist(), link.counters.as_dict()))
 
 
-def _sender(kind: str, ep: str, total: int) -> None:
+def _sender(kind: str, ep: str, total: int, rt_queue: int = 16) -> None:
     from common.link import Link
 
     link = Link(1, KEY, "master")
@@ -87,7 +87,7 @@ def _sender(kind: str, ep: str, total: int) -> None:
     else:
         from common.transport import TransportConfig, ZenohTransport
 
-        t = ZenohTransport(TransportConfig(session="bench", connect=(ep,)), "master")
+        t = ZenohTransport(TransportConfig(session="bench", connect=(ep,), rt_queue=rt_queue), "master")
         t0 = time.monotonic()
         while t.peer_alive is not True and time.monotonic() - t0 < 10:
             t.poll_liveliness()
@@ -105,7 +105,7 @@ def _sender(kind: str, ep: str, total: int) -> None:
     close()
 
 
-def measure(kind: str, ep: str) -> dict:
+def measure(kind: str, ep: str, rt_queue: int = 16) -> dict:
     ctx = mp.get_context("spawn")  # never fork a process that may hold a Zenoh session
     ready, done, out = ctx.Event(), ctx.Event(), ctx.Queue()
     total = WARM + N
@@ -114,7 +114,7 @@ def measure(kind: str, ep: str) -> dict:
     try:
         if not ready.wait(30):
             raise RuntimeError(f"{kind} receiver did not start")
-        _sender(kind, ep, total)  # returns 0.3 s after the last send
+        _sender(kind, ep, total, rt_queue)  # returns 0.3 s after the last send
         done.set()
         seqs, lat, counters = out.get(timeout=60)
     finally:
