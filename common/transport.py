@@ -7,7 +7,7 @@ Settings and why (zenoh-python 1.10, see ../shared/guides/zenoh-mcap.md, re-chec
 - peer mode with explicit ``listen``/``connect`` endpoints, multicast and gossip scouting off: the two
   daemons find each other only where told (udp/ by default; tcp/; tls/ and quic/ with cert/key/CA).
 - ``transport/link/tx/lease`` (ms) on both sides: a silently dead or hung peer is detected after *its own*
-  lease (~0.75 x lease), so each daemon's lease is what the other side's liveliness waits for.
+  lease (measured: ~1.0 x its lease_ms), so each daemon's lease is what the other side's liveliness waits for.
 - publisher ``express=True``, ``Priority.REAL_TIME``, ``CongestionControl.DROP``: never batch, never block
   the loop (BLOCK stalled ``put()`` for seconds with a hung peer); DROP+express loses messages with the
   default 2-slot real-time queue under load, so ``transport/link/tx/queue/size/real_time`` is raised (16).

@@ -6,6 +6,7 @@ import hashlib
 import hmac
 import json
 import math
+import random
 import struct
 from pathlib import Path
 
@@ -154,29 +155,24 @@ def test_load_key(tmp_path, monkeypatch):
 FUZZ = settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-@pytest.mark.slow
-@FUZZ
-@given(st.binary(min_size=0, max_size=200))
-def test_fuzz_random_bytes_never_raise(data):
-    c = P.Counters()
-    w = P.ReplayWindow(64)
-    out = P.decode(data, KEY, session=99, window=w, counters=c)
-    assert out is None  # a random 96-byte string passing a 128-bit tag would be a miracle
-    assert c.drops() == 1
-
-
 _GENUINE = [P.encode(pkt(seq=s, wave=s * 0.1, flags=P.FLAG_ECHO, echo_seq=s), KEY) for s in range(4)]
 
 
 @pytest.mark.slow
 @FUZZ
-@given(st.sampled_from(_GENUINE), st.lists(st.tuples(st.integers(0, 95), st.integers(1, 255)), min_size=1,
-                                           unique_by=lambda t: t[0],
-                                           max_size=4), st.integers(-3, 3))
-def test_fuzz_mutated_genuine_packets_are_refused(raw, flips, resize):
+@given(st.binary(min_size=0, max_size=200), st.sampled_from(_GENUINE), st.integers(0, 2**32),
+       st.integers(1, 4), st.integers(-3, 3))
+def test_fuzz_decode_never_raises_and_refuses_forgeries(data, raw, seed, nflips, resize):
+    """10^4 examples, each: one random datagram and one mutated genuine packet; both refused, one reason."""
+    c = P.Counters()
+    w = P.ReplayWindow(64)
+    assert P.decode(data, KEY, session=99, window=w, counters=c) is None  # a 128-bit tag forged by chance: no
+    assert c.drops() == 1
+    # Mutations drawn from a seeded RNG: hypothesis explores seeds cheaply (drawing lists was much slower).
+    rng = random.Random(seed)
     b = bytearray(raw)
-    for i, x in flips:
-        b[i] ^= x
+    for i in rng.sample(range(96), nflips):
+        b[i] ^= rng.randrange(1, 256)
     if resize > 0:
         b += bytes(resize)
     elif resize < 0:
