@@ -31,14 +31,13 @@ rejected), as in IPsec's anti-replay window (RFC 4303 §3.4.3).
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import math
 import os
 import struct
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 MAGIC = b"WTLP"
 VERSION = 1
@@ -61,9 +60,11 @@ REASONS = ("length", "magic", "version", "reserved", "bad_tag", "session", "dire
 _ZERO_TAG = bytes(TAG_LEN)
 
 
-@dataclass(frozen=True, slots=True)
-class Packet:
-    """One decoded packet; see the module docstring for each field's meaning."""
+class Packet(NamedTuple):
+    """One decoded packet; see the module docstring for each field's meaning.
+
+    A NamedTuple rather than a frozen dataclass: building one is ~4x cheaper, and it is built per packet.
+    """
 
     session: int
     seq: int
@@ -150,7 +151,7 @@ class ReplayWindow:
 def _tag(key: bytes | None, body: bytes) -> bytes:
     if key is None:
         return _ZERO_TAG
-    return hmac.new(key, body, hashlib.sha256).digest()[:TAG_LEN]
+    return hmac.digest(key, body, "sha256")[:TAG_LEN]  # one-shot C path: cheaper than hmac.new()
 
 
 def _u64(name: str, v: int) -> int:
@@ -163,10 +164,11 @@ def encode(pkt: Packet, key: bytes | None) -> bytes:
     """Serialise ``pkt`` and append its tag (zeros when ``key`` is None: insecure loopback only)."""
     if pkt.flags & ~_KNOWN_FLAGS & 0xFF or not 0 <= pkt.flags <= 0xFF:
         raise ValueError(f"unknown flag bits in {pkt.flags:#x}")
-    body = _BODY.pack(MAGIC, VERSION, pkt.flags, 0, _u64("session", pkt.session), _u64("seq", pkt.seq),
-                      _u64("send_ns", pkt.send_ns), pkt.wave, pkt.integral, pkt.sigma,
-                      _u64("echo_seq", pkt.echo_seq), _u64("echo_send_ns", pkt.echo_send_ns),
-                      _u64("echo_dwell_ns", pkt.echo_dwell_ns))
+    try:  # struct range-checks every u64 (negative or >= 2**64 raises)
+        body = _BODY.pack(MAGIC, VERSION, pkt.flags, 0, pkt.session, pkt.seq, pkt.send_ns, pkt.wave,
+                          pkt.integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns)
+    except struct.error as e:
+        raise ValueError(f"packet field out of range: {e} ({pkt})") from None
     return body + _tag(key, body)
 
 
