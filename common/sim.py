@@ -53,7 +53,7 @@ class Scenario:
     operator: OperatorProfile = field(default_factory=OperatorProfile)
     plant: PlantParams = field(default_factory=PlantParams)
     wall: Wall = field(default_factory=Wall)
-    m2s: ChannelSpec = field(default_factory=ChannelSpec)
+    m2s: ChannelSpec = field(default_factory=lambda: ChannelSpec(DelayModel("normal", mean=0.1, std=0.02)))
     s2m: ChannelSpec | None = None
     duration: float = 10.0
     dt: float = 0.001
@@ -341,8 +341,7 @@ def realise_delays(spec: ChannelSpec, n: int, dt: float, seed: int, direction: i
 
 def default_scenario(**kw) -> Scenario:
     """The scenario the table and the tests default to (see README: the default physics)."""
-    sc = Scenario(m2s=ChannelSpec(DelayModel("normal", mean=0.1, std=0.02), loss=0.0))
-    return replace(sc, **kw) if kw else sc
+    return Scenario(**kw)
 
 
 def _run_chunk(args) -> tuple[dict, np.ndarray, list[str]]:

@@ -8,6 +8,7 @@ from dataclasses import replace
 
 from common.channel import ChannelSpec, DelayModel
 from common.cli import UserError
+from common.config import load_config
 from common.sim import Scenario, default_scenario, simulate
 from common.trace import TraceError
 
@@ -43,9 +44,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
     try:
         sc = default_scenario()
         if getattr(args, "config", None):
-            from common.scenario_config import load_scenario
-
-            sc = load_scenario(args.config)
+            sc = load_config(Scenario, args.config)
         op, wall, plant = sc.operator, sc.wall, sc.plant
         if args.force is not None:
             op = replace(op, amplitude=args.force)

@@ -77,3 +77,16 @@ def test_help_lists_subcommands(capsys):
     text = capsys.readouterr().out
     for name in ("sim", "table", "sweep-b"):
         assert name in text
+
+
+def test_sim_from_toml_with_flag_override(tmp_path, capsys):
+    f = tmp_path / "sc.toml"
+    f.write_text('b = 20.0\nduration = 3.0\n[operator]\namplitude = 3.0\n[m2s.delay]\nkind = "const"\nmean = 0.03\n'
+                 '[wall]\nstiffness = 600.0\n')
+    assert main(["sim", "--config", str(f), "--json", "--duration", "8"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["scenario"]["b"] == 20.0 and out["scenario"]["duration"] == 8.0
+    assert abs(out["x_s_final"] - (0.05 + 3.0 / 600)) < 2e-3
+    (tmp_path / "bad.toml").write_text("[wall]\nstifness = 3\n")
+    assert main(["sim", "--config", str(tmp_path / "bad.toml")]) == 2
+    assert "wall.stifness: unknown key" in capsys.readouterr().err
