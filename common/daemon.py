@@ -1,0 +1,166 @@
+"""What the two daemons share: config sections, the session id, and the fixed-rate run loop that wires
+the monotonic clock, the Zenoh transport, the optional in-process delay emulation and the MCAP log to a
+sans-I/O core (master.core / slave.core). No control logic lives here."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common import logschema
+from common.channel import ChannelSpec, DelayLine, DelayModel
+from common.cli import UserError
+from common.mcaplog import McapLog
+from common.rtloop import Ticker, try_realtime
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Packet security and test knobs. key_file: HMAC key (hex); else $TELEOP_KEY; insecure: no HMAC
+    (loopback only). emulate_delay: in-process one-way delay applied to *received* packets (a delay spec
+    as for `teleop sim --delay`), for trying the system without root / netem; emulate_loss likewise."""
+
+    key_file: Path | None = None
+    insecure: bool = False
+    emulate_delay: str | None = None
+    emulate_loss: float = 0.0
+    emulate_seed: int = 0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
+    realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick."""
+
+    log: Path | None = None
+    duration_s: float | None = None
+    realtime: bool = False
+    rt_priority: int = 50
+    cpu: int | None = None
+    spin_us: int = 250
+    stats_every: int = 100
+
+
+def session_id(name: str) -> int:
+    """The packet session id (u64) both daemons derive from the session name."""
+    return int.from_bytes(hashlib.sha256(b"waveteleop:" + name.encode()).digest()[:8], "little")
+
+
+def packet_key(link: LinkConfig) -> bytes | None:
+    if link.insecure:
+        return None
+    from common.packet import load_key
+
+    return load_key(link.key_file)
+
+
+def default_log_path(role: str) -> Path:
+    return Path("runs") / f"{role}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.mcap"
+
+
+def emulator(link: LinkConfig) -> DelayLine | None:
+    if not link.emulate_delay:
+        return None
+    try:
+        model = DelayModel.parse(link.emulate_delay)
+        return DelayLine(ChannelSpec(model, link.emulate_loss), seed=link.emulate_seed, start_ns=time.monotonic_ns())
+    except ValueError as e:
+        raise UserError(f"link.emulate_delay: {e}") from None
+
+
+class Loop:
+    """Run ``core`` at ``rate_hz`` until the duration, a signal, or ``stop()``.
+
+    ``before_tick(now_ns)`` runs each tick after the network is drained (the master feeds probe results
+    there). Logs every tick's state row on ``state_topic``, events, and every ``stats_every`` ticks the
+    loop timing and the link counters.
+    """
+
+    def __init__(self, role: str, core, transport, log: McapLog, run: RunConfig, rate_hz: float,
+                 emu: DelayLine | None = None, before_tick=None):
+        self.role, self.core, self.transport, self.log, self.run_cfg = role, core, transport, log, run
+        self.emu = emu
+        self.before_tick = before_tick
+        self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000)
+        self.ch = logschema.open_channels(log, [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS])
+        self.state_ch = self.ch[f"/{role}/state"]
+        self.peer_seen_gone = False
+        self.reason = "running"
+
+    def stop(self, reason: str = "stopped") -> None:
+        self.reason = reason
+        self.ticker.stop()
+
+    def _signal(self, signum, _frame) -> None:
+        self.stop(signal.Signals(signum).name)
+
+    def run(self) -> dict:
+        rt = {}
+        if self.run_cfg.realtime or self.run_cfg.cpu is not None:
+            rt = try_realtime(self.run_cfg.rt_priority if self.run_cfg.realtime else 0,
+                              {self.run_cfg.cpu} if self.run_cfg.cpu is not None else None)
+        old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        core, tr, log, emu = self.core, self.transport, self.log, self.emu
+        every = max(1, self.run_cfg.stats_every)
+        n_ticks = None
+        if self.run_cfg.duration_s is not None:
+            n_ticks = max(1, int(round(self.run_cfg.duration_s * self.ticker.rate_hz)))
+        log.event(time.monotonic_ns(), "start", role=self.role, realtime=rt, pid=os.getpid())
+        now = time.monotonic_ns()
+        try:
+            for k, now in self.ticker.ticks(n_ticks):
+                for d in tr.poll():
+                    if emu is None:
+                        core.receive(d, now)
+                    else:
+                        emu.push(d, now)
+                if emu is not None:
+                    for d in emu.pop(now):
+                        core.receive(d, now)
+                for ev in tr.poll_liveliness(now):
+                    log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
+                    if not ev.alive:
+                        self.peer_seen_gone = True
+                    elif self.peer_seen_gone:
+                        core.peer_restarted()
+                        self.peer_seen_gone = False
+                if self.before_tick is not None:
+                    self.before_tick(now)
+                out = core.tick(k, now)
+                tr.send(out.datagram)
+                log.write(self.state_ch, now, out.state)
+                for kind, fields in out.events:
+                    log.event(now, kind, **fields)
+                if k % every == every - 1:
+                    self._stats(now)
+            if self.reason == "running":
+                self.reason = "duration reached"
+        finally:
+            now = time.monotonic_ns()
+            try:
+                tr.send(core.bye(now))
+            except Exception as e:  # noqa: BLE001 -- shutting down; the log must still close
+                print(f"{self.role}: could not send bye: {e}", file=sys.stderr)
+            self._stats(now)
+            st = self.ticker.stats().as_dict()
+            log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=core.link.counters.as_dict())
+            for s, h in old.items():
+                signal.signal(s, h)
+        return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": core.link.counters.as_dict(),
+                "realtime": rt}
+
+    def _stats(self, now: int) -> None:
+        t = self.ticker
+        st = t.stats()
+        self.log.write(self.ch[logschema.LOOP_TIMING], now,
+                       (now, t.ticks_run, t.overruns, t.percentile_us(50), t.percentile_us(99),
+                        st.max_us if hasattr(st, "max_us") else math.nan,
+                        st.mean_us if hasattr(st, "mean_us") else math.nan))
+        self.log.write(self.ch[logschema.NET_COUNTERS], now,
+                       logschema.counters_row(now, self.core.link.counters.as_dict(), self.log.dropped))

@@ -1,0 +1,124 @@
+"""The master's control core, sans-I/O: datagrams and RTT samples in, datagrams and log rows out.
+
+Per tick (paper Fig. 1, operator side): operator force -> master plant -> wave port (eq. 1) with the
+incoming v corrected by eq. (5); u and its running integral go out in the packet together with the sigma
+in force, which the scheduler picks from the table for the forecast delay. The daemon owns the clock,
+the Zenoh session, the prober thread and the log; it calls :meth:`MasterCore.receive`,
+:meth:`MasterCore.rtt` and :meth:`MasterCore.tick` with monotonic nanoseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from common.link import Link
+from common.packet import FLAG_BYE, FLAG_SAFE
+from common.plant import MasterCoeffs, OperatorProfile, PlantParams, master_free_step, master_step
+from common.receiver import WaveReceiver
+from master.scheduler import PassivityObserver, SigmaScheduler
+
+
+@dataclass(frozen=True)
+class MasterParams:
+    """rate_hz: loop rate; b: wave impedance (N s/m, must equal the slave's); timeout_ms: watchdog;
+    sigma_master: apply eq. (5) to v here too; oneway_factor: one-way delay = factor x RTT forecast."""
+
+    rate_hz: float = 1000.0
+    b: float = 10.0
+    timeout_ms: float = field(default=100.0, metadata={"min": 1})
+    sigma_master: bool = True
+    oneway_factor: float = 0.5
+    plant: PlantParams = field(default_factory=PlantParams)
+    operator: OperatorProfile = field(default_factory=OperatorProfile)
+
+
+@dataclass
+class TickOut:
+    datagram: bytes
+    state: tuple  # /master/state row
+    events: list[tuple[str, dict]]
+
+
+class MasterCore:
+    def __init__(self, params: MasterParams, link: Link, scheduler: SigmaScheduler, predictor=None):
+        self.p = params
+        self.dt = 1.0 / params.rate_hz
+        self.link = link
+        self.sched = scheduler
+        self.predictor = predictor
+        self.rx = WaveReceiver(self.dt, int(params.timeout_ms * 1e6))
+        self.mc = MasterCoeffs.make(params.b, self.dt, params.plant.m_master, params.plant.b_master,
+                                    params.plant.k_master)
+        self.observer = PassivityObserver(self.dt)
+        self.x = self.xdot = 0.0
+        self.int_out = 0.0
+        self.sigma = 0.0
+        self.last_rtt_ms = math.nan
+        self.forecast_ms = math.nan
+        self.observer_ok = True
+        self._events: list[tuple[str, dict]] = []
+
+    # -- inputs ------------------------------------------------------------------------------------------
+    def receive(self, datagram: bytes, now_ns: int) -> None:
+        pkt = self.link.receive(datagram, now_ns)
+        if pkt is None:
+            return
+        if pkt.flags & FLAG_BYE:
+            self._events.append(("peer_bye", {"seq": pkt.seq}))
+            self.rx.last_rx_ns = None  # straight to safe, no waiting for the watchdog
+            self.link.reset_peer()
+            self.rx.reset_peer()
+            return
+        self.rx.accept(pkt.seq, pkt.send_ns, pkt.wave, pkt.integral, now_ns)
+
+    def rtt(self, rtt_ms: float) -> None:
+        """A probe result (NaN = lost) for the predictor."""
+        self.last_rtt_ms = rtt_ms
+        if self.predictor is not None:
+            self.predictor.update(rtt_ms)
+            self.forecast_ms = self.predictor.forecast(1)
+
+    def peer_restarted(self) -> None:
+        """Liveliness saw the slave vanish and come back: accept its fresh sequence space."""
+        self.link.reset_peer()
+        self.rx.reset_peer()
+
+    @property
+    def forecast_oneway_s(self) -> float:
+        return self.forecast_ms * self.p.oneway_factor / 1e3
+
+    # -- the tick ----------------------------------------------------------------------------------------
+    def tick(self, k: int, now_ns: int) -> TickOut:
+        events, self._events = self._events, []
+        F_h = float(self.p.operator.force(k * self.dt))
+        link_up = not self.rx.safe
+        sigma, changed = self.sched.update(now_ns, self.forecast_oneway_s, link_up, self.observer_ok)
+        if changed:
+            events.append(("sigma", {"sigma_target": self.sched.target, "reason": changed,
+                                     "forecast_oneway_ms": self.forecast_oneway_s * 1e3}))
+        self.sigma = sigma
+        s = self.rx.step(now_ns, sigma if self.p.sigma_master else 0.0)
+        if s.event:
+            events.append((s.event, {"side": "master", "peer_seq": s.seq}))
+        if s.safe:
+            self.x, self.xdot, F_m, u = master_free_step(self.x, self.xdot, F_h, self.mc, self.p.plant.b_master)
+        else:
+            self.x, self.xdot, F_m, u = master_step(self.x, self.xdot, F_h, s.wave_used, self.mc)
+            ok = self.observer.update(s.wave_hat, s.wave_used)
+            if not ok and self.observer_ok:
+                events.append(("observer", {"added_j": self.observer.added, "received_j": self.observer.received}))
+            self.observer_ok = ok
+        F_m, u = float(F_m), float(u)
+        self.int_out += u * self.dt
+        seq = self.link.next_seq
+        datagram = self.link.encode(now_ns, u, self.int_out, sigma, FLAG_SAFE if s.safe else 0)
+        has = s.seq >= 0
+        state = (now_ns, seq, max(s.seq, 0), s.send_ns if has else 0, self.x, self.xdot, F_m, u, s.wave_hat,
+                 s.wave_used, self.int_out, s.int_rx, s.int_used, s.delta, sigma, F_h,
+                 FLAG_SAFE if s.safe else 0, int(has and not s.safe))
+        return TickOut(datagram, state, events)
+
+    def bye(self, now_ns: int) -> bytes:
+        """The last packet: tells the slave to go safe now rather than after its watchdog."""
+        return self.link.encode(now_ns, 0.0, self.int_out, 0.0, FLAG_BYE | FLAG_SAFE)
