@@ -73,3 +73,9 @@ def counters_row(t_ns: int, counters: dict[str, int], log_dropped: int = 0) -> t
     names = [n for n, _ in SCHEMAS[NET_COUNTERS][1]]
     c = {k: v for k, v in c.items() if k in names}
     return row(NET_COUNTERS, **c, t_ns=t_ns, log_dropped=log_dropped)
+
+
+def timing_row(t_ns: int, stats) -> tuple:
+    """A ``/loop/timing`` row from ``rtloop.Ticker.stats()`` (a ``LoopStats``)."""
+    return row(LOOP_TIMING, t_ns=t_ns, ticks=stats.ticks, overruns=stats.overruns, p50_us=stats.p50_us,
+               p99_us=stats.p99_us, max_us=stats.max_us, mean_us=stats.mean_us)

@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from common import logschema
 from common.cli import UserError
 from common.mcaplog import McapLog, cdr_layout, read_log, recover
+from common.rtloop import Ticker
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -87,12 +88,18 @@ def test_logschema_channels_roundtrip(tmp_path):
         chs = logschema.open_channels(log)
         log.write(chs["/master/state"], 5, logschema.row("/master/state", t_ns=5, seq=3, x=0.5, sigma=1.0))
         log.write(chs["/net/counters"], 6, logschema.counters_row(6, {"ok": 9, "tx": 10, "bad_tag": 2}))
+        t = Ticker(1000)
+        for _ in t.ticks(20):
+            pass
+        log.write(chs["/loop/timing"], 7, logschema.timing_row(7, t.stats()))
     d = read_log(p)
     assert set(logschema.SCHEMAS) <= set(d.schemas)
     ms = d["/master/state"]
     assert ms["seq"][0] == 3 and ms["x"][0] == 0.5 and ms["sigma"][0] == 1.0
     nc = d["/net/counters"]
     assert nc["rx_ok"][0] == 9 and nc["bad_tag"][0] == 2 and nc["tx"][0] == 10
+    lt = d["/loop/timing"]
+    assert lt["ticks"][0] == 20 and lt["overruns"][0] == t.stats().overruns and lt["max_us"][0] >= 0
     with pytest.raises(KeyError):
         logschema.row("/master/state", nope=1)
 

@@ -190,9 +190,14 @@ def test_fork_is_refused_in_child():
         t._pid = os.getpid()
 
 
-def _certs(d: Path) -> None:
+def _certs(d: Path, rogue: bool = False) -> None:
     def run(*a):
         subprocess.run(a, cwd=d, check=True, capture_output=True, timeout=60)
+
+    if rogue:  # a self-signed client cert from a CA the master does not trust
+        run("openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "rogue.key", "-out",
+            "rogue.pem", "-days", "2", "-subj", "/CN=slave", "-addext",
+            "subjectAltName=DNS:localhost,IP:127.0.0.1")
 
     run("openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
         "-days", "2", "-subj", "/CN=test-ca")
@@ -209,7 +214,7 @@ def _certs(d: Path) -> None:
 @pytest.mark.parametrize("proto", ["tls", "quic"])
 def test_tls_and_quic_round_trip(tmp_path, require, proto):
     require("openssl")
-    _certs(tmp_path)
+    _certs(tmp_path, rogue=proto == "tls")
     port = free_port(socket.SOCK_STREAM if proto == "tls" else socket.SOCK_DGRAM)
     ep = f"{proto}/localhost:{port}"
     ca = tmp_path / "ca.pem"
@@ -222,3 +227,22 @@ def test_tls_and_quic_round_trip(tmp_path, require, proto):
         got_m, got_s = exchange(m, s, 20)
         assert len(got_s) == 20 and len(got_m) == 20
         assert any(lk.startswith(proto) for lk in m.links())
+
+    if proto != "tls":
+        return
+    # mTLS: a slave presenting a certificate from another CA is refused; nothing gets through
+    port2 = free_port(socket.SOCK_STREAM)
+    ep2 = f"tls/localhost:{port2}"
+    mc2 = TransportConfig(session="r", listen=(ep2,), tls_ca=ca, tls_cert=tmp_path / "master.pem",
+                          tls_key=tmp_path / "master.key", mtls=True)
+    rc = TransportConfig(session="r", connect=(ep2,), tls_ca=ca, tls_cert=tmp_path / "rogue.pem",
+                         tls_key=tmp_path / "rogue.key", mtls=True)
+    with ZenohTransport(mc2, "master") as m, ZenohTransport(rc, "slave") as s:
+        t_end = time.monotonic() + 2.0
+        got = []
+        while time.monotonic() < t_end:
+            s.send(b"intruder")
+            got += m.poll()
+            m.poll_liveliness()
+            time.sleep(0.01)
+        assert got == [] and m.peer_alive is None and m.links() == []
