@@ -246,3 +246,68 @@ def test_tls_and_quic_round_trip(tmp_path, require, proto):
             m.poll_liveliness()
             time.sleep(0.01)
         assert got == [] and m.peer_alive is None and m.links() == []
+
+
+E2E_SLAVE = textwrap.dedent("""
+    import sys, time
+    from common import logschema
+    from common.link import Link
+    from common.mcaplog import McapLog
+    from common.rtloop import Ticker
+    from common.transport import TransportConfig, ZenohTransport
+    ep, path, key, ticks = sys.argv[1], sys.argv[2], bytes.fromhex(sys.argv[3]), int(sys.argv[4])
+    link = Link(5, key, "slave")
+    with ZenohTransport(TransportConfig(session="e2e", connect=(ep,)), "slave") as t, McapLog(path) as log:
+        ch = logschema.open_channels(log, ["/slave/state"])["/slave/state"]
+        print("up", flush=True)
+        tk = Ticker(1000)
+        for k, now in tk.ticks(ticks):
+            for d in t.poll():
+                link.receive(d, now)
+            p = link.peer
+            F = 0.001 * k  # the slave's force this tick, sent as its wave
+            t.send(link.encode(now, F, 0.0, 0.0, seq=k))
+            log.write(ch, now, logschema.row("/slave/state", t_ns=now, seq=k, peer_seq=p.seq if p else 0,
+                                             peer_send_ns=p.send_ns if p else 0, F=F,
+                                             xdot=p.wave if p else 0.0, has_peer=int(p is not None)))
+""")
+
+
+@pytest.mark.slow
+def test_two_process_loops_log_and_align(tmp_path):
+    """Both sides: Ticker + Link + Zenoh + McapLog; then the eq. 6-7 metric aligns them exactly by seq."""
+    from common import logschema
+    from common.cli_log import metrics
+    from common.mcaplog import McapLog, read_log
+    from common.rtloop import Ticker
+
+    key = os.urandom(32)
+    ep = f"udp/127.0.0.1:{free_port()}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    link = Link(5, key, "master")
+    with ZenohTransport(TransportConfig(session="e2e", listen=(ep,)), "master") as t, \
+            McapLog(tmp_path / "master.mcap") as log:
+        ch = logschema.open_channels(log, ["/master/state"])["/master/state"]
+        args = [sys.executable, "-c", E2E_SLAVE, ep, str(tmp_path / "slave.mcap"), key.hex(), "2500"]
+        p = subprocess.Popen(args, stdout=subprocess.PIPE, env=env)
+        try:
+            assert p.stdout.readline().strip() == b"up"
+            tk = Ticker(1000)
+            for k, now in tk.ticks(3000):
+                for d in t.poll():
+                    link.receive(d, now)
+                pk = link.peer
+                xd = 0.002 * k  # the master's velocity this tick, sent as its wave
+                t.send(link.encode(now, xd, 0.0, 0.0, seq=k))
+                log.write(ch, now, logschema.row(
+                    "/master/state", t_ns=now, seq=k, peer_seq=pk.seq if pk else 0,
+                    peer_send_ns=pk.send_ns if pk else 0, xdot=xd, F=pk.wave if pk else 0.0,
+                    has_peer=int(pk is not None)))
+            assert p.wait(30) == 0
+        finally:
+            p.kill()
+    r = metrics(read_log(tmp_path / "master.mcap"), read_log(tmp_path / "slave.mcap"))
+    # the master logged as F exactly the slave force carried by packet k, so aligned by seq the error is 0
+    assert r["force"]["matched"] > 1000 and r["force"]["unmatched"] == 0 and r["F_err"] == 0.0
+    assert r["velocity"]["matched"] > 1000 and r["xdot_err"] == 0.0
+    assert link.counters.drops() == 0 and len(link.rtt_samples) > 1000
