@@ -35,7 +35,6 @@ import hmac
 import math
 import os
 import struct
-from collections.abc import Iterator
 from pathlib import Path
 from typing import NamedTuple
 
@@ -90,31 +89,21 @@ class Packet(NamedTuple):
         return bool(self.flags & FLAG_ECHO)
 
 
-class Counters:
-    """Reason -> count of rejected datagrams, plus ``ok`` (accepted) and ``tx``. Cheap on the hot path."""
-
-    __slots__ = ("_c",)
+class Counters(dict):
+    """dict reason -> count of refused datagrams, plus ``ok`` (accepted) and ``tx`` (sent); all keys exist."""
 
     def __init__(self) -> None:
-        self._c: dict[str, int] = dict.fromkeys(("ok", "tx", *REASONS), 0)
+        super().__init__(dict.fromkeys(("ok", "tx", *REASONS), 0))
 
     def inc(self, reason: str, n: int = 1) -> None:
-        self._c[reason] = self._c.get(reason, 0) + n
-
-    def __getitem__(self, reason: str) -> int:
-        return self._c.get(reason, 0)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._c)
+        self[reason] = self.get(reason, 0) + n
 
     def as_dict(self) -> dict[str, int]:
-        return dict(self._c)
+        return dict(self)
 
     def drops(self) -> int:
-        return sum(v for k, v in self._c.items() if k not in ("ok", "tx"))
-
-    def __repr__(self) -> str:
-        return f"Counters({self._c})"
+        """All refusals (every key but ``ok`` and ``tx``)."""
+        return sum(v for k, v in self.items() if k not in ("ok", "tx"))
 
 
 class ReplayWindow:
