@@ -58,10 +58,15 @@ class TransportConfig:
     def __post_init__(self):
         if not self.session or any(c in self.session for c in "/*$?#"):
             raise ValueError(f"session {self.session!r} must be a non-empty key-expression chunk")
-        for ep in (*self.listen, *self.connect):
-            proto = ep.split("/", 1)[0]
-            if proto in ("tls", "quic") and self.tls_ca is None and self.zenoh_config is None:
-                raise ValueError(f"{ep}: {proto}/ needs tls_ca (and tls_cert/tls_key to listen)")
+        if self.zenoh_config is None:  # a user's file may carry the TLS keys itself
+            for ep in self.listen:
+                if ep.split("/", 1)[0] in ("tls", "quic") and self.tls_cert is None:
+                    raise ValueError(f"listen {ep}: needs tls_cert and tls_key")
+            for ep in self.connect:
+                if ep.split("/", 1)[0] in ("tls", "quic") and self.tls_ca is None:
+                    raise ValueError(f"connect {ep}: needs tls_ca (the CA that signed the listener's cert)")
+            if self.mtls and (self.tls_ca is None or self.tls_cert is None):
+                raise ValueError("mtls needs tls_ca, tls_cert and tls_key")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key go together")
 

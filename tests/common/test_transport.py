@@ -129,8 +129,12 @@ def test_user_config_precedence(tmp_path):
         build_zenoh_config(TransportConfig(session="p", zenoh_config=tmp_path / "none.json5"))
     with pytest.raises(ValueError):
         TransportConfig(session="a/b")
-    with pytest.raises(ValueError, match="tls_ca"):
+    with pytest.raises(ValueError, match="tls_cert"):
         TransportConfig(session="a", listen=("tls/127.0.0.1:1",))
+    with pytest.raises(ValueError, match="tls_ca"):
+        TransportConfig(session="a", connect=("quic/127.0.0.1:1",))
+    with pytest.raises(ValueError, match="mtls"):
+        TransportConfig(session="a", mtls=True)
 
 
 KILLED_SLAVE = textwrap.dedent("""
@@ -211,6 +215,7 @@ def _certs(d: Path, rogue: bool = False) -> None:
             "-CAcreateserial", "-out", f"{n}.pem", "-days", "2", "-extfile", f"{n}.ext")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("proto", ["tls", "quic"])
 def test_tls_and_quic_round_trip(tmp_path, require, proto):
     require("openssl")
