@@ -12,10 +12,15 @@ Policies (the same for every predictor):
   count received samples.
 * ``ready``: after 1 sample for last/moving/SRTT/adaptive, after ``min_samples`` (default
   ``2 * order + 2``) for the AR predictors.
-* Outliers (timeouts, multi-second spikes): before each AR refit the window is winsorised to
-  ``median +- clip_mads * max(1.4826 * MAD, clip_floor * median)``; the same band clips the recent
-  values the forecast is computed from. The relative floor keeps genuine level shifts (RIPE paths
-  move by 10-40 %) from being clipped as outliers on quiet paths whose MAD is tiny.
+* Outliers (timeouts, multi-second spikes): at each AR refit a band
+  ``median +- clip_mads * max(1.4826 * MAD, clip_floor * median)`` of the window is computed; values
+  outside it are replaced by the last value inside it ("hold") both in the fitting copy of the window
+  and in the recent values the forecast is computed from. Clipping to the band edge instead was
+  measured to move a_1 of a test AR(1) process from 0.67 to -0.07 (0.21 without the floor) with 12
+  spikes of 3 s in 256 samples; holding gives 0.69. The relative floor (5 % of the median, so the band is at
+  least +-25 %) keeps level shifts of a quiet path (RIPE paths move by 10-40 %) from being held as
+  outliers when its MAD is tiny; larger shifts are held until the window median moves, which is why
+  the adaptive default also runs ``last`` and ``ar-diff``.
 * Cost per update: O(1) for the baselines; for AR a ring-buffer append and, every ``refit_every``
   samples, one O(N^2) Levinson refit of the window (+ two O(W) partitions for the band).
 """
@@ -228,7 +233,7 @@ class RollingAR(Predictor):
         self._end = 0
         self._kernel = YuleWalkerKernel(spec.order, w - 1 if spec.diff else w, spec.demean)
         self._since = 0
-        self._lo, self._hi = -math.inf, math.inf
+        self._lo, self._hi, self._med = -math.inf, math.inf, 0.0
         self.coef: np.ndarray | None = None  # a_1..a_N of the current fit
         self.sigma2 = math.nan
         self.refits = 0
@@ -267,8 +272,8 @@ class RollingAR(Predictor):
             np.abs(work, out=work)
             mad = float(np.partition(work, n // 2)[n // 2])
             band = s.clip_mads * max(1.4826 * mad, s.clip_floor * abs(med))
-            self._lo, self._hi = med - band, med + band
-            np.clip(win, self._lo, self._hi, out=work)
+            self._lo, self._hi, self._med = med - band, med + band, med
+            work = self._hold(win)
         else:
             np.copyto(work, win)
         y = np.diff(work) if s.diff else work
@@ -282,8 +287,22 @@ class RollingAR(Predictor):
         self.coef, self.sigma2, self._mean = a, sigma2, mean
         self._rev = a[::-1].copy()
 
+    def _hold(self, x: np.ndarray) -> np.ndarray:
+        """``x`` with every value outside the band replaced by the last value inside it (median if none).
+
+        Holding, unlike clipping to the band edge, leaves no artificial 5-sigma excursions behind, so
+        a few timeouts barely move the coefficients (tests/probe/test_predictors.py measures it).
+        """
+        ok = (x >= self._lo) & (x <= self._hi)
+        if ok.all():
+            return x.copy()
+        idx = np.where(ok, np.arange(x.shape[0]), -1)
+        np.maximum.accumulate(idx, out=idx)
+        out = np.where(idx >= 0, x[np.maximum(idx, 0)], self._med)
+        return out
+
     def _tail(self, m: int) -> np.ndarray:
-        return np.clip(self._buf[self._end - m : self._end], self._lo, self._hi)
+        return self._hold(self._buf[self._end - m : self._end])
 
     def _forecast(self, h: int) -> float:
         p = self.spec.order

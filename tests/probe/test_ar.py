@@ -1,0 +1,101 @@
+"""AR(N) Yule-Walker: recovers known coefficients, equals statsmodels to 1e-8, fitted models are stable."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.signal import lfilter
+from statsmodels.regression.linear_model import yule_walker
+
+from probe.ar import ARSpec, YuleWalkerKernel, autocovariance, levinson_durbin, select_order
+
+
+def simulate(coef, n, seed, mean=0.0, burn=500):
+    # x[t] = sum a_i x[t-i] + w[t] (eq. 2) is the all-pole filter 1 / (1 - sum a_i z^-i) applied to w.
+    w = np.random.default_rng(seed).normal(size=n + burn)
+    x = lfilter([1.0], np.concatenate(([1.0], -np.asarray(coef, float))), w)
+    return x[burn:] + mean
+
+
+@pytest.mark.parametrize(
+    "coef, tol",
+    [
+        ([0.6, -0.3], 0.02),  # YW standard error ~ 1/sqrt(n) = 0.005 at n = 40k
+        ([0.5, -0.2, 0.1, 0.05, -0.1], 0.02),
+    ],
+)
+def test_recovers_synthetic_coefficients(coef, tol):
+    x = simulate(np.array(coef), 40_000, seed=len(coef), mean=150.0)
+    fit = ARSpec(order=len(coef)).fit(x)
+    np.testing.assert_allclose(fit.coef, coef, atol=tol)
+    assert fit.sigma2 == pytest.approx(1.0, rel=0.03)
+    assert fit.mean == pytest.approx(150.0, abs=0.2)
+    assert fit.stable and np.all(np.abs(fit.poles()) < 1)
+
+
+def test_equals_statsmodels_mle_on_real_like_windows():
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        n = int(rng.integers(30, 400))
+        x = 150 + np.cumsum(rng.normal(size=n)) * 0.3 + rng.standard_t(3, size=n)
+        order = int(rng.integers(1, min(25, n - 1)))
+        for demean in (True, False):
+            fit = ARSpec(order, demean).fit(x)
+            rho, sigma = yule_walker(x, order, method="mle", demean=demean, result_object=True)[:2]
+            np.testing.assert_allclose(fit.coef, rho, atol=1e-8, rtol=0)
+            assert np.sqrt(fit.sigma2) == pytest.approx(sigma, abs=1e-8)
+            assert fit.stable, (trial, order)
+        a, k, s2, m = YuleWalkerKernel(order, 400).fit(x)
+        np.testing.assert_allclose(a, ARSpec(order).fit(x).coef, atol=1e-12, rtol=0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0.0, 5000.0), min_size=30, max_size=300), st.integers(1, 24))
+def test_fit_is_stable_and_matches_statsmodels_on_arbitrary_data(values, order):
+    x = np.array(values)
+    fit = ARSpec(order).fit(x)
+    assert fit.stable or not np.any(fit.coef)  # constant windows give all-zero coefficients
+    if np.var(x) > 1e-6 * max(1.0, np.mean(x) ** 2):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rho, _ = yule_walker(x, order, method="mle", result_object=True)[:2]
+        np.testing.assert_allclose(fit.coef, rho, atol=1e-8 * max(1.0, np.abs(rho).max()), rtol=0)
+
+
+def test_own_levinson_equals_scipy_path_and_gives_all_orders():
+    x = simulate(np.array([0.7, -0.2]), 3000, seed=3)
+    r, _ = autocovariance(x, 24)
+    a, s2, k = levinson_durbin(r, 24)
+    fit = ARSpec(24).fit(x)
+    np.testing.assert_allclose(a, fit.coef, atol=1e-12)
+    np.testing.assert_allclose(k, fit.reflection, atol=1e-12)
+    assert s2[-1] == pytest.approx(fit.sigma2, rel=1e-12)
+    assert np.all(np.diff(s2) <= 1e-12)  # innovation variance never grows with the order
+    assert select_order(x, 24, "bic") == 2
+
+
+def test_forecast_iterates_equation_2():
+    fit = ARSpec(2).fit(simulate(np.array([0.6, -0.3]), 5000, seed=9, mean=100))
+    hist = np.array([100.0, 104.0, 98.0])
+    a1, a2 = fit.coef
+    m = fit.mean
+    f1 = m + a1 * (98 - m) + a2 * (104 - m)
+    f2 = m + a1 * (f1 - m) + a2 * (98 - m)
+    np.testing.assert_allclose(fit.forecast(hist, 2), [f1, f2], rtol=1e-12)
+
+
+def test_constant_and_bad_input():
+    fit = ARSpec(4).fit(np.full(50, 7.0))
+    assert fit.stable and not np.any(fit.coef) and fit.forecast(np.full(10, 7.0), 3).tolist() == [7.0] * 3
+    with pytest.raises(ValueError):
+        ARSpec(0)
+    with pytest.raises(ValueError):
+        ARSpec(4).fit(np.arange(4.0))
+    with pytest.raises(ValueError):
+        ARSpec(2).fit(np.array([1.0, np.nan, 2, 3, 4, 5]))
+    with pytest.raises(ValueError):
+        fit.forecast(np.arange(2.0))
