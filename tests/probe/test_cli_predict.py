@@ -1,0 +1,79 @@
+"""``teleop predict`` run for real through the dispatcher, on a real trace and on corrupt input."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from common.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+IN_CI = os.environ.get("CI", "").lower() not in ("", "0", "false", "no")
+REQUIRED = ("last", "moving-mean", "moving-median", "srtt", "srtt+4var", "ar24")
+
+
+def rtt_data() -> Path:
+    # ../shared from the repo root; one more level up when the repo is a git worktree under wt/.
+    for cand in (ROOT / ".." / "shared" / "data" / "rtt", ROOT / ".." / ".." / "shared" / "data" / "rtt"):
+        if cand.is_dir():
+            return cand
+    if IN_CI:
+        pytest.fail("real RTT traces (../shared/data/rtt) missing under CI")
+    pytest.skip("real RTT traces (../shared/data/rtt) not present")
+
+
+@pytest.mark.slow
+def test_json_on_real_5g_trace_and_plot(tmp_path, capsys):
+    trace = str(rtt_data() / "5g-mmwave" / "mmWave_delay__ping-MEC-cmWave.txt")
+    png = tmp_path / "fig.png"
+    assert main(["predict", trace, "--json", "--plot", str(png)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["default"] in out["traces"][trace]["predictors"]
+    entry = out["traces"][trace]
+    assert 800 < entry["samples"] <= 877  # 877 probes minus the AR warm-up
+    for name in REQUIRED:
+        s = entry["predictors"][name]
+        assert set(s) == {"mae", "rmse", "p95", "mape", "within20"}
+        assert 0 < s["mae"] <= s["rmse"] and 0 <= s["within20"] <= 100
+    # srtt+4var is an upper forecast: far worse as a point forecast than srtt.
+    assert entry["predictors"]["srtt+4var"]["mae"] > 2 * entry["predictors"]["srtt"]["mae"]
+    assert out["overall"]["predictors"]["ar24"] == entry["predictors"]["ar24"]  # one trace: pooled = it
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_table_two_traces_with_options(tmp_path, capsys):
+    d = rtt_data()
+    a = str(d / "ripe-atlas" / "ripe-17783.csv")
+    b = str(d / "5g-mmwave" / "mmWave_delay__ping-MEC-cmWave.txt")
+    assert main(["predict", a, b, "--order", "8", "--window", "128", "--refit", "4", "--horizon", "2"]) == 0
+    text = capsys.readouterr().out
+    for needle in ("overall (pooled)", "ar8", "horizon 2", "default predictor"):
+        assert needle in text
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("t_s,rtt_ms\n0,10\n1,oops\n", "bad.csv:3: not a number"),
+        ("PING h\n64 bytes from h: icmp_seq=1 ttl=1 time=zz ms\n", "bad.csv:2: RTT is not a number"),
+        ("\x00\x01binary", "bad.csv:1"),
+    ],
+)
+def test_corrupt_trace_is_a_clean_user_error(tmp_path, capsys, content, message):
+    bad = tmp_path / "bad.csv"
+    bad.write_text(content)
+    assert main(["predict", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_bad_options_are_user_errors(tmp_path, capsys):
+    good = tmp_path / "t.csv"
+    good.write_text("t_s,rtt_ms\n" + "".join(f"{i},{10 + i % 3}\n" for i in range(100)))
+    assert main(["predict", str(good), "--window", "10"]) == 2
+    assert "window" in capsys.readouterr().err
+    assert main(["predict", str(good), "--horizon", "0"]) == 2
+    assert main(["predict", str(tmp_path / "missing.csv")]) == 2
