@@ -220,6 +220,7 @@ class YuleWalkerKernel:
         self.demean = demean
         # [N-1 zeros][window][N zeros]: correlating against the window gives lags -(N-1)..N.
         self._buf = np.zeros(max_window + 2 * order - 1)
+        self._ones = np.ones(max_window)  # x @ ones is a BLAS dot: half the time of np.sum here
 
     def fit(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
         n = x.shape[0]
@@ -229,7 +230,7 @@ class YuleWalkerKernel:
         buf = self._buf
         if n < self.max_window:
             buf[p - 1 + n :] = 0.0
-        mean = float(np.add.reduce(x)) / n if self.demean else 0.0
+        mean = float(x @ self._ones[:n]) / n if self.demean else 0.0
         xd = buf[p - 1 : p - 1 + n]
         np.subtract(x, mean, out=xd)
         # out[j] = n * r[|j - (N-1)|]; the 1/n cancels in the coefficients.

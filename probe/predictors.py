@@ -13,14 +13,14 @@ Policies (the same for every predictor):
 * ``ready``: after 1 sample for last/moving/SRTT/adaptive, after ``min_samples`` (default
   ``2 * order + 2``) for the AR predictors.
 * Outliers (timeouts, multi-second spikes): at each AR refit a band
-  ``median +- clip_mads * max(1.4826 * MAD, clip_floor * median)`` of the window is computed; values
-  outside it are replaced by the last value inside it ("hold") both in the fitting copy of the window
-  and in the recent values the forecast is computed from. Clipping to the band edge instead was
-  measured to move a_1 of a test AR(1) process from 0.67 to -0.07 (0.21 without the floor) with 12
-  spikes of 3 s in 256 samples; holding gives 0.69. The relative floor (5 % of the median, so the band is at
-  least +-25 %) keeps level shifts of a quiet path (RIPE paths move by 10-40 %) from being held as
-  outliers when its MAD is tiny; larger shifts are held until the window median moves, which is why
-  the adaptive default also runs ``last`` and ``ar-diff``.
+  ``median +- clip_mads * max(1.4826 * MAD, clip_floor * median)`` of the window is computed (5 MADs,
+  at least +-25 % of the median). A value outside it whose neighbours are both inside it (an
+  isolated spike; the newest value counts as isolated until the next one confirms it) is replaced by
+  the value before it, in the fitting copy of the window and in the recent values the forecast is
+  computed from. Measured on the real traces (README): this beats no treatment, holding every
+  out-of-band value (which erases sustained 5G high-delay episodes: MAE 6.13 vs 5.40 ms) and clipping
+  to the band edge (which on a test AR(1) with 12 spikes of 3 s in 256 samples moved a_1 from 0.67
+  to -0.07; replacing gives 0.69). ``outliers="hold"``/``"clip"`` select the alternatives.
 * Cost per update: O(1) for the baselines; for AR a ring-buffer append and, every ``refit_every``
   samples, one O(N^2) Levinson refit of the window (+ two O(W) partitions for the band).
 """
@@ -54,6 +54,7 @@ class Predictor:
         self.n = 0
         self.lost = 0
         self._resid: deque[float] = deque(maxlen=self.RESIDUALS)
+        self._f1: float | None = None
 
     @property
     def ready(self) -> bool:
@@ -68,10 +69,17 @@ class Predictor:
             f = self.forecast(1)
             if math.isfinite(f):
                 self._resid.append(x - f)
+        self._f1 = None
         self._push(x)
         self.n += 1
 
     def forecast(self, h: int = 1) -> float:
+        if h == 1:
+            # The one-step forecast is asked for again by update() (residuals) and by the adaptive
+            # chooser; it only changes when a sample arrives.
+            if self._f1 is None:
+                self._f1 = self._forecast(1) if self.ready else math.nan
+            return self._f1
         if h < 1:
             raise ValueError(f"horizon must be >= 1, got {h}")
         if not self.ready:
@@ -204,6 +212,7 @@ class RollingARSpec:
     diff: bool = False
     clip_mads: float = 5.0
     clip_floor: float = 0.05
+    outliers: str = "isolated"
     min_samples: int | None = None
 
     def __post_init__(self) -> None:
@@ -213,6 +222,8 @@ class RollingARSpec:
             raise ValueError(f"window ({self.window}) must exceed order + 1 ({self.order + 1})")
         if self.refit_every < 1:
             raise ValueError(f"refit_every must be >= 1, got {self.refit_every}")
+        if self.outliers not in ("isolated", "hold", "clip"):
+            raise ValueError(f"outliers must be 'isolated', 'hold' or 'clip', got {self.outliers!r}")
         if self.clip_mads < 0 or self.clip_floor < 0:
             raise ValueError("clip_mads and clip_floor must be >= 0")
         if self.min_samples is not None and not self.order + 2 <= self.min_samples <= self.window:
@@ -288,17 +299,29 @@ class RollingAR(Predictor):
         self._rev = a[::-1].copy()
 
     def _hold(self, x: np.ndarray) -> np.ndarray:
-        """``x`` with every value outside the band replaced by the last value inside it (median if none).
+        """``x`` with outliers replaced by the value before them (the window median for the first).
 
-        Holding, unlike clipping to the band edge, leaves no artificial 5-sigma excursions behind, so
-        a few timeouts barely move the coefficients (tests/probe/test_predictors.py measures it).
+        ``outliers="hold"``: every value outside the band is an outlier. ``"isolated"``: only a value
+        outside the band whose neighbours are both inside it (the newest value counts as isolated
+        until the next one confirms it), so sustained high-delay episodes are modelled, not erased.
+        Replacing, unlike clipping to the band edge, leaves no artificial 5-sigma excursions behind.
         """
         ok = (x >= self._lo) & (x <= self._hi)
         if ok.all():
             return x.copy()
-        idx = np.where(ok, np.arange(x.shape[0]), -1)
-        np.maximum.accumulate(idx, out=idx)
-        out = np.where(idx >= 0, x[np.maximum(idx, 0)], self._med)
+        mode = self.spec.outliers
+        if mode == "clip":
+            return np.clip(x, self._lo, self._hi)
+        if mode == "hold":
+            idx = np.where(ok, np.arange(x.shape[0]), -1)
+            np.maximum.accumulate(idx, out=idx)
+            return np.where(idx >= 0, x[np.maximum(idx, 0)], self._med)
+        bad = ~ok
+        bad[1:] &= ok[:-1]
+        bad[:-1] &= ok[1:]
+        out = x.copy()
+        idx = np.flatnonzero(bad)
+        out[idx] = np.where(idx > 0, x[idx - 1], self._med)
         return out
 
     def _tail(self, m: int) -> np.ndarray:
