@@ -1,0 +1,253 @@
+"""The prober interface shared by the ICMP and UDP-echo probers, and its bookkeeping core.
+
+A prober is used two ways:
+
+* live, from a daemon thread: ``prober.send()`` when a probe is due, ``prober.poll()`` whenever
+  convenient (both non-blocking; ``prober.fileno()`` for ``select``). ``poll`` returns the samples
+  completed since the last call: answered probes with their RTT and probes that timed out
+  (``rtt_ms`` NaN). Each probe is reported exactly once; late and duplicate replies are counted
+  in ``stats`` but never reported again.
+* blocking, from the CLI/benchmarks: ``prober.run(count, rate_hz)`` -> list of samples by seq.
+
+Timestamps are monotonic nanoseconds. A reply is stamped right after ``recv`` returns it, not
+when ``poll`` was called, so a late ``poll`` does not inflate the RTT (only a busy CPU does).
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+NAN = math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One probe. ``rtt_ms`` is NaN when it timed out. ``offset_ms``: UDP echo's NTP-style estimate
+    of (server clock - client clock), NaN for ICMP. ``sent_ns``: client monotonic send time."""
+
+    seq: int
+    sent_ns: int
+    rtt_ms: float
+    offset_ms: float = NAN
+
+    @property
+    def lost(self) -> bool:
+        return math.isnan(self.rtt_ms)
+
+
+@dataclass
+class ProbeStats:
+    """Counters; ``late`` = reply after its probe was declared lost, ``stray`` = not ours / unknown seq."""
+
+    sent: int = 0
+    received: int = 0
+    lost: int = 0
+    late: int = 0
+    duplicate: int = 0
+    stray: int = 0
+    malformed: int = 0
+    send_errors: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in ("sent", "received", "lost", "late", "duplicate", "stray",
+                                           "malformed", "send_errors")}
+        d["errors"] = dict(self.errors)
+        return d
+
+
+class Tracker:
+    """Outstanding-probe bookkeeping: match replies by seq, expire timeouts, classify late/duplicate.
+
+    Pure: every method takes the time. ``timeout_ns`` is how long a probe waits before it counts as
+    lost. Completed seqs are remembered (bounded) so a second reply is a duplicate, a reply to an
+    expired probe is late, and anything else is stray.
+    """
+
+    def __init__(self, timeout_ns: int, memory: int = 65536):
+        if timeout_ns <= 0:
+            raise ValueError("timeout must be positive")
+        self.timeout_ns = int(timeout_ns)
+        self.memory = memory
+        self.stats = ProbeStats()
+        self._out: OrderedDict[int, int] = OrderedDict()  # seq -> sent_ns, in send order
+        self._done: OrderedDict[int, bool] = OrderedDict()  # seq -> answered (True) / lost (False)
+
+    def sent(self, seq: int, sent_ns: int) -> None:
+        self._out[seq] = sent_ns
+        self.stats.sent += 1
+
+    def _remember(self, seq: int, answered: bool) -> None:
+        self._done[seq] = answered
+        while len(self._done) > self.memory:
+            self._done.popitem(last=False)
+
+    def sent_ns(self, seq: int) -> int | None:
+        return self._out.get(seq)
+
+    def reply(self, seq: int, recv_ns: int, dwell_ns: int = 0, offset_ms: float = NAN) -> Sample | None:
+        """A valid reply for ``seq`` arrived at ``recv_ns``; ``dwell_ns`` is time spent at the far end."""
+        sent = self._out.pop(seq, None)
+        if sent is None:
+            state = self._done.get(seq)
+            if state is True:
+                self.stats.duplicate += 1
+            elif state is False:
+                self.stats.late += 1
+            else:
+                self.stats.stray += 1
+            return None
+        self.stats.received += 1
+        self._remember(seq, True)
+        rtt = max(recv_ns - sent - dwell_ns, 0)
+        return Sample(seq, sent, rtt / 1e6, offset_ms)
+
+    def expire(self, now_ns: int) -> list[Sample]:
+        """Probes older than the timeout, as lost samples (oldest first)."""
+        out = []
+        while self._out:
+            seq, sent = next(iter(self._out.items()))
+            if now_ns - sent < self.timeout_ns:
+                break
+            self._out.popitem(last=False)
+            self._remember(seq, False)
+            self.stats.lost += 1
+            out.append(Sample(seq, sent, NAN))
+        return out
+
+    def flush(self) -> list[Sample]:
+        """Declare everything outstanding lost (used when a run ends)."""
+        return self.expire(2**62)
+
+    @property
+    def outstanding(self) -> int:
+        return len(self._out)
+
+    def next_deadline(self) -> int | None:
+        if not self._out:
+            return None
+        return next(iter(self._out.values())) + self.timeout_ns
+
+
+class ProbeCore(Protocol):
+    """Sans-I/O protocol core: bytes in, bytes out, time as an argument."""
+
+    tracker: Tracker
+
+    def request(self, seq: int, now_ns: int) -> bytes: ...
+
+    def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None: ...
+
+
+class ProberError(RuntimeError):
+    """A prober cannot be set up (permissions, bad target); the message says what is needed."""
+
+
+class SocketProber:
+    """The thin socket adapter around a :class:`ProbeCore`; ICMP and UDP probers subclass it."""
+
+    def __init__(self, core: ProbeCore, sock: socket.socket, dest: tuple | None,
+                 clock: Callable[[], int] = time.monotonic_ns):
+        self.core = core
+        self.sock = sock
+        self.dest = dest  # None: the socket is connected
+        self.clock = clock
+        self._seq = 0
+        sock.setblocking(False)
+
+    @property
+    def stats(self) -> ProbeStats:
+        return self.core.tracker.stats
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send(self, now_ns: int | None = None) -> int:
+        """Send the next probe now (``now_ns`` overrides the send stamp). Returns its seq."""
+        seq = self._seq
+        self._seq += 1
+        t = self.clock() if now_ns is None else now_ns
+        data = self.core.request(seq, t)
+        try:
+            if self.dest is None:
+                self.sock.send(data)
+            else:
+                self.sock.sendto(data, self.dest)
+        except OSError as e:
+            # The probe stays outstanding and will time out: a send failure is a loss the user sees.
+            self.stats.send_errors += 1
+            name = type(e).__name__
+            self.stats.errors[name] = self.stats.errors.get(name, 0) + 1
+        return seq
+
+    def poll(self, now_ns: int | None = None) -> list[Sample]:
+        """Drain received replies and expire timeouts; never blocks."""
+        out: list[Sample] = []
+        for _ in range(10000):  # bounded: a flood cannot pin the caller here forever
+            try:
+                data = self.sock.recv(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as e:  # e.g. ICMP port unreachable surfaced on a connected UDP socket
+                name = type(e).__name__
+                self.stats.errors[name] = self.stats.errors.get(name, 0) + 1
+                continue
+            s = self.core.on_datagram(data, self.clock())
+            if s is not None:
+                out.append(s)
+        out.extend(self.core.tracker.expire(self.clock() if now_ns is None else now_ns))
+        return out
+
+    def run(self, count: int, rate_hz: float, on_sample: Callable[[Sample], None] | None = None
+            ) -> list[Sample]:
+        """Send ``count`` probes at ``rate_hz`` (absolute schedule, no drift), wait for the last
+        replies up to the timeout, and return all samples ordered by seq."""
+        if count <= 0 or not (0 < rate_hz <= 100_000):
+            raise ValueError("count must be > 0 and 0 < rate <= 100000 Hz")
+        period = int(1e9 / rate_hz)
+        samples: list[Sample] = []
+
+        def take(ss: list[Sample]) -> None:
+            samples.extend(ss)
+            if on_sample:
+                for s in ss:
+                    on_sample(s)
+
+        t0 = self.clock()
+        for i in range(count):
+            due = t0 + i * period
+            while True:
+                now = self.clock()
+                if now >= due:
+                    break
+                r, _, _ = select.select([self.sock], [], [], (due - now) / 1e9)
+                if r:
+                    take(self.poll())
+            self.send()
+            take(self.poll())
+        end = self.clock() + self.core.tracker.timeout_ns
+        while self.core.tracker.outstanding:
+            now = self.clock()
+            if now >= end:
+                break
+            r, _, _ = select.select([self.sock], [], [], min((end - now) / 1e9, 0.05))
+            take(self.poll())
+        take(self.core.tracker.flush())
+        samples.sort(key=lambda s: s.seq)
+        return samples
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,301 @@
+"""Our UDP echo protocol: request/reply codec, server core, server adapter, client prober.
+
+Wire layout (big-endian; all stamps are nanoseconds of the sender's monotonic clock)::
+
+    off len  field
+      0   4  magic  b"WTEP"
+      4   1  version = 1
+      5   1  kind: 1 = request, 2 = reply
+      6   1  flags: bit 0 = an HMAC tag follows the body
+      7   1  reserved, 0
+      8   8  seq      (client's probe sequence number)
+     16   8  t0       client send stamp (echoed unchanged)
+     24   8  t1       server receive stamp   (request: 0)
+     32   8  t2       server send stamp      (request: 0)
+     40  16  tag      HMAC-SHA256(key, bytes 0..39) truncated to 16 bytes (only if flags bit 0)
+
+A request is as long as its reply (40 or 56 bytes) so the server never amplifies: a spoofed
+request makes it send at most what it received. The client computes
+
+    RTT    = (t3 - t0) - (t2 - t1)                  (server dwell removed)
+    offset = ((t1 - t0) + (t2 - t3)) / 2            (NTP; server clock minus client clock)
+
+where t3 is the client's receive stamp. Both ends use their own monotonic clock, so the offset is
+the difference of the two hosts' monotonic clocks (~0 between namespaces of one machine).
+
+The server core :class:`EchoResponder` drops -- and counts by reason -- anything that is not a
+well-formed request, a bad or missing tag when keyed, and sources over their token-bucket rate.
+It never raises on input.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import select
+import socket
+import struct
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from probe.prober import ProberError, Sample, SocketProber, Tracker
+
+MAGIC = b"WTEP"
+VERSION = 1
+KIND_REQUEST = 1
+KIND_REPLY = 2
+FLAG_TAG = 1
+TAG_LEN = 16
+BODY = struct.Struct("!4sBBBBQQQQ")
+BODY_LEN = BODY.size  # 40
+DEFAULT_PORT = 7447 + 1000  # 8447: next to Zenoh's 7447 without colliding with it
+
+
+def _tag(key: bytes, body: bytes) -> bytes:
+    return hmac.new(key, body, hashlib.sha256).digest()[:TAG_LEN]
+
+
+def encode(kind: int, seq: int, t0: int, t1: int = 0, t2: int = 0, key: bytes | None = None) -> bytes:
+    body = BODY.pack(MAGIC, VERSION, kind, FLAG_TAG if key else 0, 0, seq, t0, t1, t2)
+    return body + _tag(key, body) if key else body
+
+
+@dataclass(frozen=True, slots=True)
+class Packet:
+    kind: int
+    seq: int
+    t0: int
+    t1: int
+    t2: int
+
+
+def decode(data: bytes, key: bytes | None) -> Packet | str:
+    """A :class:`Packet`, or the drop reason as a string (never raises)."""
+    if len(data) < BODY_LEN:
+        return "short"
+    try:
+        magic, ver, kind, flags, _r, seq, t0, t1, t2 = BODY.unpack_from(data)
+    except struct.error:
+        return "short"
+    if magic != MAGIC:
+        return "bad_magic"
+    if ver != VERSION:
+        return "bad_version"
+    if kind not in (KIND_REQUEST, KIND_REPLY):
+        return "bad_kind"
+    want = BODY_LEN + (TAG_LEN if flags & FLAG_TAG else 0)
+    if len(data) != want:
+        return "bad_length"
+    if key:
+        if not flags & FLAG_TAG:
+            return "untagged"
+        if not hmac.compare_digest(data[BODY_LEN:], _tag(key, data[:BODY_LEN])):
+            return "bad_tag"
+    return Packet(kind, seq, t0, t1, t2)
+
+
+@dataclass
+class EchoStats:
+    answered: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    def drop(self, reason: str) -> None:
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+
+    def as_dict(self) -> dict:
+        return {"answered": self.answered, "dropped": dict(self.dropped)}
+
+
+class TokenBuckets:
+    """Per-source token buckets (``rate`` tokens/s, depth ``burst``), at most ``max_sources`` tracked
+    (least recently seen evicted), so spoofed sources cannot exhaust memory."""
+
+    def __init__(self, rate: float, burst: float, max_sources: int = 4096):
+        self.rate, self.burst, self.max_sources = float(rate), float(burst), max_sources
+        self._b: OrderedDict[object, tuple[float, int]] = OrderedDict()  # src -> (tokens, last_ns)
+
+    def allow(self, src: object, now_ns: int) -> bool:
+        tokens, last = self._b.pop(src, (self.burst, now_ns))
+        tokens = min(self.burst, tokens + max(now_ns - last, 0) * 1e-9 * self.rate)
+        ok = tokens >= 1.0
+        self._b[src] = (tokens - 1.0 if ok else tokens, now_ns)
+        if len(self._b) > self.max_sources:
+            self._b.popitem(last=False)
+        return ok
+
+
+class EchoResponder:
+    """Sans-I/O echo server. ``rate_limit``: requests/s per source IP (None: unlimited); burst is one
+    second's worth (at least 10)."""
+
+    def __init__(self, key: bytes | None = None, rate_limit: float | None = 2000.0):
+        self.key = key or None
+        self.stats = EchoStats()
+        self.buckets = TokenBuckets(rate_limit, max(rate_limit, 10.0)) if rate_limit else None
+
+    def handle(self, datagram: bytes, addr: object, now_ns: int,
+               send_clock: Callable[[], int] | None = None) -> bytes | None:
+        """The reply to send back to ``addr``, or None (drop counted in ``stats``). ``now_ns``: the
+        receive stamp t1; ``send_clock()`` gives t2 just before the reply is sealed (default t1)."""
+        try:
+            p = decode(bytes(datagram), self.key)
+            if isinstance(p, str):
+                self.stats.drop(p)
+                return None
+            if p.kind != KIND_REQUEST:
+                self.stats.drop("not_request")
+                return None
+            src = addr[0] if isinstance(addr, tuple) and addr else addr
+            if self.buckets is not None and not self.buckets.allow(src, now_ns):
+                self.stats.drop("rate_limited")
+                return None
+            t2 = send_clock() if send_clock else now_ns
+            self.stats.answered += 1
+            return encode(KIND_REPLY, p.seq, p.t0, now_ns, max(t2, now_ns), self.key)
+        except Exception:  # never let one datagram take the server down
+            self.stats.drop("internal_error")
+            return None
+
+
+def parse_hostport(s: str, default_port: int = DEFAULT_PORT) -> tuple[str, int]:
+    """'host', 'host:port', '[v6]:port', ':port' -> (host, port)."""
+    s = s.strip()
+    if s.startswith("["):
+        host, _, rest = s[1:].partition("]")
+        port = rest[1:] if rest.startswith(":") else ""
+    elif s.count(":") == 1:
+        host, port = s.split(":")
+    else:
+        host, port = s, ""
+    try:
+        p = int(port) if port else default_port
+    except ValueError:
+        raise ValueError(f"bad port in {s!r}") from None
+    if not 0 <= p <= 65535:
+        raise ValueError(f"port out of range in {s!r}")
+    return host or "0.0.0.0", p
+
+
+class EchoServer:
+    """UDP echo server adapter: binds at construction (``address`` is the bound (host, port), so
+    port 0 works), ``serve(stop_event)`` blocks until the event is set (checked every 50 ms).
+    Safe to run in a thread of a bigger process; the socket is created in the constructing thread's
+    network namespace."""
+
+    def __init__(self, bind: str | tuple[str, int] = ("0.0.0.0", DEFAULT_PORT), key: bytes | None = None,
+                 rate_limit: float | None = 2000.0, clock: Callable[[], int] = time.monotonic_ns):
+        host, port = parse_hostport(bind) if isinstance(bind, str) else bind
+        fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.sock = socket.socket(fam, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((host, port))
+        except OSError as e:
+            self.sock.close()
+            raise ProberError(f"cannot bind UDP {host}:{port}: {e.strerror}") from None
+        self.sock.setblocking(False)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.address = self.sock.getsockname()[:2]
+        self.responder = EchoResponder(key, rate_limit)
+        self.clock = clock
+
+    @property
+    def stats(self) -> EchoStats:
+        return self.responder.stats
+
+    def serve(self, stop_event: threading.Event) -> EchoStats:
+        clock, resp, sock = self.clock, self.responder, self.sock
+        while not stop_event.is_set():
+            r, _, _ = select.select([sock], [], [], 0.05)
+            if not r:
+                continue
+            for _ in range(1000):
+                try:
+                    data, addr = sock.recvfrom(2048)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    resp.stats.drop("recv_error")
+                    continue
+                reply = resp.handle(data, addr, clock(), clock)
+                if reply is not None:
+                    try:
+                        sock.sendto(reply, addr)
+                    except OSError:
+                        resp.stats.drop("send_error")
+        return resp.stats
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def start_thread(self, stop_event: threading.Event) -> threading.Thread:
+        t = threading.Thread(target=self.serve, args=(stop_event,), name="udp-echo", daemon=True)
+        t.start()
+        return t
+
+
+def serve(bind: str | tuple[str, int], key: bytes | None, stop_event: threading.Event,
+          rate_limit: float | None = 2000.0, on_ready: Callable[[EchoServer], None] | None = None
+          ) -> EchoStats:
+    """Bind, optionally report the bound server via ``on_ready``, serve until ``stop_event``, close."""
+    srv = EchoServer(bind, key, rate_limit)
+    try:
+        if on_ready:
+            on_ready(srv)
+        return srv.serve(stop_event)
+    finally:
+        srv.close()
+
+
+class EchoClientCore:
+    """Sans-I/O client: requests with (seq, t0); replies -> samples with dwell removed and offset."""
+
+    def __init__(self, timeout_ns: int, key: bytes | None = None):
+        self.key = key or None
+        self.tracker = Tracker(timeout_ns)
+        self.drops = EchoStats()
+
+    def request(self, seq: int, now_ns: int) -> bytes:
+        self.tracker.sent(seq, now_ns)
+        return encode(KIND_REQUEST, seq, now_ns, key=self.key)
+
+    def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None:
+        p = decode(data, self.key)
+        if isinstance(p, str) or p.kind != KIND_REPLY:
+            self.tracker.stats.malformed += 1
+            self.drops.drop(p if isinstance(p, str) else "not_reply")
+            return None
+        sent = self.tracker.sent_ns(p.seq)
+        if sent is not None and p.t0 != sent:
+            self.tracker.stats.stray += 1  # right seq, wrong stamp: a replay or a foreign client
+            return None
+        if sent is None:
+            return self.tracker.reply(p.seq, recv_ns)  # classifies late / duplicate / stray
+        dwell = p.t2 - p.t1
+        if dwell < 0 or dwell > recv_ns - sent:
+            self.tracker.stats.malformed += 1
+            self.drops.drop("bad_stamps")
+            return None
+        offset_ns = ((p.t1 - p.t0) + (p.t2 - recv_ns)) / 2
+        return self.tracker.reply(p.seq, recv_ns, dwell, offset_ns / 1e6)
+
+
+class UdpEchoProber(SocketProber):
+    """Probe a UDP echo server at ``target`` (host or host:port)."""
+
+    def __init__(self, target: str, port: int | None = None, timeout_s: float = 1.0,
+                 key: bytes | None = None):
+        host, p = parse_hostport(target, port if port is not None else DEFAULT_PORT)
+        if port is not None:
+            p = port
+        try:
+            fam, _, _, _, sa = socket.getaddrinfo(host, p, 0, socket.SOCK_DGRAM)[0]
+        except socket.gaierror as e:
+            raise ProberError(f"cannot resolve {host!r}: {e.strerror}") from None
+        sock = socket.socket(fam, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.connect(sa)
+        super().__init__(EchoClientCore(int(timeout_s * 1e9), key), sock, None)
+        self.target = sa
