@@ -10,7 +10,12 @@ Backends:
   (``POSTROUTING -o dev`` for egress, ``PREROUTING -i dev`` for ingress) to an NFQUEUE; a worker
   subprocess inside the namespace (``netfilterqueue``) holds each packet for its drawn delay and
   then accepts it, drops it (loss) or also re-sends a copy through a raw socket (duplicate, the
-  copy is marked so it skips the queue). Packets are released in due-time order, so jitter
+  copy is marked so it skips the queue). Ingress packets are not accepted late but dropped and
+  re-sent through the raw socket at their due time: the kernel timestamps a received packet at
+  the device, before PREROUTING, so an accepted-late packet would look on time to every receiver
+  that reads kernel timestamps (iputils ping, our probers). Re-sent ingress packets arrive via
+  ``lo`` (source and destination addresses unchanged). The worker runs at the lowest real-time
+  priority (SCHED_FIFO 1) when allowed. Packets are released in due-time order, so jitter
   reorders them as netem does. The worker is driven over a JSON-lines control pipe: ``set``
   changes the delay law while running, ``stats`` reads the counters.
 
@@ -275,6 +280,11 @@ class Injector:
         self._remove: list[list[str]] = []
         self._lock = threading.Lock()
         self.final_stats: dict | None = None
+        self.worker_pid: int | None = None  # nfqueue backend: the worker's pid (inside the namespace)
+        self.sched: str | None = None  # worker's scheduling class: "fifo" (real-time) or "other"
+        self.t0_ns: int | None = None  # monotonic time the current spec (and its trace clock) started
+        self.queue: int | None = None
+        self.chain: str | None = None
 
     # -- lifecycle
     def start(self) -> Injector:
@@ -316,12 +326,17 @@ class Injector:
             cmd = [*_prefix(self.netns), sys.executable, "-c",
                    "from probe.netem import worker_main; worker_main()",
                    str(queue), json.dumps(self.spec.to_json()),
-                   str(self.seed if self.seed is not None else -1)]
+                   str(self.seed if self.seed is not None else -1),
+                   "1" if self.direction == "ingress" else "0"]
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True, bufsize=1)
             hello = self._readline(proc, 10.0)
             if hello.get("ready"):
                 self._proc = proc
+                self.worker_pid = int(hello["pid"])
+                self.t0_ns = int(hello["t0_ns"])
+                self.sched = hello.get("sched")
+                self.queue, self.chain = queue, chain
                 break
             proc.kill()
             _out, err = proc.communicate(timeout=5)
@@ -369,7 +384,7 @@ class Injector:
             for cmd in tc_commands(self.dev, self.direction, spec, "change"):
                 _run(self.netns, cmd)
         elif self.backend == "nfqueue":
-            self._call({"op": "set", "spec": spec.to_json()})
+            self.t0_ns = int(self._call({"op": "set", "spec": spec.to_json()})["t0_ns"])
         else:
             raise InjectorError("injector not started")
         self.spec = spec
@@ -510,12 +525,17 @@ class Partition:
 # ---------------------------------------------------------------- the NFQUEUE worker (subprocess)
 
 
+_ACCEPT, _REINJECT, _DUP = 0, 1, 2
+
+
 class _Worker:
-    """Runs inside the namespace. Single-threaded: one select loop over the queue fd and stdin."""
+    """Runs inside the namespace. Single-threaded: one select loop over the queue fd and stdin.
+    ``reinject`` (ingress): packets are re-sent through a raw socket at their due time instead of
+    accepted, because the kernel stamps a received packet at the device, before PREROUTING."""
 
     LATE_KEEP = 200_000
 
-    def __init__(self, queue: int, spec: NetemSpec, seed: int):
+    def __init__(self, queue: int, spec: NetemSpec, seed: int, reinject: bool = False):
         import socket
         import warnings
 
@@ -526,7 +546,8 @@ class _Worker:
         self.heap: list = []
         self.n = 0
         self.c = {"seen": 0, "passed": 0, "delayed": 0, "dropped": 0, "duplicated": 0, "max_held": 0,
-                  "dup_errors": 0}
+                  "dup_errors": 0, "reinject_errors": 0}
+        self.reinject = reinject
         self.late = np.zeros(self.LATE_KEEP, np.int64)  # release lateness ring, ns
         self.late_n = 0
         self.nfq = NetfilterQueue()
@@ -545,29 +566,43 @@ class _Worker:
             pkt.drop()
             self.c["dropped"] += 1
             return
-        if len(delays) > 1:
+        heap = self.heap
+        if self.reinject or len(delays) > 1:
             payload = pkt.get_payload()
             for d in delays[1:]:
                 self.n += 1
-                heapq.heappush(self.heap, (now + int(d), self.n, payload))
+                heapq.heappush(heap, (now + int(d), self.n, _DUP, payload))
         self.n += 1
-        heapq.heappush(self.heap, (now + int(delays[0]), self.n, pkt))
-        if len(self.heap) > self.c["max_held"]:
-            self.c["max_held"] = len(self.heap)
+        if self.reinject:
+            # Ingress: consume the original now and re-send its bytes at the due time, so the
+            # packet is received (and kernel-timestamped, as ping and our probers read it) late.
+            pkt.drop()
+            heapq.heappush(heap, (now + int(delays[0]), self.n, _REINJECT, payload))
+        else:
+            heapq.heappush(heap, (now + int(delays[0]), self.n, _ACCEPT, pkt))
+        if len(heap) > self.c["max_held"]:
+            self.c["max_held"] = len(heap)
+
+    def _send_raw(self, data: bytes) -> bool:
+        try:
+            self.raw.sendto(data, (self.socket_mod.inet_ntoa(data[16:20]), 0))
+            return True
+        except (OSError, IndexError):
+            return False
 
     def _release(self, now: int, everything: bool = False) -> None:
         heap = self.heap
         while heap and (everything or heap[0][0] <= now):
-            due, _, item = heapq.heappop(heap)
-            if isinstance(item, bytes):
-                try:
-                    dst = self.socket_mod.inet_ntoa(item[16:20])
-                    self.raw.sendto(item, (dst, 0))
-                    self.c["duplicated"] += 1
-                except OSError:
-                    self.c["dup_errors"] += 1
+            due, _, kind, item = heapq.heappop(heap)
+            if kind == _DUP:
+                ok = self._send_raw(item)
+                self.c["duplicated" if ok else "dup_errors"] += 1
                 continue
-            item.accept()
+            if kind == _ACCEPT:
+                item.accept()
+            elif not self._send_raw(item):
+                self.c["reinject_errors"] += 1
+                continue
             self.c["delayed"] += 1
             if not everything:
                 self.late[self.late_n % self.LATE_KEEP] = time.monotonic_ns() - due
@@ -590,7 +625,7 @@ class _Worker:
             if op == "set":
                 spec = NetemSpec.from_json(msg["spec"])
                 self.model = DelayModel(spec, time.monotonic_ns(), self.rng)
-                self._reply({"ok": True})
+                self._reply({"ok": True, "t0_ns": self.model.t0_ns})
             elif op == "stats":
                 self._reply(self.stats())
             elif op == "stop":
@@ -634,15 +669,41 @@ class _Worker:
 
 
 def worker_main() -> None:
-    """Entry point of the worker subprocess: argv = queue, spec JSON, seed."""
+    """Entry point of the worker subprocess: argv = queue, spec JSON, seed, reinject (0/1)."""
     queue, spec_json, seed = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+    reinject = len(sys.argv) > 4 and sys.argv[4] == "1"
     try:
-        w = _Worker(queue, NetemSpec.from_json(json.loads(spec_json)), seed)
+        w = _Worker(queue, NetemSpec.from_json(json.loads(spec_json)), seed, reinject)
     except Exception as e:
         _Worker._reply({"error": f"{type(e).__name__}: {e}"})
         return
-    _Worker._reply({"ready": True, "queue": queue, "pid": os.getpid()})
+    _tune_latency()
+    _Worker._reply({"ready": True, "queue": queue, "pid": os.getpid(), "t0_ns": w.model.t0_ns,
+                    "sched": "fifo" if os.sched_getscheduler(0) == os.SCHED_FIFO else "other"})
     w.loop()
+
+
+def _tune_latency() -> None:
+    """Best effort: release deadlines are what this process exists for, so wake it promptly."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK: 1 us instead of 50 us
+    except (OSError, AttributeError):
+        pass
+    # The lowest real-time priority: on a loaded machine CFS let releases slip by milliseconds. The
+    # worker sleeps in select between deadlines and the kernel's RT throttling (sched_rt_runtime_us)
+    # caps it below a full CPU, so it cannot take the machine. Opt out: WAVETELEOP_NETEM_NO_RT=1.
+    if not os.environ.get("WAVETELEOP_NETEM_NO_RT"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            return
+        except (OSError, AttributeError):
+            pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -10)
+    except OSError:
+        pass
 
 
 def spec_from_trace_path(path: str | Path, **kw) -> NetemSpec:

@@ -9,8 +9,11 @@ A prober is used two ways:
   in ``stats`` but never reported again.
 * blocking, from the CLI/benchmarks: ``prober.run(count, rate_hz)`` -> list of samples by seq.
 
-Timestamps are monotonic nanoseconds. A reply is stamped right after ``recv`` returns it, not
-when ``poll`` was called, so a late ``poll`` does not inflate the RTT (only a busy CPU does).
+Timestamps are monotonic nanoseconds. A reply carries the kernel's receive timestamp
+(``SO_TIMESTAMPNS``, as iputils ``ping`` does), so neither a late ``poll`` nor a busy CPU waking the
+reader late inflates the RTT. The kernel stamps in CLOCK_REALTIME; :func:`kernel_stamp` maps it onto
+the monotonic clock with the two clocks' current difference (read back to back, sub-microsecond),
+and falls back to a user-space monotonic stamp when there is none or it is implausible.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import math
 import select
 import socket
+import struct
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -25,6 +29,37 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 NAN = math.nan
+SO_TIMESTAMPNS = 35  # asm-generic/socket.h (64-bit time_t); not exported by Python's socket module
+_TIMESPEC = struct.Struct("@qq")
+_ANC = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
+def enable_kernel_stamps(sock: socket.socket) -> bool:
+    """Ask the kernel to attach receive timestamps to every datagram (False if unsupported)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        return True
+    except OSError:
+        return False
+
+
+def kernel_stamp(ancdata: list, clock: Callable[[], int] = time.monotonic_ns) -> int:
+    """The datagram's kernel receive time on the monotonic clock, else ``clock()`` now."""
+    now = clock()
+    for level, typ, data in ancdata:
+        if level == socket.SOL_SOCKET and typ == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            mono = sec * 1_000_000_000 + nsec - (time.time_ns() - time.monotonic_ns())
+            if clock is time.monotonic_ns and now - 2_000_000_000 < mono <= now + 1000:
+                return min(mono, now)
+    return now
+
+
+def recv_stamped(sock: socket.socket, bufsize: int = 65535,
+                 clock: Callable[[], int] = time.monotonic_ns) -> tuple[bytes, object, int]:
+    """``recvfrom`` plus the datagram's receive stamp (kernel timestamp when enabled)."""
+    data, anc, _flags, addr = sock.recvmsg(bufsize, _ANC)
+    return data, addr, kernel_stamp(anc, clock)
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,6 +196,7 @@ class SocketProber:
         self.clock = clock
         self._seq = 0
         sock.setblocking(False)
+        self.kernel_stamps = enable_kernel_stamps(sock)
 
     @property
     def stats(self) -> ProbeStats:
@@ -192,14 +228,14 @@ class SocketProber:
         out: list[Sample] = []
         for _ in range(10000):  # bounded: a flood cannot pin the caller here forever
             try:
-                data = self.sock.recv(65535)
+                data, _addr, stamp = recv_stamped(self.sock, 65535, self.clock)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as e:  # e.g. ICMP port unreachable surfaced on a connected UDP socket
                 name = type(e).__name__
                 self.stats.errors[name] = self.stats.errors.get(name, 0) + 1
                 continue
-            s = self.core.on_datagram(data, self.clock())
+            s = self.core.on_datagram(data, stamp)
             if s is not None:
                 out.append(s)
         out.extend(self.core.tracker.expire(self.clock() if now_ns is None else now_ns))

@@ -41,7 +41,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from probe.prober import ProberError, Sample, SocketProber, Tracker
+from probe.prober import ProberError, Sample, SocketProber, Tracker, enable_kernel_stamps, recv_stamped
 
 MAGIC = b"WTEP"
 VERSION = 1
@@ -198,6 +198,8 @@ class EchoServer:
         self.sock.setblocking(False)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.address = self.sock.getsockname()[:2]
+        # t1 = kernel receive stamp: the server's wake-up latency then counts as dwell and is removed.
+        enable_kernel_stamps(self.sock)
         self.responder = EchoResponder(key, rate_limit)
         self.clock = clock
 
@@ -213,13 +215,13 @@ class EchoServer:
                 continue
             for _ in range(1000):
                 try:
-                    data, addr = sock.recvfrom(2048)
+                    data, addr, t1 = recv_stamped(sock, 2048, clock)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:
                     resp.stats.drop("recv_error")
                     continue
-                reply = resp.handle(data, addr, clock(), clock)
+                reply = resp.handle(data, addr, t1, clock)
                 if reply is not None:
                     try:
                         sock.sendto(reply, addr)

@@ -114,12 +114,31 @@ def test_parser_never_raises(data, ip_header):
 # ------------------------------------------------------------------ real sockets
 
 
-def ping_median(host, target: str, count: int, interval: float, user_time: bool = False) -> float:
-    cmd = ["ping", "-n", "-c", str(count), "-i", str(interval), "-W", "1"] + (["-U"] if user_time else [])
-    out = host.run([*cmd, target], check=False, timeout=count * interval + 10).stdout
+def ping_cmd(target: str, count: int, interval: float) -> list[str]:
+    return ["ping", "-n", "-c", str(count), "-i", str(interval), "-W", "1", target]
+
+
+def ping_rtts(out: str) -> list[float]:
     rtts = [float(m) for m in re.findall(r"time=([0-9.]+) ms", out)]
     assert rtts, out
-    return statistics.median(rtts)
+    return rtts
+
+
+def ping_median(host, target: str, count: int, interval: float) -> float:
+    out = host.run(ping_cmd(target, count, interval), check=False, timeout=count * interval + 10).stdout
+    return statistics.median(ping_rtts(out))
+
+
+class PingAlongside:
+    """iputils ping running at the same time as our prober, so both see the same machine load."""
+
+    def __init__(self, host, target: str, count: int, interval: float):
+        self.proc = host.popen(ping_cmd(target, count, interval), stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+
+    def median(self, timeout: float = 30) -> float:
+        out, _ = self.proc.communicate(timeout=timeout)
+        return statistics.median(ping_rtts(out))
 
 
 @pytest.fixture
@@ -140,10 +159,11 @@ def test_icmp_prober_matches_ping_across_namespaces(delayed_lab):
     lab = delayed_lab
     with lab.a.entered():
         prober = IcmpProber(lab.b.addr, timeout_s=0.5)
+    ping = PingAlongside(lab.a, lab.b.addr, 200, 0.01)
     with prober:
         samples = prober.run(200, 100)
     ours = statistics.median(s.rtt_ms for s in samples if not s.lost)
-    theirs = ping_median(lab.a, lab.b.addr, 100, 0.01)
+    theirs = ping.median()
     assert prober.stats.lost == 0 and len(samples) == 200
     assert abs(ours - theirs) < 1.0, (ours, theirs)
     assert abs(ours - 20.0) < 1.0, ours  # the injected 2 x 10 ms

@@ -209,7 +209,7 @@ def test_udp_prober_matches_ping_and_injected_delay(require):
     require("ip", "iptables", "ping")
     from probe.netem import Injector, NetemSpec
     from probe.netns import NetnsLab
-    from tests.probe.test_icmp import ping_median
+    from tests.probe.test_icmp import PingAlongside
 
     with NetnsLab() as lab, Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=15)), \
             Injector(lab.b.ns, lab.b.dev, NetemSpec(delay_ms=15)):
@@ -220,13 +220,14 @@ def test_udp_prober_matches_ping_and_injected_delay(require):
         try:
             with lab.a.entered():
                 prober = UdpEchoProber(lab.b.addr, srv.address[1], timeout_s=0.5)
+            ping = PingAlongside(lab.a, lab.b.addr, 200, 0.01)
             with prober:
                 samples = prober.run(200, 100)
+            theirs = ping.median()
         finally:
             stop.set()
             t.join(2)
             srv.close()
-        theirs = ping_median(lab.a, lab.b.addr, 100, 0.01)
     ok = [s for s in samples if not s.lost]
     ours = statistics.median(s.rtt_ms for s in ok)
     assert len(ok) == 200
