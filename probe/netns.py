@@ -13,7 +13,8 @@ Two ways to act inside a namespace:
 * ``host.run(cmd)`` / ``host.popen(cmd)``: a subprocess under ``ip netns exec``;
 * ``with host.entered(): sock = socket.socket(...)``: the *calling thread* switches namespace
   (``setns(2)``), so sockets created there live in the namespace while the rest of the process
-  stays put; the thread switches back on exit. This is how in-process probers/servers are tested.
+  stays put; the thread switches back on exit (threads *started* inside the block begin in the
+  namespace too). This is how in-process probers/servers are tested.
 
 Needs root (CAP_SYS_ADMIN) and iproute2.
 """
