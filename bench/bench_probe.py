@@ -1,0 +1,104 @@
+"""Probers and injector on a real netns link.
+
+1. Highest sustained probe rate per prober with < 0.1 % self-inflicted loss (no injected loss),
+   and the same for the UDP prober through an NFQUEUE injector (5 ms each way on host a).
+   Ratio: highest sustained rate / the 1 kHz the brief asks for.
+2. Injector accuracy: RTT through a requested 20 ms egress delay minus the link's own RTT,
+   error p50/p99 vs requested. Ratio: the 1 ms test budget / the p50 error.
+
+Needs root (network namespaces, NFQUEUE); prints a skip line otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+RATES = (1000, 2000, 4000, 8000, 16000)
+SECONDS = 1.0
+LOSS_OK = 0.001
+
+
+def _sustained(make_prober, label: str) -> None:
+    best = None
+    for rate in RATES:
+        p = make_prober()
+        count = int(rate * SECONDS)
+        t0 = time.monotonic_ns()
+        samples = p.run(count, rate)
+        sends = [s.sent_ns for s in samples]
+        p.close()
+        achieved = (count - 1) / ((max(sends) - min(sends)) / 1e9)
+        loss = sum(s.lost for s in samples) / count
+        ok = loss < LOSS_OK and achieved >= 0.95 * rate
+        print(f"   {label} @ {rate:>5} Hz: achieved {achieved:7.0f} Hz, loss {100 * loss:.2f} %, "
+              f"{(time.monotonic_ns() - t0) / 1e9:.1f} s {'ok' if ok else 'not sustained'}", flush=True)
+        if not ok:
+            break
+        best = (rate, achieved, loss)
+    if best is None:
+        print(f"{label}: highest sustained rate below {RATES[0]} Hz: 0.0x")
+    else:
+        rate, achieved, loss = best
+        print(f"{label}: highest sustained rate {rate} Hz (achieved {achieved:.0f} Hz, "
+              f"loss {100 * loss:.2f} %) vs 1 kHz target: {rate / 1000:.1f}x")
+
+
+def main() -> int:
+    if os.geteuid() != 0 or shutil.which("ip") is None or shutil.which("iptables") is None:
+        print("bench_probe: skipped (needs root, iproute2 and iptables): 0.0x")
+        return 0
+    from probe.icmp import IcmpProber
+    from probe.netem import Injector, NetemSpec
+    from probe.netns import NetnsLab
+    from probe.udpecho import UdpEchoProber
+
+    teleop = str(Path(sys.executable).parent / "teleop")
+    with NetnsLab() as lab:
+        srv = lab.b.popen([teleop, "echo-server", "--bind", f"{lab.b.addr}:8447", "--rate-limit", "0"],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            srv.stderr.readline()  # "listening on ..."
+
+            def icmp():
+                with lab.a.entered():
+                    return IcmpProber(lab.b.addr, timeout_s=0.5)
+
+            def udp():
+                with lab.a.entered():
+                    return UdpEchoProber(lab.b.addr, 8447, timeout_s=0.5)
+
+            _sustained(icmp, "icmp prober")
+            _sustained(udp, "udp prober")
+            with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5)), \
+                    Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5), "ingress"):
+                _sustained(udp, "udp prober through nfqueue injector (2 x 5 ms)")
+
+            p = udp()
+            base = statistics.median(s.rtt_ms for s in p.run(400, 200) if not s.lost)
+            want = 20.0
+            with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=want)) as inj:
+                samples = p.run(600, 200)
+                late = inj.stats().get("lateness_us", {})
+            p.close()
+            err = np.abs(np.array([s.rtt_ms for s in samples if not s.lost]) - base - want)
+            p50, p99 = float(np.percentile(err, 50)), float(np.percentile(err, 99))
+            print(f"   link RTT without injector {base:.3f} ms; worker release lateness p50 "
+                  f"{late.get('p50', float('nan')):.0f} us p99 {late.get('p99', float('nan')):.0f} us")
+            print(f"injector delay error vs requested {want:g} ms: p50 {p50:.3f} ms, p99 {p99:.3f} ms "
+                  f"(1 ms budget / p50): {1.0 / max(p50, 1e-3):.1f}x")
+        finally:
+            srv.terminate()
+            srv.wait(5)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
