@@ -550,6 +550,11 @@ class _Worker:
         self.reinject = reinject
         self.late = np.zeros(self.LATE_KEEP, np.int64)  # release lateness ring, ns
         self.late_n = 0
+        # Wake-up compensation: the timer fires ~0.1-2 ms late on a loaded VM, even for SCHED_FIFO.
+        # Sleep until (due - comp), comp = median of recent measured oversleeps (clamped to 2 ms),
+        # so the median release error is ~0 instead of one wake-up latency.
+        self.comp = 0
+        self.oversleep: list[int] = []
         self.nfq = NetfilterQueue()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # rcvbuf clamp warning: harmless, the bigger queue matters
@@ -592,6 +597,7 @@ class _Worker:
 
     def _release(self, now: int, everything: bool = False) -> None:
         heap = self.heap
+        now += self.comp
         while heap and (everything or heap[0][0] <= now):
             due, _, kind, item = heapq.heappop(heap)
             if kind == _DUP:
@@ -608,13 +614,22 @@ class _Worker:
                 self.late[self.late_n % self.LATE_KEEP] = time.monotonic_ns() - due
                 self.late_n += 1
 
+    def _learn(self, over_ns: int) -> None:
+        self.oversleep.append(over_ns)
+        if len(self.oversleep) >= 64:
+            self.comp = int(min(max(float(np.median(self.oversleep)), 0.0), 2e6))
+            self.oversleep = self.oversleep[-32:]
+
     def stats(self) -> dict:
         n = min(self.late_n, self.LATE_KEEP)
         d = dict(self.c, held=len(self.heap), spec=self.model.spec.to_json())
         if n:
             lat = self.late[:n] / 1e3
-            d["lateness_us"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                                "max": float(lat.max()), "n": int(n)}
+            # signed release error (actual - due); p99 and max of its magnitude
+            d["lateness_us"] = {"p50": float(np.percentile(lat, 50)),
+                                "p99": float(np.percentile(np.abs(lat), 99)),
+                                "max": float(np.abs(lat).max()), "n": int(n)}
+            d["wake_comp_us"] = self.comp / 1e3
         return d
 
     def _control(self, line: str) -> bool:
@@ -649,8 +664,12 @@ class _Worker:
         while running:
             now = time.monotonic_ns()
             self._release(now)
-            timeout = 0.5 if not self.heap else max((self.heap[0][0] - time.monotonic_ns()) / 1e9, 0.0)
+            target = self.heap[0][0] - self.comp if self.heap else None
+            t = time.monotonic_ns()
+            timeout = 0.5 if target is None else max((target - t) / 1e9, 0.0)
             r, _, _ = select.select([qfd, 0], [], [], timeout)
+            if not r and target is not None and target > t:
+                self._learn(time.monotonic_ns() - target)
             if qfd in r:
                 self.nfq.run(block=False)
             if 0 in r:

@@ -363,3 +363,47 @@ def test_cli_netem_runs_and_clears(lab):
     r = subprocess.run([TELEOP, "netem", "--dev", "x", "--delay", "fast"],
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "not a duration" in r.stderr
+
+
+@pytest.mark.root
+def test_tcp_through_egress_and_ingress_injectors(lab):
+    """Zenoh runs over TCP: a stream must pass intact through both directions' injectors."""
+    import hashlib
+    import socket
+
+    with lab.b.entered():
+        ls = socket.socket()
+        ls.bind((lab.b.addr, 0))
+        ls.listen()
+    port = ls.getsockname()[1]
+    got: list[bytes] = []
+
+    def serve():
+        c, _ = ls.accept()
+        h, n = hashlib.sha256(), 0
+        while d := c.recv(65536):
+            h.update(d)
+            n += len(d)
+        c.sendall(h.digest())
+        c.close()
+        got.append(b"done")
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    data = os.urandom(256 * 1024)
+    with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5, jitter_ms=1), seed=7) as eg, \
+            Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5, jitter_ms=1), "ingress", seed=8) as ing:
+        with lab.a.entered():
+            c = socket.create_connection((lab.b.addr, port), timeout=10)
+        t0 = time.monotonic()
+        c.sendall(data)
+        c.shutdown(socket.SHUT_WR)
+        digest = c.recv(64)
+        elapsed = time.monotonic() - t0
+        c.close()
+        se, si = eg.stats(), ing.stats()
+    t.join(5)
+    ls.close()
+    assert digest == hashlib.sha256(data).digest() and got == [b"done"]
+    assert se["delayed"] > 100 and si["delayed"] > 50 and si["reinject_errors"] == 0
+    assert elapsed > 0.010  # at least one 10 ms round trip: the delay really applied
