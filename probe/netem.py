@@ -31,6 +31,7 @@ queue, accepts everything it still holds, unbinds and exits, then the chain is d
 
 from __future__ import annotations
 
+import atexit
 import heapq
 import json
 import math
@@ -257,6 +258,19 @@ def netem_available(netns: str | None, dev: str) -> tuple[bool, str]:
 # ---------------------------------------------------------------- the injector
 
 
+_LIVE: set = set()  # strong refs: an unreferenced injector must still be stopped at exit
+
+
+@atexit.register
+def _stop_live() -> None:
+    # A forgotten injector would leave its rule behind, and a queue nobody reads drops everything.
+    for inj in list(_LIVE):
+        try:
+            inj.stop()
+        except Exception:
+            pass
+
+
 class Injector:
     """Impair one direction of ``dev`` inside ``netns`` (None: the current namespace).
 
@@ -299,6 +313,7 @@ class Injector:
         else:
             self._start_nfqueue()
         self.backend = want
+        _LIVE.add(self)
         return self
 
     def _start_netem(self) -> None:
@@ -429,6 +444,7 @@ class Injector:
             return dict(self.final_stats or {})
         self.final_stats = self._teardown()
         self.backend = None
+        _LIVE.discard(self)
         return self.final_stats
 
     def __enter__(self) -> Injector:

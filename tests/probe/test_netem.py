@@ -407,3 +407,13 @@ def test_tcp_through_egress_and_ingress_injectors(lab):
     assert digest == hashlib.sha256(data).digest() and got == [b"done"]
     assert se["delayed"] > 100 and si["delayed"] > 50 and si["reinject_errors"] == 0
     assert elapsed > 0.010  # at least one 10 ms round trip: the delay really applied
+
+
+@pytest.mark.root
+def test_forgotten_injector_is_removed_at_interpreter_exit(lab):
+    code = (f"from probe.netem import Injector, NetemSpec\n"
+            f"Injector({lab.a.ns!r}, {lab.a.dev!r}, NetemSpec(delay_ms=5)).start()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "WTQ" not in mangle_rules(lab.a)
+    assert lab.a.run(["ping", "-q", "-c", "1", "-W", "1", lab.b.addr], check=False).returncode == 0
