@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-RATES = (1000, 2000, 4000, 8000, 16000)
+RATES = (1000, 2000, 4000, 8000, 16000, 32000)
 SECONDS = 1.0
 LOSS_OK = 0.001
 
