@@ -5,7 +5,6 @@ sans-I/O core (master.core / slave.core). No control logic lives here."""
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import signal
 import sys
@@ -156,11 +155,6 @@ class Loop:
                 "realtime": rt}
 
     def _stats(self, now: int) -> None:
-        t = self.ticker
-        st = t.stats()
-        self.log.write(self.ch[logschema.LOOP_TIMING], now,
-                       (now, t.ticks_run, t.overruns, t.percentile_us(50), t.percentile_us(99),
-                        st.max_us if hasattr(st, "max_us") else math.nan,
-                        st.mean_us if hasattr(st, "mean_us") else math.nan))
+        self.log.write(self.ch[logschema.LOOP_TIMING], now, logschema.timing_row(now, self.ticker.stats()))
         self.log.write(self.ch[logschema.NET_COUNTERS], now,
                        logschema.counters_row(now, self.core.link.counters.as_dict(), self.log.dropped))

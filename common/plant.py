@@ -182,10 +182,3 @@ def slave_step(x_s, xdot_s, x_sd, F_s, xdot_sd, F_env, sc: SlaveCoeffs):
     xdot_new = xdot_s + sc.h * (F_s - F_env - sc.c * xdot_s)
     return x_s + sc.dt * xdot_new, xdot_new, x_sd + sc.dt * xdot_sd
 
-
-def master_free_step(x, xdot, F_h, mc: MasterCoeffs, c=0.0):
-    """The master with its port in the safe state: no force reflected (F_m = 0) and a power-neutral wave
-    out (u = v = b*xdot/sqrt(2b), so (u^2 - v^2)/2 = 0). Returns ``(x_new, xdot_new, 0.0, u)``."""
-    h = mc.h
-    xdot_new = (xdot + h * (F_h - mc.k * x)) / (1.0 + h * c)
-    return x + mc.dt * xdot_new, xdot_new, 0.0 * xdot_new, mc.b * xdot_new / mc.s

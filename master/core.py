@@ -1,6 +1,7 @@
 """The master's control core, sans-I/O: datagrams and RTT samples in, datagrams and log rows out.
 
-Per tick (paper Fig. 1, operator side): operator force -> master plant -> wave port (eq. 1) with the
+Per tick (paper Fig. 1, operator side): operator force (its time origin is the moment the link first comes up: the operator starts once
+teleoperation is established) -> master plant -> wave port (eq. 1) with the
 incoming v corrected by eq. (5); u and its running integral go out in the packet together with the sigma
 in force, which the scheduler picks from the table for the forecast delay. The daemon owns the clock,
 the Zenoh session, the prober thread and the log; it calls :meth:`MasterCore.receive`,
@@ -14,7 +15,7 @@ from dataclasses import dataclass, field
 
 from common.link import Link
 from common.packet import FLAG_BYE, FLAG_SAFE
-from common.plant import MasterCoeffs, OperatorProfile, PlantParams, master_free_step, master_step
+from common.plant import MasterCoeffs, OperatorProfile, PlantParams, master_step
 from common.receiver import WaveReceiver
 from master.scheduler import PassivityObserver, SigmaScheduler
 
@@ -58,6 +59,7 @@ class MasterCore:
         self.forecast_ms = math.nan
         self.observer_ok = True
         self._events: list[tuple[str, dict]] = []
+        self.k0: int | None = None  # tick at which the link first came up: the operator's time origin
 
     # -- inputs ------------------------------------------------------------------------------------------
     def receive(self, datagram: bytes, now_ns: int) -> None:
@@ -91,8 +93,11 @@ class MasterCore:
     # -- the tick ----------------------------------------------------------------------------------------
     def tick(self, k: int, now_ns: int) -> TickOut:
         events, self._events = self._events, []
-        F_h = float(self.p.operator.force(k * self.dt))
         link_up = not self.rx.safe
+        if self.k0 is None and self.rx.last_rx_ns is not None:
+            self.k0 = k
+            events.append(("operator_start", {"tick": k}))
+        F_h = 0.0 if self.k0 is None else float(self.p.operator.force((k - self.k0) * self.dt))
         sigma, changed = self.sched.update(now_ns, self.forecast_oneway_s, link_up, self.observer_ok)
         if changed:
             events.append(("sigma", {"sigma_target": self.sched.target, "reason": changed,
@@ -101,10 +106,10 @@ class MasterCore:
         s = self.rx.step(now_ns, sigma if self.p.sigma_master else 0.0)
         if s.event:
             events.append((s.event, {"side": "master", "peer_seq": s.seq}))
-        if s.safe:
-            self.x, self.xdot, F_m, u = master_free_step(self.x, self.xdot, F_h, self.mc, self.p.plant.b_master)
-        else:
-            self.x, self.xdot, F_m, u = master_step(self.x, self.xdot, F_h, s.wave_used, self.mc)
+        # safe state: the incoming wave is treated as zero, so the port is a damper b: no force from the
+        # (lost) slave is displayed and the device cannot run away under the operator's push
+        self.x, self.xdot, F_m, u = master_step(self.x, self.xdot, F_h, s.wave_used, self.mc)
+        if not s.safe:
             ok = self.observer.update(s.wave_hat, s.wave_used)
             if not ok and self.observer_ok:
                 events.append(("observer", {"added_j": self.observer.added, "received_j": self.observer.received}))

@@ -1,0 +1,224 @@
+"""``teleop master``: the operator-side daemon.
+
+    teleop master --config master.toml [--connect udp/10.0.0.2:7447] [--table table.json] [--duration S]
+
+Wires the monotonic clock, the Zenoh transport, the RTT prober thread + predictor and the MCAP log to
+the sans-I/O :class:`master.core.MasterCore`. SIGINT/SIGTERM stop it cleanly: the slave is told (BYE)
+and the log is closed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common import logschema
+from common.cli import UserError
+from common.config import load_config, to_dict
+from common.daemon import LinkConfig, Loop, RunConfig, default_log_path, emulator, packet_key, session_id
+from common.link import Link
+from common.mcaplog import McapLog
+from common.transport import TransportConfig
+from master.core import MasterCore, MasterParams
+from master.scheduler import SchedulerParams, SigmaScheduler
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """kind: "udp" (our echo, embedded in the slave), "icmp", "inband" (the RTT the packets measure
+    themselves) or "none"; target: slave host for udp/icmp; rate_hz: probes per second; predictor:
+    name from probe.predictors ("adaptive" default, "ar24" the seed's, ...)."""
+
+    kind: str = field(default="inband", metadata={"choices": ("udp", "icmp", "inband", "none")})
+    target: str = ""
+    port: int = 7450
+    rate_hz: float = field(default=20.0, metadata={"min": 0.1, "max": 1000.0})
+    timeout_s: float = 1.0
+    predictor: str = "adaptive"
+    key_file: Path | None = None
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    session: str = "default"
+    table: Path | None = None
+    control: MasterParams = field(default_factory=MasterParams)
+    scheduler: SchedulerParams = field(default_factory=SchedulerParams)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    transport: TransportConfig = field(default_factory=lambda: TransportConfig(listen=("udp/127.0.0.1:7447",)))
+    link: LinkConfig = field(default_factory=LinkConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+
+class ProbeThread:
+    """Runs a prober at ``rate_hz`` in a thread; results land in ``samples`` (t_ns, seq, rtt_ms)."""
+
+    def __init__(self, cfg: ProbeConfig):
+        self.cfg = cfg
+        self.samples: collections.deque = collections.deque(maxlen=10_000)
+        self.stop_event = threading.Event()
+        key = None
+        if cfg.key_file is not None:
+            from common.packet import load_key
+
+            key = load_key(cfg.key_file)
+        try:
+            if cfg.kind == "udp":
+                from probe.udpecho import UdpEchoProber
+
+                self.prober = UdpEchoProber(cfg.target, cfg.port, cfg.timeout_s, key)
+            else:
+                from probe.icmp import IcmpProber
+
+                self.prober = IcmpProber(cfg.target, cfg.timeout_s)
+        except Exception as e:  # noqa: BLE001 -- ProberError and socket errors: a user problem
+            raise UserError(f"probe: {e}") from None
+        self.thread = threading.Thread(target=self._run, name="prober", daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _run(self) -> None:
+        period = 1.0 / self.cfg.rate_hz
+        nxt = time.monotonic()
+        while not self.stop_event.is_set():
+            now = time.monotonic()
+            if now >= nxt:
+                self.prober.send()
+                nxt += period
+                if nxt < now:
+                    nxt = now + period
+            for s in self.prober.poll():
+                self.samples.append((s.sent_ns, s.seq, s.rtt_ms))
+            self.stop_event.wait(min(max(nxt - time.monotonic(), 0.0), 0.005))
+
+    def close(self) -> None:
+        self.stop_event.set()
+        self.thread.join(timeout=2)
+        try:
+            self.prober.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="TOML", help="master config (see deploy/master.toml)")
+    p.add_argument("--session", help="session name (must match the slave's)")
+    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. udp/0.0.0.0:7447")
+    p.add_argument("--connect", action="append", help="Zenoh endpoint of the slave, e.g. udp/10.0.0.2:7447")
+    p.add_argument("--table", help="sigma table JSON from `teleop table`")
+    p.add_argument("--sigma-fixed", type=float, help="use this sigma instead of the table")
+    p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
+    p.add_argument("--probe-target", help="slave host for udp/icmp probes")
+    p.add_argument("--predictor", help="predictor name (default adaptive; ar24 = the seed's)")
+    p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
+    p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
+    p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")
+    p.add_argument("--log", help="MCAP log path")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
+    p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
+
+
+def config_from_args(args: argparse.Namespace) -> MasterConfig:
+    ov = {
+        "session": args.session, "table": args.table, "scheduler.fixed": args.sigma_fixed,
+        "probe.kind": args.probe, "probe.target": args.probe_target, "probe.predictor": args.predictor,
+        "link.key_file": args.key_file, "link.insecure": args.insecure, "link.emulate_delay": args.emulate_delay,
+        "run.log": args.log, "run.duration_s": args.duration, "run.realtime": args.realtime,
+        "transport.listen": args.listen, "transport.connect": args.connect,
+    }
+    cfg = load_config(MasterConfig, args.config, ov)
+    if cfg.session != cfg.transport.session:
+        from dataclasses import replace
+
+        cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
+    return cfg
+
+
+def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
+    table = None
+    if cfg.table is not None:
+        from master.table import SigmaTable, TableError
+
+        try:
+            table = SigmaTable.load(cfg.table)
+        except TableError as e:
+            raise UserError(f"sigma table refused: {e}") from None
+    if table is None and cfg.scheduler.fixed is None:
+        raise UserError("give a sigma table (--table, `teleop table` makes one) or --sigma-fixed")
+    predictor = None
+    if cfg.probe.kind != "none":
+        from probe.predictors import make_predictor
+
+        try:
+            predictor = make_predictor(cfg.probe.predictor)
+        except ValueError as e:
+            raise UserError(f"probe.predictor: {e}") from None
+    import time as _t
+
+    link = Link(session_id(cfg.session), key, "master", insecure=key is None,
+                first_seq=_t.monotonic_ns() // 1000)
+    return MasterCore(cfg.control, link, SigmaScheduler(table, cfg.scheduler), predictor)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.print_config:
+        print(json.dumps(to_dict(cfg), indent=1, default=str))
+        return 0
+    key = packet_key(cfg.link)
+    core = build_core(cfg, key)
+    emu = emulator(cfg.link)
+    log_path = Path(cfg.run.log) if cfg.run.log else default_log_path("master")
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    prober = ProbeThread(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
+    from common.transport import ZenohTransport
+
+    log = McapLog(log_path, profile="waveteleop-master")
+    log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
+    delay_ch = logschema.open_channels(log, ["/master/delay", "/probe/rtt"])
+    last_inband = [None]
+    inband_every = max(1, int(cfg.control.rate_hz / cfg.probe.rate_hz))
+
+    def before_tick(now: int) -> None:
+        fresh = False
+        if prober is not None:
+            while prober.samples:
+                t, seq, rtt = prober.samples.popleft()
+                core.rtt(rtt)
+                log.write(delay_ch["/probe/rtt"], now, (now, seq, rtt))
+                fresh = True
+        elif cfg.probe.kind == "inband" and (now // 1_000_000) % inband_every == 0:
+            r = core.link.last_rtt_ns
+            if r is not None and r != last_inband[0]:
+                last_inband[0] = r
+                core.rtt(r / 1e6)
+                fresh = True
+        if fresh:
+            ib = core.link.last_rtt_ns
+            log.write(delay_ch["/master/delay"], now,
+                      (now, core.last_rtt_ms, ib / 1e6 if ib is not None else math.nan, core.forecast_oneway_s * 1e3,
+                       core.sched.target, core.sigma))
+
+    try:
+        with ZenohTransport(cfg.transport, "master") as tr:
+            if prober is not None:
+                prober.start()
+            loop = Loop("master", core, tr, log, cfg.run, cfg.control.rate_hz, emu, before_tick)
+            res = loop.run()
+    except UserError:
+        raise
+    finally:
+        if prober is not None:
+            prober.close()
+        log.close()
+    print(json.dumps({"role": "master", "log": str(log_path), **res}), file=sys.stderr)
+    return 0
