@@ -1,6 +1,10 @@
-"""``teleop demo``: the quick look. Runs a scenario whose delay steps mid-run and writes plots + JSON.
+"""``teleop demo``: master + slave daemons on this machine, the one-way delay stepping mid-run.
 
-(The daemon pair over Zenoh replaces the simulated loop here once the daemons exist.)
+As root it makes two network namespaces joined by a veth pair and injects the delay on the link
+(netem, or the NFQUEUE fallback); otherwise both daemons run on loopback with the delay emulated
+in-process at each receiver. It builds a sigma table first (a coarse `teleop table`), then writes
+``DIR/master.mcap`` and ``DIR/slave.mcap``, prints the log summaries and the eq. (6)-(7) metrics and
+plots both logs.
 """
 
 from __future__ import annotations
@@ -8,41 +12,62 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from common.channel import ChannelSpec, DelayModel
-from common.sim import default_scenario, simulate
+from common.cli import UserError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=10.0, help="seconds (default 10)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of teleoperation (default 10)")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/demo-<time>)")
+    p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
+                   help="netns (root: real link + injected delay) or local (loopback + emulated delay)")
+    p.add_argument("--delay", type=float, default=20.0, help="one-way delay before the step [ms]")
+    p.add_argument("--step-to", type=float, default=150.0, help="one-way delay after the step [ms]")
+    p.add_argument("--table", help="use this sigma table instead of building one")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
+    from common.cli_log import format_metrics, format_summary, metrics, plot, summarize
+    from common.mcaplog import read_log
+    from common.pair import run_pair
+
     out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
-    half = args.duration / 2
-    delay = DelayModel("steps", mean=0.02, std=0.004, levels=((0.0, 0.02), (half, 0.15)),
-                       label=f"steps:20ms@0s,150ms@{half:g}s,std=4ms")
-    results = {}
-    for sigma in (0.0, 2.0):
-        sc = replace(default_scenario(), m2s=ChannelSpec(delay, loss=0.02), sigma=sigma, duration=args.duration)
-        res, batch = simulate(sc)
-        from master.plots import plot_run
-
-        png = out / f"sim-sigma{sigma:g}.png"
-        plot_run(batch, str(png), title=f"{delay.label}, loss 2 %, sigma {sigma:g}: {res.verdict}")
-        results[f"sigma={sigma:g}"] = {**res.as_dict(), "plot": str(png)}
-    (out / "summary.json").write_text(json.dumps(results, indent=1))
-    if args.json:
-        print(json.dumps(results, indent=1))
+    if args.table:
+        table = Path(args.table)
     else:
-        print(f"simulated teleoperation, delay {delay.label}, 2 % loss, {args.duration:g} s")
-        for k, r in results.items():
-            print(f"  {k:9s} F_err {r['F_err']:.3f} N  xdot_err {r['xdot_err']:.4f} m/s  F_rms {r['F_rms']:.3f} N  "
-                  f"x_s {r['x_s_final']:.4f} m  {r['verdict']}")
-        print(f"plots and summary.json in {out}/")
+        from master.plots import plot_table
+        from master.table import TableSpec, build_table
+
+        t0 = time.monotonic()
+        spec = TableSpec(delays_s=(0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4), seeds=2)
+        tab = build_table(spec, workers=2)
+        table = out / "table.json"
+        tab.save(table)
+        plot_table(tab, str(out / "table.png"))
+        if not args.json:
+            print(f"sigma table ({len(spec.delays_s)} delays x {len(spec.sigmas)} sigmas x {spec.seeds} seeds) "
+                  f"built in {time.monotonic() - t0:.1f} s: sigma-path {list(tab.sigma_path)}")
+    res = run_pair(out, table, args.duration, delay_ms=args.delay, step_to_ms=args.step_to, mode=args.mode)
+    if res.returncodes.get("master") or res.returncodes.get("slave"):
+        raise UserError(f"a daemon failed: {res.returncodes}\n{res.stderr.get('master', '')[-2000:]}\n"
+                        f"{res.stderr.get('slave', '')[-2000:]}")
+    dm, ds = read_log(res.master_log), read_log(res.slave_log)
+    sm, ss, mt = summarize(dm), summarize(ds), metrics(dm, ds)
+    plot(dm, out / "master.png")
+    plot(ds, out / "slave.png")
+    summary = {"mode": res.mode, "out": str(out), "master": sm, "slave": ss, "metrics": mt, "injector": res.injector}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    if args.json:
+        print(json.dumps(summary, indent=1, default=str))
+    else:
+        how = ("two network namespaces, delay injected on the veth link" if res.mode == "netns"
+               else "loopback, delay emulated in-process (run as root for a real netns link)")
+        print(f"demo: {args.duration:g} s, one-way delay {args.delay:g} -> {args.step_to:g} ms, {how}")
+        print(format_summary(sm))
+        print(format_summary(ss))
+        print(format_metrics(mt))
+        print(f"logs, plots and summary.json in {out}/")
     return 0

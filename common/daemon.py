@@ -107,13 +107,14 @@ class Loop:
         old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
         core, tr, log, emu = self.core, self.transport, self.log, self.emu
         every = max(1, self.run_cfg.stats_every)
-        n_ticks = None
-        if self.run_cfg.duration_s is not None:
-            n_ticks = max(1, int(round(self.run_cfg.duration_s * self.ticker.rate_hz)))
+        # stop on the clock, not on a tick count, so missed deadlines show up as missing ticks
+        end_ns = None if self.run_cfg.duration_s is None else time.monotonic_ns() + int(self.run_cfg.duration_s * 1e9)
         log.event(time.monotonic_ns(), "start", role=self.role, realtime=rt, pid=os.getpid())
         now = time.monotonic_ns()
         try:
-            for k, now in self.ticker.ticks(n_ticks):
+            for k, now in self.ticker.ticks():
+                if end_ns is not None and now >= end_ns:
+                    break
                 for d in tr.poll():
                     if emu is None:
                         core.receive(d, now)

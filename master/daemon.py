@@ -121,6 +121,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
     p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
     p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")
+    p.add_argument("--timeout-ms", type=float, help="watchdog: safe state after this long without a valid packet")
     p.add_argument("--log", help="MCAP log path")
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
@@ -132,7 +133,7 @@ def config_from_args(args: argparse.Namespace) -> MasterConfig:
         "session": args.session, "table": args.table, "scheduler.fixed": args.sigma_fixed,
         "probe.kind": args.probe, "probe.target": args.probe_target, "probe.predictor": args.predictor,
         "link.key_file": args.key_file, "link.insecure": args.insecure, "link.emulate_delay": args.emulate_delay,
-        "run.log": args.log, "run.duration_s": args.duration, "run.realtime": args.realtime,
+        "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration, "run.realtime": args.realtime,
         "transport.listen": args.listen, "transport.connect": args.connect,
     }
     cfg = load_config(MasterConfig, args.config, ov)

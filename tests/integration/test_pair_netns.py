@@ -1,0 +1,102 @@
+"""The real daemons in two network namespaces with delay injected on the veth link (probe.netem:
+netem where the kernel has it, else NFQUEUE). Everything asserted is read back from the MCAP logs."""
+
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from common.mcaplog import read_log
+from common.pair import run_pair
+from master.table import SCHEMA_VERSION
+
+pytestmark = [pytest.mark.root, pytest.mark.slow]
+
+SIGMA_HI = 3.0
+
+
+@pytest.fixture
+def table(tmp_path):
+    """A hand-made table: sigma 0 up to 50 ms, SIGMA_HI from 80 to 400 ms (the master must follow it)."""
+    d = [0.01, 0.05, 0.08, 0.12, 0.2, 0.4]
+    grid = [[0.0, 0.0] for _ in d]
+    obj = {"schema_version": SCHEMA_VERSION, "delays_s": d, "sigmas": [0.0, SIGMA_HI], "F_err": grid,
+           "xdot_err": grid, "unstable": [[False, False] for _ in d], "objective": {"name": "force"},
+           "sigma_path": [0.0, 0.0, SIGMA_HI, SIGMA_HI, SIGMA_HI, SIGMA_HI], "scenario": {"test": True}}
+    p = tmp_path / "table.json"
+    p.write_text(json.dumps(obj))
+    return p
+
+
+def _rows(log, topic):
+    return log.channels[topic]
+
+
+def test_delay_step_forecast_sigma_and_timing(tmp_path, table, require):
+    require("iptables", "ip")
+    duration, step_at, settle = 10.0, 4.0, 1.5
+    res = run_pair(tmp_path / "run", table, duration, delay_ms=20, step_to_ms=150, step_at=step_at, settle=settle,
+                   jitter_frac=0.1, mode="netns", extra_master=["--timeout-ms", "300"],
+                   extra_slave=["--timeout-ms", "300"])
+    assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
+    m, s = read_log(res.master_log), read_log(res.slave_log)
+    assert not m.truncated and not s.truncated
+    for log, topic in ((m, "/master/state"), (s, "/slave/state")):
+        st = _rows(log, topic)
+        span = (st["t_ns"][-1] - st["t_ns"][0]) / 1e9
+        assert len(st) - 1 >= 0.99 * 1000 * span, f"{topic}: {len(st)} ticks in {span:.2f} s"
+    st = _rows(m, "/master/state")
+    t0 = st["t_ns"][0]
+    t = (st["t_ns"] - t0) / 1e9
+    step_t = settle + step_at  # when the injector stepped, on the master's clock (within the startup slack)
+    dl = _rows(m, "/master/delay")
+    td = (dl["t_ns"] - t0) / 1e9
+    before = dl["forecast_oneway_ms"][(td > 1.5) & (td < step_t - 0.3)]
+    after = dl["forecast_oneway_ms"][td > step_t + 2.0]
+    assert np.isfinite(before).all() and 14 < np.median(before) < 30, np.median(before)
+    assert 120 < np.median(after) < 185, np.median(after)
+    sig = st["sigma"]
+    assert np.all(sig[(t > 1.0) & (t < step_t - 0.3)] == 0.0)
+    reached = t[(t > step_t) & (sig >= SIGMA_HI - 1e-9)]
+    assert reached.size and reached[0] - step_t < 3.0, "sigma did not follow the table after the step"
+    assert np.all(sig[t > reached[0] + 0.5] == SIGMA_HI)
+    # the slave applies the sigma the packets carry
+    ss = _rows(s, "/slave/state")
+    assert np.max(ss["sigma"]) == SIGMA_HI
+    # stable: bounded forces, no watchdog trip, no observer trip
+    assert np.max(np.abs(st["F"])) < 20 and np.max(np.abs(ss["F"])) < 20
+    kinds = [e["kind"] for e in m.events] + [e["kind"] for e in s.events]
+    assert "safe" not in kinds and "observer" not in kinds, kinds
+    # the injector really delayed the traffic it saw
+    assert all(v.get("delayed", 0) > 5000 or v.get("backend") == "netem" for v in res.injector.values()), res.injector
+
+
+def test_watchdog_fires_when_the_master_is_killed(tmp_path, table, require):
+    require("iptables", "ip")
+    killed = {}
+
+    def kill_master(ctx):
+        time.sleep(2.0)
+        ctx.master.send_signal(signal.SIGKILL)
+        killed["t"] = time.monotonic()
+
+    res = run_pair(tmp_path / "run", table, 6.0, delay_ms=20, step_to_ms=None, jitter_frac=0.1, mode="netns",
+                   during=kill_master)
+    assert res.returncodes["master"] == -signal.SIGKILL and res.returncodes["slave"] == 0, res.stderr
+    s = read_log(res.slave_log)
+    st = s.channels["/slave/state"]
+    safe = st["safe"].astype(bool)
+    seq = st["peer_seq"]
+    live = np.nonzero(~safe)[0]
+    assert live.size > 1000, "teleoperation never ran"
+    first_safe = live[-1] + 1
+    assert first_safe < len(st) and safe[first_safe:].all(), "slave did not stay safe after the master died"
+    # the last tick at which a new master packet was taken
+    last_rx = np.nonzero(np.diff(seq[: first_safe].astype(np.int64)) != 0)[0][-1] + 1
+    gap_ms = (int(st["t_ns"][first_safe]) - int(st["t_ns"][last_rx])) / 1e6
+    assert 100.0 < gap_ms <= 100.0 + 2.0, f"safe state {gap_ms:.2f} ms after the last packet (timeout 100 ms)"
+    assert any(e["kind"] == "safe" for e in s.events)
+    # brought to rest
+    assert abs(st["xdot"][-1]) < 1e-3 and abs(st["F"][-1]) < 0.05
