@@ -5,6 +5,8 @@
    Ratio: highest sustained rate / the 1 kHz the brief asks for.
 2. Injector accuracy: RTT through a requested 20 ms egress delay minus the link's own RTT,
    error p50/p99 vs requested. Ratio: the 1 ms test budget / the p50 error.
+3. TCP bulk throughput (8 MB) through egress+ingress injectors, 5 ms each: re-sending held packets
+   (default) vs accepting them late. Ratio: re-send / accept-late.
 
 Needs root (network namespaces, NFQUEUE); prints a skip line otherwise.
 """
@@ -94,10 +96,48 @@ def main() -> int:
                   f"{late.get('p50', float('nan')):.0f} us p99 {late.get('p99', float('nan')):.0f} us")
             print(f"injector delay error vs requested {want:g} ms: p50 {p50:.3f} ms, p99 {p99:.3f} ms "
                   f"(1 ms budget / p50): {1.0 / max(p50, 1e-3):.1f}x")
+            mb = {}
+            for reinject in (True, False):
+                with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5), reinject=reinject), \
+                        Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5), "ingress"):
+                    mb[reinject] = _tcp_mb_s(lab, 8 << 20)
+            print(f"tcp bulk through 2 x 5 ms injectors: {mb[True]:.1f} MB/s re-sending vs "
+                  f"{mb[False]:.1f} MB/s accepting late: {mb[True] / mb[False]:.1f}x")
         finally:
             srv.terminate()
             srv.wait(5)
     return 0
+
+
+def _tcp_mb_s(lab, size: int) -> float:
+    import socket
+    import threading
+
+    with lab.b.entered():
+        ls = socket.socket()
+        ls.bind((lab.b.addr, 0))
+        ls.listen()
+
+    def sink():
+        c, _ = ls.accept()
+        while c.recv(1 << 16):
+            pass
+        c.sendall(b"k")
+        c.close()
+
+    t = threading.Thread(target=sink, daemon=True)
+    t.start()
+    with lab.a.entered():
+        c = socket.create_connection(ls.getsockname(), timeout=60)
+    t0 = time.monotonic()
+    c.sendall(b"x" * size)
+    c.shutdown(socket.SHUT_WR)
+    c.recv(1)
+    dt = time.monotonic() - t0
+    c.close()
+    t.join(5)
+    ls.close()
+    return size / dt / 1e6
 
 
 if __name__ == "__main__":

@@ -10,12 +10,16 @@ Backends:
   (``POSTROUTING -o dev`` for egress, ``PREROUTING -i dev`` for ingress) to an NFQUEUE; a worker
   subprocess inside the namespace (``netfilterqueue``) holds each packet for its drawn delay and
   then accepts it, drops it (loss) or also re-sends a copy through a raw socket (duplicate, the
-  copy is marked so it skips the queue). Ingress packets are not accepted late but dropped and
-  re-sent through the raw socket at their due time: the kernel timestamps a received packet at
-  the device, before PREROUTING, so an accepted-late packet would look on time to every receiver
-  that reads kernel timestamps (iputils ping, our probers). Re-sent ingress packets arrive via
-  ``lo`` (source and destination addresses unchanged). The worker runs at the lowest real-time
-  priority (SCHED_FIFO 1) when allowed. Packets are released in due-time order, so jitter
+  copy is marked so it skips the queue). By default packets are not accepted late but dropped
+  at once and their bytes re-sent through the (marked) raw socket at the due time:
+  - ingress: the kernel timestamps a received packet at the device, before PREROUTING, so an
+    accepted-late packet would look on time to every receiver that reads kernel timestamps
+    (iputils ping, our probers). Re-sent ingress packets arrive via ``lo`` (addresses unchanged).
+  - egress: a packet held inside the sender's stack still counts against TCP Small Queues, which
+    throttles a TCP sender to a few packets per RTT (measured: 1.1 MB/s at 10 ms RTT, the same
+    trap as netem on the sending host); re-sent, the original is freed at once, as on a real path.
+  ``Injector(..., reinject=False)`` accepts egress packets late instead. The worker runs at the
+  lowest real-time priority (SCHED_FIFO 1) when allowed. Packets are released in due-time order, so jitter
   reorders them as netem does. The worker is driven over a JSON-lines control pipe: ``set``
   changes the delay law while running, ``stats`` reads the counters.
 
@@ -281,7 +285,7 @@ class Injector:
     """
 
     def __init__(self, netns: str | None, dev: str, spec: NetemSpec, direction: str = "egress",
-                 backend: str = "auto", seed: int | None = None):
+                 backend: str = "auto", seed: int | None = None, reinject: bool = True):
         if direction not in DIRECTIONS:
             raise ValueError(f"direction must be egress or ingress, not {direction!r}")
         if backend not in ("auto", "netem", "nfqueue"):
@@ -290,6 +294,9 @@ class Injector:
         self.requested_backend = backend
         self.backend: str | None = None
         self.seed = seed
+        # nfqueue: re-send held packets through a raw socket (True) or accept them late (False, egress
+        # only; ingress always re-sends). See the module docstring for why re-sending is the default.
+        self.reinject = reinject or direction == "ingress"
         self._proc: subprocess.Popen | None = None
         self._remove: list[list[str]] = []
         self._lock = threading.Lock()
@@ -342,7 +349,7 @@ class Injector:
                    "from probe.netem import worker_main; worker_main()",
                    str(queue), json.dumps(self.spec.to_json()),
                    str(self.seed if self.seed is not None else -1),
-                   "1" if self.direction == "ingress" else "0"]
+                   "1" if self.reinject else "0"]
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True, bufsize=1)
             hello = self._readline(proc, 10.0)

@@ -390,7 +390,7 @@ def test_tcp_through_egress_and_ingress_injectors(lab):
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
-    data = os.urandom(256 * 1024)
+    data = os.urandom(2 * 1024 * 1024)
     with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5, jitter_ms=1), seed=7) as eg, \
             Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5, jitter_ms=1), "ingress", seed=8) as ing:
         with lab.a.entered():
@@ -407,6 +407,9 @@ def test_tcp_through_egress_and_ingress_injectors(lab):
     assert digest == hashlib.sha256(data).digest() and got == [b"done"]
     assert se["delayed"] > 100 and si["delayed"] > 50 and si["reinject_errors"] == 0
     assert elapsed > 0.010  # at least one 10 ms round trip: the delay really applied
+    # re-sent (not accepted-late) egress packets do not stall TCP Small Queues: accept-late managed
+    # ~1 MB/s here, re-sending ~35 MB/s
+    assert len(data) / elapsed > 4e6, len(data) / elapsed
 
 
 @pytest.mark.root
