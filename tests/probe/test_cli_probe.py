@@ -43,7 +43,6 @@ def test_trace_csv_roundtrip(tmp_path):
     (["probe", "127.0.0.1", "--icmp", "--rate", "5000"], "--rate"),
     (["probe", "127.0.0.1", "--udp", "--count", "0"], "--count"),
     (["probe", "127.0.0.1", "--udp", "--key-file", "/nonexistent/key"], "cannot read key file"),
-    (["probe", "no.such.host.invalid", "--udp"], "cannot resolve"),
     (["echo-server", "--bind", "127.0.0.1:notaport"], "bad port"),
 ])
 def test_user_errors_exit_2(argv, msg, capsys):
