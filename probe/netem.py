@@ -49,8 +49,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, replace
-from pathlib import Path
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -747,6 +746,3 @@ def _tune_latency() -> None:
     except OSError:
         pass
 
-
-def spec_from_trace_path(path: str | Path, **kw) -> NetemSpec:
-    return replace(NetemSpec(**kw), trace=str(path))
