@@ -339,7 +339,7 @@ def test_clear_removes_leftovers_of_a_killed_worker(lab):
 @pytest.mark.root
 def test_cli_netem_runs_and_clears(lab):
     cmd = [TELEOP, "netem", "--netns", lab.a.ns, "--dev", lab.a.dev,
-           "--delay", "30ms", "--duration", "2.5", "--json"]
+           "--delay", "30ms", "--duration", "2", "--json"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for _ in range(100):  # wait until the rule is in
