@@ -5,11 +5,12 @@ sans-I/O core (master.core / slave.core). No control logic lives here."""
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from common import logschema
@@ -35,7 +36,8 @@ class LinkConfig:
 @dataclass(frozen=True)
 class RunConfig:
     """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
-    realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick."""
+    realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick;
+    switch_interval_us: the interpreter's GIL switch interval while the loop runs."""
 
     log: Path | None = None
     duration_s: float | None = None
@@ -44,6 +46,7 @@ class RunConfig:
     cpu: int | None = None
     spin_us: int = 250
     stats_every: int = 100
+    switch_interval_us: float = field(default=100.0, metadata={"min": 10.0})
 
 
 def session_id(name: str) -> int:
@@ -90,6 +93,7 @@ class Loop:
         self.ch = logschema.open_channels(log, [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS])
         self.state_ch = self.ch[f"/{role}/state"]
         self.peer_seen_gone = False
+        self.announced = False
         self.reason = "running"
 
     def stop(self, reason: str = "stopped") -> None:
@@ -104,6 +108,11 @@ class Loop:
         if self.run_cfg.realtime or self.run_cfg.cpu is not None:
             rt = try_realtime(self.run_cfg.rt_priority if self.run_cfg.realtime else 0,
                               {self.run_cfg.cpu} if self.run_cfg.cpu is not None else None)
+        # The logger and prober threads share the GIL with this loop. With the default 5 ms switch interval
+        # a woken loop can wait up to 5 ms for a thread that holds the GIL: measured 600+ missed ticks in
+        # 6 s with SCHED_FIFO. 100 us bounds that wait below the spin margin.
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.run_cfg.switch_interval_us * 1e-6)
         old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
         core, tr, log, emu = self.core, self.transport, self.log, self.emu
         every = max(1, self.run_cfg.stats_every)
@@ -137,6 +146,11 @@ class Loop:
                 log.write(self.state_ch, now, out.state)
                 for kind, fields in out.events:
                     log.event(now, kind, **fields)
+                    if kind == "resume" and not self.announced:
+                        # one machine-readable line for supervisors (and common.pair) that teleoperation is up
+                        print(json.dumps({"event": "link_up", "role": self.role, "t_ns": now}), file=sys.stderr,
+                              flush=True)
+                        self.announced = True
                 if k % every == every - 1:
                     self._stats(now)
             if self.reason == "running":
@@ -149,11 +163,16 @@ class Loop:
                 print(f"{self.role}: could not send bye: {e}", file=sys.stderr)
             self._stats(now)
             st = self.ticker.stats().as_dict()
-            log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=core.link.counters.as_dict())
+            cpu = os.times()
+            self.cpu = {"user_s": cpu.user, "system_s": cpu.system,
+                        "cpu_fraction": (cpu.user + cpu.system) / max(st["elapsed_s"], 1e-9)}
+            log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=core.link.counters.as_dict(),
+                      cpu=self.cpu)
             for s, h in old.items():
                 signal.signal(s, h)
+            sys.setswitchinterval(old_switch)
         return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": core.link.counters.as_dict(),
-                "realtime": rt}
+                "realtime": rt, "cpu": self.cpu}
 
     def _stats(self, now: int) -> None:
         self.log.write(self.ch[logschema.LOOP_TIMING], now, logschema.timing_row(now, self.ticker.stats()))

@@ -15,6 +15,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -30,6 +31,11 @@ class PairResult:
     returncodes: dict = field(default_factory=dict)
     injector: dict = field(default_factory=dict)
     stderr: dict = field(default_factory=dict)
+    t_up_ns: int | None = None
+    link_up: dict = field(default_factory=dict)
+
+
+RT = [] if os.environ.get("WAVETELEOP_NO_RT") else ["--realtime"]
 
 
 def netns_possible() -> tuple[bool, str]:
@@ -51,14 +57,22 @@ def write_key(path: Path) -> Path:
     return path
 
 
+def _reader(stream, role: str, sink: list, up: dict) -> None:
+    for line in stream:
+        sink.append(line)
+        if line.startswith('{"event": "link_up"'):
+            up.setdefault(role, time.monotonic())
+
+
 def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0, step_to_ms: float | None = 150.0,
              step_at: float | None = None, jitter_frac: float = 0.1, loss: float = 0.0, mode: str = "auto",
              extra_master: list[str] | None = None, extra_slave: list[str] | None = None,
-             during=None, settle: float = 1.5) -> PairResult:
-    """Run both daemons for ``duration`` s of teleoperation with the one-way delay stepping from
-    ``delay_ms`` to ``step_to_ms`` at ``step_at`` (default: half-way). ``during(ctx)`` is called once
-    both run (tests kill or partition there); ``ctx`` has ``master``, ``slave`` (Popen), ``lab``,
-    ``injectors``."""
+             during=None, startup_timeout: float = 30.0) -> PairResult:
+    """Run both daemons until ``duration`` s after teleoperation started (both daemons reported their
+    link up), with the one-way delay stepping from ``delay_ms`` to ``step_to_ms`` at ``step_at`` s after
+    that (default: half-way). ``during(ctx)`` is called once the link is up (tests kill or partition
+    there); ``ctx`` has ``master``, ``slave`` (Popen), ``lab``, ``injectors``, ``t_up`` (monotonic s).
+    The result's ``t_up_ns`` is the link-up moment on the monotonic clock (comparable with log stamps)."""
     out.mkdir(parents=True, exist_ok=True)
     ok, why = netns_possible()
     if mode == "auto":
@@ -69,17 +83,19 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
     mlog, slog = out / "master.mcap", out / "slave.mcap"
     step_at = duration / 2 if step_at is None else step_at
     base = teleop_cmd()
-    total = duration + settle
-    m_args = ["master", "--table", str(table), "--key-file", str(key), "--log", str(mlog), "--duration", f"{total:g}",
+    # the daemons' own limit is only a backstop: the run is ended by SIGTERM below
+    limit = f"{duration + startup_timeout + 30:g}"
+    m_args = ["master", "--table", str(table), "--key-file", str(key), "--log", str(mlog), "--duration", limit,
               *(extra_master or [])]
-    s_args = ["slave", "--key-file", str(key), "--log", str(slog), "--duration", f"{total + 0.5:g}",
-              *(extra_slave or [])]
+    s_args = ["slave", "--key-file", str(key), "--log", str(slog), "--duration", limit, *(extra_slave or [])]
     res = PairResult(mode, out, mlog, slog)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
+    up: dict = {}
+    lines: dict = {"master": [], "slave": []}
     with ExitStack() as stack:
         ctx = type("Ctx", (), {})()
-        ctx.lab, ctx.injectors = None, []
+        ctx.lab, ctx.injectors, ctx.t_up = None, [], None
         if mode == "netns":
             from probe.netem import Injector, NetemSpec
             from probe.netns import NetnsLab
@@ -88,63 +104,75 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
             ctx.lab = lab
             spec = NetemSpec(delay_ms=delay_ms, jitter_ms=jitter_frac * delay_ms, loss=loss)
             # one injector per direction: egress of each end of the veth
-            for host in (lab.a, lab.b):
-                inj = Injector(host.ns, host.dev, spec, "egress", seed=hash(host.ns) & 0xFFFF)
+            for i, host in enumerate((lab.a, lab.b)):
+                inj = Injector(host.ns, host.dev, spec, "egress", seed=1234 + i)
                 stack.enter_context(inj)
                 ctx.injectors.append(inj)
             port = 7447
-            s_args += ["--listen", f"udp/{lab.b.addr}:{port}", "--echo-bind", f"{lab.b.addr}:7450"]
-            m_args += ["--connect", f"udp/{lab.b.addr}:{port}", "--probe", "udp", "--probe-target", lab.b.addr]
-            slave = subprocess.Popen(["ip", "netns", "exec", lab.b.ns, *base, *s_args],
-                                     env=env, stderr=subprocess.PIPE, text=True)
-            time.sleep(0.3)
-            master = subprocess.Popen(["ip", "netns", "exec", lab.a.ns, *base, *m_args],
-                                      env=env, stderr=subprocess.PIPE, text=True)
+            # root here: real-time scheduling measurably holds the 1 kHz deadlines on 2 shared cores
+            s_args += [*RT, "--listen", f"udp/{lab.b.addr}:{port}", "--echo-bind", f"{lab.b.addr}:7450"]
+            m_args += [*RT, "--connect", f"udp/{lab.b.addr}:{port}", "--probe", "udp", "--probe-target",
+                       lab.b.addr]
+            s_cmd = ["ip", "netns", "exec", lab.b.ns, *base, *s_args]
+            m_cmd = ["ip", "netns", "exec", lab.a.ns, *base, *m_args]
         else:
             port = 17000 + secrets.randbelow(20000)
-            def spec_str(d):
-                return f"normal:{d:g}ms,{jitter_frac * d:g}ms"
             if step_to_ms is not None:
-                emu = (f"steps:{delay_ms:g}ms@0s,{step_to_ms:g}ms@{step_at + settle:g}s,"
-                       f"std={jitter_frac * delay_ms:g}ms")
+                emu = f"steps:{delay_ms:g}ms@0s,{step_to_ms:g}ms@{step_at:g}s,std={jitter_frac * delay_ms:g}ms"
             else:
-                emu = spec_str(delay_ms)
+                emu = f"normal:{delay_ms:g}ms,{jitter_frac * delay_ms:g}ms"
             s_args += ["--listen", f"udp/127.0.0.1:{port}", "--echo-bind", "", "--emulate-delay", emu]
             m_args += ["--connect", f"udp/127.0.0.1:{port}", "--listen", f"udp/127.0.0.1:{port + 1}",
                        "--probe", "inband", "--emulate-delay", emu]
-            slave = subprocess.Popen(base + s_args, env=env, stderr=subprocess.PIPE, text=True)
-            time.sleep(0.3)
-            master = subprocess.Popen(base + m_args, env=env, stderr=subprocess.PIPE, text=True)
+            s_cmd, m_cmd = [*base, *s_args], [*base, *m_args]
+        slave = subprocess.Popen(s_cmd, env=env, stderr=subprocess.PIPE, text=True)
+        master = subprocess.Popen(m_cmd, env=env, stderr=subprocess.PIPE, text=True)
         ctx.master, ctx.slave = master, slave
+        readers = [threading.Thread(target=_reader, args=(p.stderr, r, lines[r], up), daemon=True)
+                   for r, p in (("master", master), ("slave", slave))]
+        for t in readers:
+            t.start()
         try:
-            t0 = time.monotonic()
-            stepped = mode != "netns" or step_to_ms is None
-            called = during is None
-            while master.poll() is None or slave.poll() is None:
-                el = time.monotonic() - t0
-                if not stepped and el >= step_at + settle:
-                    from probe.netem import NetemSpec
-
-                    for inj in ctx.injectors:
-                        inj.set(NetemSpec(delay_ms=step_to_ms, jitter_ms=jitter_frac * step_to_ms, loss=loss))
-                    stepped = True
-                if not called and el >= settle:
-                    during(ctx)
-                    called = True
-                if el > total + 30:
-                    for p in (master, slave):
-                        if p.poll() is None:
-                            p.send_signal(signal.SIGTERM)
+            t_start = time.monotonic()
+            while len(up) < 2:
+                if master.poll() is not None or slave.poll() is not None:
                     break
-                time.sleep(0.02)
+                if time.monotonic() - t_start > startup_timeout:
+                    break
+                time.sleep(0.01)
+            if len(up) == 2:
+                t_up = max(up.values())
+                ctx.t_up = t_up
+                res.t_up_ns = time.monotonic_ns() - int((time.monotonic() - t_up) * 1e9)
+                if during is not None:
+                    during(ctx)
+                stepped = mode != "netns" or step_to_ms is None
+                while time.monotonic() - t_up < duration:
+                    if not stepped and time.monotonic() - t_up >= step_at:
+                        from probe.netem import NetemSpec
+
+                        for inj in ctx.injectors:
+                            inj.set(NetemSpec(delay_ms=step_to_ms, jitter_ms=jitter_frac * step_to_ms, loss=loss))
+                        stepped = True
+                    if master.poll() is not None and slave.poll() is not None:
+                        break
+                    time.sleep(0.005)
+            else:
+                res.t_up_ns = None
+            for p in (master, slave):
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
             for name, p in (("master", master), ("slave", slave)):
                 try:
-                    _, err = p.communicate(timeout=15)
+                    p.wait(timeout=15)
                 except subprocess.TimeoutExpired:
                     p.kill()
-                    _, err = p.communicate()
+                    p.wait()
                 res.returncodes[name] = p.returncode
-                res.stderr[name] = err
+            for t in readers:
+                t.join(timeout=5)
+            res.stderr = {r: "".join(v) for r, v in lines.items()}
+            res.link_up = dict(up)
             res.injector = {f"{i}": inj.stats() for i, inj in enumerate(ctx.injectors)}
         finally:
             for p in (master, slave):

@@ -125,6 +125,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log", help="MCAP log path")
     p.add_argument("--duration", type=float, help="stop after S seconds")
     p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
+    p.add_argument("--spin-us", type=int, help="busy-wait this long before each tick (default 250)")
     p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
 
 
@@ -133,7 +134,7 @@ def config_from_args(args: argparse.Namespace) -> MasterConfig:
         "session": args.session, "table": args.table, "scheduler.fixed": args.sigma_fixed,
         "probe.kind": args.probe, "probe.target": args.probe_target, "probe.predictor": args.predictor,
         "link.key_file": args.key_file, "link.insecure": args.insecure, "link.emulate_delay": args.emulate_delay,
-        "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration, "run.realtime": args.realtime,
+        "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
         "transport.listen": args.listen, "transport.connect": args.connect,
     }
     cfg = load_config(MasterConfig, args.config, ov)

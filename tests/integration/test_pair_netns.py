@@ -36,32 +36,33 @@ def _rows(log, topic):
 
 def test_delay_step_forecast_sigma_and_timing(tmp_path, table, require):
     require("iptables", "ip")
-    duration, step_at, settle = 10.0, 4.0, 1.5
-    res = run_pair(tmp_path / "run", table, duration, delay_ms=20, step_to_ms=150, step_at=step_at, settle=settle,
-                   jitter_frac=0.1, mode="netns", extra_master=["--timeout-ms", "300"],
-                   extra_slave=["--timeout-ms", "300"])
+    duration, step_at = 10.0, 4.0
+    res = run_pair(tmp_path / "run", table, duration, delay_ms=20, step_to_ms=150, step_at=step_at, jitter_frac=0.1,
+                   mode="netns", extra_master=["--timeout-ms", "300"], extra_slave=["--timeout-ms", "300"])
     assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
+    assert res.t_up_ns is not None, res.stderr
     m, s = read_log(res.master_log), read_log(res.slave_log)
     assert not m.truncated and not s.truncated
+    up = res.t_up_ns
     for log, topic in ((m, "/master/state"), (s, "/slave/state")):
         st = _rows(log, topic)
-        span = (st["t_ns"][-1] - st["t_ns"][0]) / 1e9
-        assert len(st) - 1 >= 0.99 * 1000 * span, f"{topic}: {len(st)} ticks in {span:.2f} s"
+        sel = st["t_ns"] >= up
+        span = (st["t_ns"][sel][-1] - st["t_ns"][sel][0]) / 1e9
+        assert span > duration - 0.5
+        assert sel.sum() - 1 >= 0.99 * 1000 * span, f"{topic}: {sel.sum()} ticks in {span:.2f} s"
     st = _rows(m, "/master/state")
-    t0 = st["t_ns"][0]
-    t = (st["t_ns"] - t0) / 1e9
-    step_t = settle + step_at  # when the injector stepped, on the master's clock (within the startup slack)
+    t = (st["t_ns"].astype(np.int64) - up) / 1e9
     dl = _rows(m, "/master/delay")
-    td = (dl["t_ns"] - t0) / 1e9
-    before = dl["forecast_oneway_ms"][(td > 1.5) & (td < step_t - 0.3)]
-    after = dl["forecast_oneway_ms"][td > step_t + 2.0]
+    td = (dl["t_ns"].astype(np.int64) - up) / 1e9
+    before = dl["forecast_oneway_ms"][(td > 1.0) & (td < step_at - 0.3)]
+    after = dl["forecast_oneway_ms"][td > step_at + 2.0]
     assert np.isfinite(before).all() and 14 < np.median(before) < 30, np.median(before)
     assert 120 < np.median(after) < 185, np.median(after)
     sig = st["sigma"]
-    assert np.all(sig[(t > 1.0) & (t < step_t - 0.3)] == 0.0)
-    reached = t[(t > step_t) & (sig >= SIGMA_HI - 1e-9)]
-    assert reached.size and reached[0] - step_t < 3.0, "sigma did not follow the table after the step"
-    assert np.all(sig[t > reached[0] + 0.5] == SIGMA_HI)
+    assert np.all(sig[(t > 1.0) & (t < step_at - 0.3)] == 0.0)
+    reached = t[(t > step_at) & (sig >= SIGMA_HI - 1e-9)]
+    assert reached.size and reached[0] - step_at < 3.0, "sigma did not follow the table after the step"
+    assert np.all(sig[(t > reached[0] + 0.5) & (t < duration)] == SIGMA_HI)
     # the slave applies the sigma the packets carry
     ss = _rows(s, "/slave/state")
     assert np.max(ss["sigma"]) == SIGMA_HI
@@ -75,14 +76,12 @@ def test_delay_step_forecast_sigma_and_timing(tmp_path, table, require):
 
 def test_watchdog_fires_when_the_master_is_killed(tmp_path, table, require):
     require("iptables", "ip")
-    killed = {}
 
     def kill_master(ctx):
         time.sleep(2.0)
         ctx.master.send_signal(signal.SIGKILL)
-        killed["t"] = time.monotonic()
 
-    res = run_pair(tmp_path / "run", table, 6.0, delay_ms=20, step_to_ms=None, jitter_frac=0.1, mode="netns",
+    res = run_pair(tmp_path / "run", table, 5.0, delay_ms=20, step_to_ms=None, jitter_frac=0.1, mode="netns",
                    during=kill_master)
     assert res.returncodes["master"] == -signal.SIGKILL and res.returncodes["slave"] == 0, res.stderr
     s = read_log(res.slave_log)

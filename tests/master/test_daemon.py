@@ -53,7 +53,7 @@ def test_missing_key_is_refused(tmp_path, capsys, monkeypatch):
 @pytest.mark.slow
 def test_loopback_pair_runs_and_logs(tmp_path):
     table = ROOT / "docs/table-default.json"
-    res = run_pair(tmp_path / "run", table, 4.0, delay_ms=30, step_to_ms=None, mode="local", settle=1.0)
+    res = run_pair(tmp_path / "run", table, 4.0, delay_ms=30, step_to_ms=None, mode="local")
     assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
     m, s = read_log(res.master_log), read_log(res.slave_log)
     ms, ss = m.channels["/master/state"], s.channels["/slave/state"]
