@@ -357,10 +357,12 @@ class AdaptiveSpec:
 
     The error of each candidate is an exponentially weighted mean with the given ``halflife``
     (in samples); candidates are names from the registry. Before a candidate is ready it is not
-    eligible, so the adaptive predictor is ready after one sample (``last`` is always a candidate).
+    eligible; the adaptive predictor is ready as soon as one candidate is (moving-median: 1 sample).
     """
 
-    candidates: tuple[str, ...] = ("last", "moving-median", "ar24", "ar-diff")
+    # Chosen on the real traces (README): with "last" among them the RMSE was the worst of all
+    # (8.84 ms pooled: it follows every spike); with ar24 added nothing changed but the cost.
+    candidates: tuple[str, ...] = ("moving-median", "ar-diff")
     halflife: float = 8.0
 
     def __post_init__(self) -> None:
@@ -418,7 +420,8 @@ _REGISTRY: dict[str, tuple[type, Any]] = {
     "srtt": (SRTT, SRTTSpec(k=0.0)),
     "srtt+4var": (SRTT, SRTTSpec(k=4.0)),
     "ar24": (RollingAR, RollingARSpec(order=24, window=256, refit_every=1)),
-    "ar-diff": (RollingAR, RollingARSpec(order=8, window=256, refit_every=1, diff=True)),
+    # No mean on the differences: a drift term has no business in an RTT model (measured: 0.5 % better).
+    "ar-diff": (RollingAR, RollingARSpec(order=8, window=256, refit_every=1, diff=True, demean=False)),
     "adaptive": (Adaptive, AdaptiveSpec()),
 }
 
