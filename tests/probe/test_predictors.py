@@ -112,3 +112,35 @@ def test_factory_rejects_unknown_names_and_parameters():
     with pytest.raises(ValueError, match="window"):
         make_predictor("ar24", window=10)
     assert make_predictor("ar24", order=4, refit_every=8).spec.order == 4
+
+
+def test_rolling_ar_equals_a_fresh_fit_on_its_window():
+    from probe.ar import ARSpec
+
+    rng = np.random.default_rng(4)
+    x = 100 + lfilter([1.0], [1.0, -0.5, 0.2], rng.normal(size=700))
+    p = make_predictor("ar24")
+    for v in x:
+        p.update(v)
+    win = x[-256:]
+    fit = ARSpec(24).fit(win)
+    np.testing.assert_allclose(p.coef, fit.coef, atol=1e-10)
+    for h in (1, 3):
+        assert p.forecast(h) == pytest.approx(fit.forecast(win, h)[-1], abs=1e-9)
+    d = make_predictor("ar-diff")
+    for v in x:
+        d.update(v)
+    dfit = ARSpec(8, demean=False).fit(np.diff(win))
+    np.testing.assert_allclose(d.coef, dfit.coef, atol=1e-10)
+    assert d.forecast(2) == pytest.approx(x[-1] + dfit.forecast(np.diff(win), 2).sum(), abs=1e-9)
+
+
+def test_spec_validation():
+    bads = ({"order": 0}, {"refit_every": 0}, {"outliers": "drop"}, {"clip_mads": -1}, {"min_samples": 3})
+    for bad in bads:
+        with pytest.raises(ValueError):
+            make_predictor("ar24", **bad)
+    with pytest.raises(ValueError):
+        make_predictor("adaptive", candidates=("adaptive",))
+    with pytest.raises(ValueError):
+        make_predictor("moving-mean", statistic="mode")
