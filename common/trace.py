@@ -234,7 +234,7 @@ def load_trace(path: str | Path, interval_s: float | None = None) -> Trace:
     """
     p = Path(path)
     try:
-        text = p.read_bytes().decode("utf-8")
+        text = p.read_bytes().decode("utf-8-sig")  # tolerate a BOM from spreadsheet exports
     except OSError as e:
         raise TraceError(f"{p}: {e.strerror or e}") from None
     except UnicodeDecodeError as e:

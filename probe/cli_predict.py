@@ -100,14 +100,12 @@ def run(args: argparse.Namespace) -> int:
                 seed = next(p for p in preds if p.name == "ar24")
                 # Fig. 2: the AR(24) coefficients of each fitting window (one every W/4 samples).
                 stride = max(seed.spec.window // 4, 1)
-                orig = seed._refit
 
-                def refit_hook(orig=orig, seed=seed, stride=stride, coefs=coefs):
-                    orig()
-                    if seed.refits % stride == 1 or stride == 1:
-                        coefs.append(np.array(seed.coef))
+                def keep(p, stride=stride, coefs=coefs) -> None:
+                    if (p.refits - 1) % stride == 0:
+                        coefs.append(np.array(p.coef))
 
-                seed._refit = refit_hook
+                seed.on_refit = keep
             scores, fc, mask = evaluate(tr.rtt_ms, preds, args.horizon)
             result["traces"][path] = {
                 "samples": int(mask.sum()),

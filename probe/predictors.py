@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -252,6 +253,8 @@ class RollingAR(Predictor):
         self._rev = np.zeros(spec.order)
         self._mean = 0.0
         self._work = np.empty(w)
+        # Called with the predictor after every accepted refit (the CLI collects Fig. 2 from it).
+        self.on_refit: Callable[[RollingAR], None] | None = None
 
     @property
     def ready(self) -> bool:
@@ -297,6 +300,8 @@ class RollingAR(Predictor):
                 return
         self.coef, self.sigma2, self._mean = a, sigma2, mean
         self._rev = a[::-1].copy()
+        if self.on_refit is not None:
+            self.on_refit(self)
 
     def _hold(self, x: np.ndarray) -> np.ndarray:
         """``x`` with outliers replaced by the value before them (the window median for the first).

@@ -143,3 +143,29 @@ def test_parser_raises_only_trace_error_on_random_text(text):
         except TraceError:
             continue
         assert len(tr.t_s) == len(tr.rtt_ms) > 0
+
+
+@pytest.mark.parametrize("stamps", [True, False])
+def test_real_iputils_ping_on_loopback(tmp_path, require, stamps):
+    import subprocess
+
+    require("ping")
+    cmd = ["ping", "-n", "-c", "4", "-i", "0.2", "-W", "1", "127.0.0.1"]
+    if stamps:
+        cmd.insert(1, "-D")
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=10)
+    if run.returncode != 0:
+        pytest.skip(f"ping on loopback not permitted here: {run.stderr.strip()}")
+    f = tmp_path / "ping.txt"
+    f.write_text(run.stdout)
+    tr = load_trace(f)
+    assert len(tr) == 4 and tr.loss_fraction == 0.0
+    assert np.all(tr.rtt_ms < 50)
+    # 3 intervals of 0.2 s: from the stamps, or from the statistics line's total time.
+    assert tr.t_s[-1] == pytest.approx(0.6, abs=0.15)
+
+
+def test_bom_is_tolerated(tmp_path):
+    f = tmp_path / "bom.csv"
+    f.write_bytes(b"\xef\xbb\xbft_s,rtt_ms\n0,1.5\n")
+    assert load_trace(f).rtt_ms.tolist() == [1.5]

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.signal import lfilter
 
 from probe.predictors import DEFAULT_PREDICTOR, PREDICTOR_NAMES, make_predictor
@@ -144,3 +146,20 @@ def test_spec_validation():
         make_predictor("adaptive", candidates=("adaptive",))
     with pytest.raises(ValueError):
         make_predictor("moving-mean", statistic="mode")
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.one_of(st.sampled_from([math.nan, math.inf, -math.inf, -1.0, 0.0]),
+                          st.floats(0.0, 1e6)), min_size=1, max_size=120))
+def test_predictors_survive_arbitrary_input(values):
+    # Any mix of losses, negatives, zeros and values up to 1000 s: no exception, and a ready
+    # predictor gives a finite forecast.
+    for name in PREDICTOR_NAMES:
+        small = {"order": 4, "window": 40} if name in ("ar24", "ar-diff") else {}
+        p = make_predictor(name, **small)
+        for v in values:
+            p.update(v)
+        for h in (1, 3):
+            f = p.forecast(h)
+            assert math.isfinite(f) if p.ready else math.isnan(f)
+        p.forecast_upper(0.9)
