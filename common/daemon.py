@@ -37,7 +37,8 @@ class LinkConfig:
 class RunConfig:
     """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
     realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick;
-    switch_interval_us: the interpreter's GIL switch interval while the loop runs."""
+    switch_interval_us: the interpreter's GIL switch interval while the loop runs; max_catch_up: missed
+    deadlines run back to back (up to this many) so the simulated plants keep wall-clock time."""
 
     log: Path | None = None
     duration_s: float | None = None
@@ -47,6 +48,7 @@ class RunConfig:
     spin_us: int = 250
     stats_every: int = 100
     switch_interval_us: float = field(default=100.0, metadata={"min": 10.0})
+    max_catch_up: int = field(default=20, metadata={"min": 0})
 
 
 def session_id(name: str) -> int:
@@ -89,7 +91,7 @@ class Loop:
         self.role, self.core, self.transport, self.log, self.run_cfg = role, core, transport, log, run
         self.emu = emu
         self.before_tick = before_tick
-        self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000)
+        self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000, max_catch_up=run.max_catch_up)
         self.ch = logschema.open_channels(log, [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS])
         self.state_ch = self.ch[f"/{role}/state"]
         self.peer_seen_gone = False

@@ -35,7 +35,8 @@ SCHEMAS: dict[str, tuple[str, list[tuple[str, str]]]] = {
     "/probe/rtt": ("waveteleop/msg/ProbeRtt", [("t_ns", "uint64"), ("seq", "uint64"), ("rtt_ms", "float64")]),
     "/loop/timing": ("waveteleop/msg/LoopTiming", [
         ("t_ns", "uint64"), ("ticks", "uint64"), ("overruns", "uint64"),
-        ("p50_us", "float64"), ("p99_us", "float64"), ("max_us", "float64"), ("mean_us", "float64")]),
+        ("p50_us", "float64"), ("p99_us", "float64"), ("max_us", "float64"), ("mean_us", "float64"),
+        ("late", "uint64")]),
     "/net/counters": ("waveteleop/msg/NetCounters", [
         ("t_ns", "uint64"), ("rx_ok", "uint64"), ("tx", "uint64"),
         ("length", "uint64"), ("magic", "uint64"), ("version", "uint64"), ("reserved", "uint64"),
@@ -78,4 +79,4 @@ def counters_row(t_ns: int, counters: dict[str, int], log_dropped: int = 0) -> t
 def timing_row(t_ns: int, stats) -> tuple:
     """A ``/loop/timing`` row from ``rtloop.Ticker.stats()`` (a ``LoopStats``)."""
     return row(LOOP_TIMING, t_ns=t_ns, ticks=stats.ticks, overruns=stats.overruns, p50_us=stats.p50_us,
-               p99_us=stats.p99_us, max_us=stats.max_us, mean_us=stats.mean_us)
+               p99_us=stats.p99_us, max_us=stats.max_us, mean_us=stats.mean_us, late=stats.late)

@@ -67,11 +67,15 @@ def _reader(stream, role: str, sink: list, up: dict) -> None:
 def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0, step_to_ms: float | None = 150.0,
              step_at: float | None = None, jitter_frac: float = 0.1, loss: float = 0.0, mode: str = "auto",
              extra_master: list[str] | None = None, extra_slave: list[str] | None = None,
-             during=None, startup_timeout: float = 30.0) -> PairResult:
+             during=None, startup_timeout: float = 30.0, spec=None, attacker: bool = False,
+             emulate: str | None = None) -> PairResult:
     """Run both daemons until ``duration`` s after teleoperation started (both daemons reported their
     link up), with the one-way delay stepping from ``delay_ms`` to ``step_to_ms`` at ``step_at`` s after
     that (default: half-way). ``during(ctx)`` is called once the link is up (tests kill or partition
     there); ``ctx`` has ``master``, ``slave`` (Popen), ``lab``, ``injectors``, ``t_up`` (monotonic s).
+    ``spec`` (a probe.netem.NetemSpec, e.g. with ``trace=``) replaces delay_ms/jitter/loss on the netns
+    link; ``emulate`` (a delay spec string such as ``trace:FILE.csv``) does so in local mode.
+    ``attacker`` adds a third namespace ``ctx.lab.c`` linked to the slave's host.
     The result's ``t_up_ns`` is the link-up moment on the monotonic clock (comparable with log stamps)."""
     out.mkdir(parents=True, exist_ok=True)
     ok, why = netns_possible()
@@ -100,9 +104,10 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
             from probe.netem import Injector, NetemSpec
             from probe.netns import NetnsLab
 
-            lab = stack.enter_context(NetnsLab())
+            lab = stack.enter_context(NetnsLab(attacker=attacker))
             ctx.lab = lab
-            spec = NetemSpec(delay_ms=delay_ms, jitter_ms=jitter_frac * delay_ms, loss=loss)
+            if spec is None:
+                spec = NetemSpec(delay_ms=delay_ms, jitter_ms=jitter_frac * delay_ms, loss=loss)
             # one injector per direction: egress of each end of the veth
             for i, host in enumerate((lab.a, lab.b)):
                 inj = Injector(host.ns, host.dev, spec, "egress", seed=1234 + i)
@@ -117,7 +122,9 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
             m_cmd = ["ip", "netns", "exec", lab.a.ns, *base, *m_args]
         else:
             port = 17000 + secrets.randbelow(20000)
-            if step_to_ms is not None:
+            if emulate is not None:
+                emu = emulate
+            elif step_to_ms is not None:
                 emu = f"steps:{delay_ms:g}ms@0s,{step_to_ms:g}ms@{step_at:g}s,std={jitter_frac * delay_ms:g}ms"
             else:
                 emu = f"normal:{delay_ms:g}ms,{jitter_frac * delay_ms:g}ms"

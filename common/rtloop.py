@@ -7,6 +7,9 @@ the kernel's sleep wake-up jitter (~50-100 us here) would otherwise be the perio
 Overruns: when the work of one tick runs past the *next* tick's whole period, the missed deadlines are
 skipped (not run back to back) and counted in ``overruns``; the yielded tick number is the deadline's
 index, so a gap in tick numbers is a missed tick and ``tick * period`` stays the true schedule time.
+With ``max_catch_up = N > 0`` a loop up to N periods behind runs the missed deadlines back to back
+instead (counted in ``late``), and only skips beyond that: a simulated plant that integrates one fixed
+step per tick then keeps its time equal to wall time through the millisecond stalls a shared VM has.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ class LoopStats:
     max_us: float
     mean_us: float
     elapsed_s: float
+    late: int = 0  # ticks run a period or more after their deadline (catch-up)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -61,7 +65,8 @@ class Ticker:
     """
 
     def __init__(self, rate_hz: float = 1000.0, spin_ns: int = 250_000,
-                 clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep):
+                 clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
+                 max_catch_up: int = 0):
         if not rate_hz > 0:
             raise ValueError("rate_hz must be > 0")
         self.rate_hz = float(rate_hz)
@@ -71,6 +76,8 @@ class Ticker:
         self.t0_ns: int | None = None
         self.ticks_run = 0
         self.overruns = 0
+        self.late = 0
+        self.max_catch_up = int(max_catch_up)
         self._hist = [0] * _NBINS
         self._max_ns = 0
         self._sum_ns = 0
@@ -98,6 +105,8 @@ class Ticker:
             while now < deadline:
                 now = clock()
             late = now - deadline
+            if late >= period:
+                self.late += 1
             self._hist[_bin(late // 1000)] += 1
             self._sum_ns += late
             if late > self._max_ns:
@@ -106,9 +115,10 @@ class Ticker:
             done += 1
             self._last_ns = now
             yield k, now
-            # Skip deadlines already a full period behind us instead of bursting through them.
+            # Skip deadlines already a full period behind us instead of bursting through them
+            # (beyond max_catch_up of them, when catching up).
             behind = (clock() - t0) // period
-            nk = max(k + 1, behind)
+            nk = max(k + 1, behind) if behind - k > self.max_catch_up else k + 1
             self.overruns += nk - (k + 1)
             k = nk
 
@@ -129,11 +139,11 @@ class Ticker:
         n = self.ticks_run
         el = 0.0 if self.t0_ns is None else (self._last_ns - self.t0_ns) / 1e9
         return LoopStats(self.rate_hz, n, self.overruns, self.percentile_us(0.5), self.percentile_us(0.99),
-                         self._max_ns / 1000, (self._sum_ns / n / 1000) if n else float("nan"), el)
+                         self._max_ns / 1000, (self._sum_ns / n / 1000) if n else float("nan"), el, self.late)
 
     def reset_stats(self) -> None:
         """Zero the accounting (e.g. after start-up), keeping the schedule."""
-        self.ticks_run = self.overruns = self._max_ns = self._sum_ns = 0
+        self.ticks_run = self.overruns = self.late = self._max_ns = self._sum_ns = 0
         self._hist = [0] * _NBINS
 
 

@@ -113,6 +113,9 @@ def build_zenoh_config(cfg: TransportConfig):
         put("listen/endpoints", [], force=True)  # do not open the default tcp/[::]:0 listener
     if cfg.connect:
         put("connect/endpoints", list(cfg.connect), force=True)
+    # Zenoh's default reconnect back-off grows to many seconds: a daemon started before its peer (or a
+    # peer restarted after a crash) would wait that long. Retry every 100 ms .. 1 s instead.
+    put("connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
     tls = {}
     if cfg.tls_ca is not None:
         tls["root_ca_certificate"] = str(cfg.tls_ca)

@@ -48,7 +48,7 @@ def make_logs(tmp_path):
                 peer_send_ns=(5_000 * MS + j * MS) if j >= 0 else 0, xdot=xd_s, F=f_slave(i),
                 has_peer=int(j >= 0)))
             if i % 100 == 99:
-                ml.write(mch["/loop/timing"], tm, (tm, i + 1, 2, 12.0, 80.0, 300.0, 15.0))
+                ml.write(mch["/loop/timing"], tm, (tm, i + 1, 2, 12.0, 80.0, 300.0, 15.0, 0))
                 ml.write(mch["/net/counters"], tm, logschema.counters_row(
                     tm, {"ok": i - 10, "tx": i + 1, "bad_tag": 3, "stale": 1}))
                 ml.write(mch["/master/delay"], tm, (tm, 19.0, 20.0, 9.5, 1.0, 0.9))
