@@ -1,7 +1,7 @@
 """The master's control core, sans-I/O: datagrams and RTT samples in, datagrams and log rows out.
 
-Per tick (paper Fig. 1, operator side): operator force (its time origin is the moment the link first comes up: the operator starts once
-teleoperation is established) -> master plant -> wave port (eq. 1) with the
+Per tick (paper Fig. 1, operator side): operator force (its time origin is the moment the link first
+comes up: the operator starts once teleoperation is established) -> master plant -> wave port (eq. 1) with the
 incoming v corrected by eq. (5); u and its running integral go out in the packet together with the sigma
 in force, which the scheduler picks from the table for the forecast delay. The daemon owns the clock,
 the Zenoh session, the prober thread and the log; it calls :meth:`MasterCore.receive`,

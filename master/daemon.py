@@ -134,7 +134,8 @@ def config_from_args(args: argparse.Namespace) -> MasterConfig:
         "session": args.session, "table": args.table, "scheduler.fixed": args.sigma_fixed,
         "probe.kind": args.probe, "probe.target": args.probe_target, "probe.predictor": args.predictor,
         "link.key_file": args.key_file, "link.insecure": args.insecure, "link.emulate_delay": args.emulate_delay,
-        "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
+        "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration,
+        "run.realtime": args.realtime, "run.spin_us": args.spin_us,
         "transport.listen": args.listen, "transport.connect": args.connect,
     }
     cfg = load_config(MasterConfig, args.config, ov)

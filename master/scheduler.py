@@ -36,7 +36,8 @@ class SigmaScheduler:
         self._last_ns: int | None = None
         self._hold_until = -1
 
-    def update(self, now_ns: int, forecast_oneway_s: float, link_up: bool, observer_ok: bool) -> tuple[float, str | None]:
+    def update(self, now_ns: int, forecast_oneway_s: float, link_up: bool,
+               observer_ok: bool) -> tuple[float, str | None]:
         if not observer_ok:
             self._hold_until = now_ns + int(self.p.holdoff_s * 1e9)
         if not link_up:

@@ -65,7 +65,8 @@ def config_from_args(args: argparse.Namespace) -> SlaveConfig:
     ov = {"session": args.session, "echo.bind": args.echo_bind, "link.key_file": args.key_file,
           "link.insecure": args.insecure, "link.emulate_delay": args.emulate_delay,
           "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration,
-          "run.realtime": args.realtime, "run.spin_us": args.spin_us, "transport.listen": args.listen, "transport.connect": args.connect}
+          "run.realtime": args.realtime, "run.spin_us": args.spin_us, "transport.listen": args.listen,
+          "transport.connect": args.connect}
     cfg = load_config(SlaveConfig, args.config, ov)
     if cfg.session != cfg.transport.session:
         cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))

@@ -83,7 +83,8 @@ def test_watchdog_safe_state_and_resume_without_energy_jump():
 
 def test_bye_puts_the_peer_in_safe_state_at_once():
     sc = default_scenario()
-    m = MasterCore(MasterParams(), Link(7, None, "master", insecure=True), SigmaScheduler(None, SchedulerParams(fixed=0)))
+    m = MasterCore(MasterParams(), Link(7, None, "master", insecure=True),
+                   SigmaScheduler(None, SchedulerParams(fixed=0)))
     s = SlaveCore(SlaveParams(plant=sc.plant, wall=sc.wall), Link(7, None, "slave", insecure=True))
     for k in range(50):
         s.receive(m.tick(k, k * 1_000_000).datagram, k * 1_000_000 + 1)

@@ -39,7 +39,8 @@ def test_bad_master_config_is_refused_naming_the_key(tmp_path, capsys, text, mat
 def test_bad_table_is_refused_at_start(tmp_path, capsys):
     t = tmp_path / "t.json"
     t.write_text(json.dumps({"schema_version": 1, "delays_s": [0.1], "sigmas": [0.0]}))
-    assert main(["master", "--insecure", "--table", str(t), "--duration", "0.1", "--log", str(tmp_path / "m.mcap")]) == 2
+    log = str(tmp_path / "m.mcap")
+    assert main(["master", "--insecure", "--table", str(t), "--duration", "0.1", "--log", log]) == 2
     assert "sigma table refused" in capsys.readouterr().err and "missing key" in capsys.readouterr().err + \
         "missing key"
 
