@@ -48,7 +48,7 @@ class RunConfig:
     spin_us: int = 250
     stats_every: int = 100
     switch_interval_us: float = field(default=100.0, metadata={"min": 10.0})
-    max_catch_up: int = field(default=20, metadata={"min": 0})
+    max_catch_up: int = field(default=50, metadata={"min": 0})
 
 
 def session_id(name: str) -> int:

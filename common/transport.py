@@ -54,6 +54,11 @@ class TransportConfig:
     tls_key: Path | None = None
     tls_ca: Path | None = None  # CA that signed the peer's certificate
     mtls: bool = False  # require and present client certificates
+    # Pair every udp/ endpoint with a tcp/ one on the same host:port: Zenoh then keeps two links per
+    # peer and routes by reliability -- declarations (subscriptions, liveliness) over TCP, our
+    # best-effort samples over UDP. On a udp/-only link a lost or reordered declaration is never
+    # repeated, and the peer never learns of the subscriber (seen under injected jitter).
+    tcp_control: bool = True
 
     def __post_init__(self):
         if not self.session or any(c in self.session for c in "/*$?#"):
@@ -75,6 +80,17 @@ def key_exprs(session: str) -> dict[str, str]:
     base = f"teleop/{session}"
     return {"m2s": f"{base}/m2s", "s2m": f"{base}/s2m", "alive/master": f"{base}/alive/master",
             "alive/slave": f"{base}/alive/slave"}
+
+
+def with_tcp_control(endpoints: tuple[str, ...], cfg: TransportConfig) -> list[str]:
+    """``udp/H:P`` -> ``[tcp/H:P?rel=1, udp/H:P?rel=0]`` when ``cfg.tcp_control`` (see TransportConfig)."""
+    out: list[str] = []
+    for ep in endpoints:
+        if cfg.tcp_control and ep.startswith("udp/") and "?" not in ep and "#" not in ep:
+            out += [f"tcp/{ep[4:]}?rel=1", f"{ep}?rel=0"]
+        else:
+            out.append(ep)
+    return out
 
 
 def build_zenoh_config(cfg: TransportConfig):
@@ -107,12 +123,15 @@ def build_zenoh_config(cfg: TransportConfig):
     put("transport/link/tx/lease", cfg.lease_ms)
     put("transport/link/tx/keep_alive", cfg.keep_alive)
     put("transport/link/tx/queue/size/real_time", cfg.rt_queue)
+    listen, connect = with_tcp_control(cfg.listen, cfg), with_tcp_control(cfg.connect, cfg)
+    if cfg.tcp_control and any("?rel=" in e for e in (*listen, *connect)):
+        put("transport/unicast/max_links", 2)
     if cfg.listen:
-        put("listen/endpoints", list(cfg.listen), force=True)
+        put("listen/endpoints", listen, force=True)
     elif c.get_json("listen/endpoints") == default.get_json("listen/endpoints"):
         put("listen/endpoints", [], force=True)  # do not open the default tcp/[::]:0 listener
     if cfg.connect:
-        put("connect/endpoints", list(cfg.connect), force=True)
+        put("connect/endpoints", connect, force=True)
     # Zenoh's default reconnect back-off grows to many seconds: a daemon started before its peer (or a
     # peer restarted after a crash) would wait that long. Retry every 100 ms .. 1 s instead.
     put("connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
@@ -163,7 +182,8 @@ class ZenohTransport:
         try:
             self._pub = self.session.declare_publisher(
                 self.tx_key, priority=zenoh.Priority.REAL_TIME,
-                congestion_control=zenoh.CongestionControl.DROP, express=True)
+                congestion_control=zenoh.CongestionControl.DROP, express=True,
+                reliability=zenoh.Reliability.BEST_EFFORT)
             self._sub = self.session.declare_subscriber(self.rx_key, zenoh.handlers.RingChannel(cfg.ring))
             self._token = self.session.liveliness().declare_token(self.alive_key)
             self._live = self.session.liveliness().declare_subscriber(

@@ -118,7 +118,8 @@ def test_user_config_precedence(tmp_path):
     assert json.loads(c.get_json("transport/link/tx/queue/size/real_time")) == 16  # ours fills the gap
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
     c2 = build_zenoh_config(TransportConfig(session="p", zenoh_config=zf, listen=("udp/127.0.0.1:9",)))
-    assert json.loads(c2.get_json("listen/endpoints")) == ["udp/127.0.0.1:9"]  # explicit flag wins
+    # explicit flag wins (a udp/ endpoint gets its tcp/ control sibling, see TransportConfig.tcp_control)
+    assert json.loads(c2.get_json("listen/endpoints")) == ["tcp/127.0.0.1:9?rel=1", "udp/127.0.0.1:9?rel=0"]
     c3 = build_zenoh_config(TransportConfig(session="p"))
     assert json.loads(c3.get_json("listen/endpoints")) == []  # no surprise default listener
     assert json.loads(c3.get_json("mode")) == "peer"
