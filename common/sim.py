@@ -45,6 +45,11 @@ class Scenario:
     defaults to the m2s spec, with its own random stream). reconstruction: "hold" (newest packet held,
     plus eq. 5) or "integral" (eq. 4 passive reconstruction from the transmitted integral and energy,
     noise margin ``eps``). duration/dt in s. seed: channel randomness.
+    sigma_schedule: sigma scheduled over time, ((t_s, sigma), ...) steps with increasing t_s: sigma
+    is in force from its t_s until the next step; before the first step (or with no schedule) it is
+    ``sigma``. It is computed before the run from delay measurements only (master.experiment), never
+    from the loop state, so it can be applied to a whole batch; ``sigma_master`` applies as for
+    ``sigma``.
     """
 
     b: float = 10.0
@@ -60,6 +65,7 @@ class Scenario:
     seed: int = 0
     reconstruction: str = "hold"
     eps: float = 1e-9
+    sigma_schedule: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if not (self.b > 0 and math.isfinite(self.b)):
@@ -70,6 +76,27 @@ class Scenario:
             raise ValueError("dt and duration must be > 0 s (and duration/dt < 1e8)")
         if self.reconstruction not in ("hold", "integral"):
             raise ValueError("reconstruction must be 'hold' or 'integral'")
+        if self.sigma_schedule:
+            try:
+                sched = np.asarray(self.sigma_schedule, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError("sigma_schedule must be ((t_s, sigma), ...)") from None
+            if sched.ndim != 2 or sched.shape[1] != 2:
+                raise ValueError("sigma_schedule must be ((t_s, sigma), ...)")
+            if not np.all(np.isfinite(sched)) or np.any(sched[:, 1] < 0):
+                raise ValueError("sigma_schedule: times and sigmas must be finite, sigmas >= 0 (1/s)")
+            if np.any(np.diff(sched[:, 0]) <= 0):
+                raise ValueError("sigma_schedule: times must be strictly increasing")
+
+    def sigma_at(self, t: np.ndarray) -> np.ndarray:
+        """Sigma in force at times ``t`` (s): the schedule's step-hold, ``sigma`` before it."""
+        t = np.asarray(t, dtype=float)
+        if not self.sigma_schedule:
+            return np.full(t.shape, self.sigma)
+        sched = np.asarray(self.sigma_schedule, dtype=float)
+        # a step at t_s is in force from the tick whose time is t_s on (tolerance for k*dt rounding)
+        i = np.searchsorted(sched[:, 0], t + 1e-12, side="right") - 1
+        return np.where(i < 0, self.sigma, sched[np.maximum(i, 0), 1])
 
     @property
     def steps(self) -> int:
@@ -123,7 +150,7 @@ class BatchResult:
 
 
 _SERIES = ("F_h", "F_m", "F_s", "F_env", "xdot_m", "xdot_s", "x_m", "x_s", "u_m", "v_s",
-           "delta_u", "delta_v", "energy", "delay_m2s", "delay_s2m")
+           "delta_u", "delta_v", "energy", "sigma", "delay_m2s", "delay_s2m")
 
 
 def simulate(sc: Scenario, record: bool = True, bounds: StabilityBounds | None = None) -> tuple[RunResult, BatchResult]:
@@ -153,6 +180,12 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
     b = arr(lambda s: s.b)
     sig_s = arr(lambda s: s.sigma)
     sig_m = arr(lambda s: s.sigma if s.sigma_master else 0.0)
+    # Scheduled sigma: (n, C) tables built only when some configuration has a schedule, so plain
+    # sweeps keep their constant gains (and their exact arithmetic).
+    scheduled = any(s.sigma_schedule for s in scs)
+    if scheduled:
+        sig_s_tab = np.stack([s.sigma_at(t) for s in scs], axis=1)
+        sig_m_tab = sig_s_tab * arr(lambda s: 1.0 if s.sigma_master else 0.0)
     mm, cm, km = arr(lambda s: s.plant.m_master), arr(lambda s: s.plant.b_master), arr(lambda s: s.plant.k_master)
     ms, cs = arr(lambda s: s.plant.m_slave), arr(lambda s: s.plant.b_slave)
     kp, kd = arr(lambda s: s.plant.kp), arr(lambda s: s.plant.kd)
@@ -221,6 +254,8 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
 
     for j in range(n):
         w = j % L
+        if scheduled:
+            sig_s, sig_m = sig_s_tab[j], sig_m_tab[j]
         ks = held_s2m[j]
         km_ = held_m2s[j]
         # --- master tick: v from the newest slave packet, eq. (5), plant, send u ---
@@ -285,7 +320,7 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
         if record:
             for k, val in (("F_h", F_hj), ("F_m", F_m), ("F_s", F_s), ("F_env", F_env), ("xdot_m", xd_m),
                            ("xdot_s", xd_s), ("x_m", x_m), ("x_s", x_s), ("u_m", u_m), ("v_s", v_s),
-                           ("delta_u", du), ("delta_v", dv), ("energy", E_ch)):
+                           ("delta_u", du), ("delta_v", dv), ("energy", E_ch), ("sigma", sig_s)):
                 ser[k][j] = val
         if progress is not None and j % 500 == 499:
             progress(500 * C)
