@@ -78,6 +78,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="loss/probe randomness (default 0)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
                    help="online: netns (root) or local (loopback, emulated delay); default auto")
+    p.add_argument("--plot", metavar="PNG", help="where to draw the figure (default OUT/experiment.png)")
     p.add_argument("--no-plot", action="store_true", help="no PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -154,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     (out / "results.md").write_text(md)
     (out / "results.json").write_text(json.dumps(result, indent=1, default=_json_default))
     if not args.no_plot:
-        plot(result, replays, off, out / "experiment.png")
+        plot(result, replays, off, Path(args.plot) if args.plot else out / "experiment.png")
     if args.json:
         print(json.dumps(result, indent=1, default=_json_default))
     else:
@@ -221,16 +222,18 @@ def _one_online(d: Path, csv: Path, rp, cond: str, best_fixed: float, mode: str,
     from probe.netem import NetemSpec
 
     spec = NetemSpec(trace=str(csv), loss=args.loss)
+    # Until both daemons report the link up the link holds the replay's first sample; then the
+    # replay starts from its beginning, so it begins with teleoperation as it does offline at t = 0
+    # (the operator starts at the master's first packet, a few ms before that).
+    lead_in = NetemSpec(delay_ms=float(rp.oneway_s[0] * 1e3), loss=args.loss)
 
-    def restart_trace_clock(ctx) -> None:
-        # the injectors started their trace clock when they came up; restart it at link-up so the
-        # replay begins with teleoperation, as it does offline at t = 0
+    def start_replay(ctx) -> None:
         for inj in ctx.injectors:
             inj.set(spec)
 
-    res = run_pair(d, Path(args.table), args.duration, mode=mode, step_to_ms=None, spec=spec,
+    res = run_pair(d, Path(args.table), args.duration, mode=mode, step_to_ms=None, spec=lead_in,
                    emulate=f"trace:{csv},step={rp.step_s}s", extra_master=master_args(cond, best_fixed),
-                   during=restart_trace_clock if mode == "netns" else None)
+                   during=start_replay if mode == "netns" else None)
     m: dict = {"ok": False, "returncodes": res.returncodes, "injector": res.injector}
     if res.t_up_ns is None:
         m["error"] = "link never came up: " + " | ".join(v[-300:] for v in res.stderr.values())

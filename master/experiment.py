@@ -269,10 +269,10 @@ def _run_metrics(res, i: int, sigma_mean: float) -> dict:
             "sigma_mean": sigma_mean}
 
 
-def run_offline(table: SigmaTable, replays: list[Replay], p: ExperimentParams = ExperimentParams(),
-                progress=None) -> dict:
-    """All traces x (every grid sigma + the two schedules) in one simulator batch. Every condition of
-    a trace shares its ChannelSpec and seed, so it sees the same packets (delays and losses)."""
+def offline_scenarios(table: SigmaTable, replays: list[Replay], p: ExperimentParams) -> tuple[list, list, dict]:
+    """Per trace: one scenario per grid sigma and one per schedule, all with the trace's ChannelSpec
+    and seed, so every condition of a trace sees the same packets (delays and losses). Returns
+    (scenarios, keys (trace, condition), schedules)."""
     base = replace(p.base, duration=p.duration_s)
     scs, keys, schedules = [], [], {}
     for rp in replays:
@@ -286,8 +286,15 @@ def run_offline(table: SigmaTable, replays: list[Replay], p: ExperimentParams = 
             schedules[(rp.name, cond)] = sch
             scs.append(replace(base, m2s=ch, s2m=None, sigma=0.0, sigma_schedule=sch, seed=p.seed))
             keys.append((rp.name, cond))
+    return scs, keys, schedules
+
+
+def run_offline(table: SigmaTable, replays: list[Replay], p: ExperimentParams = ExperimentParams(),
+                progress=None) -> dict:
+    """All traces x (every grid sigma + the two schedules) in one simulator batch."""
+    scs, keys, schedules = offline_scenarios(table, replays, p)
     res = simulate_batch(scs, record=False, progress=progress)
-    t = np.arange(base.steps) * base.dt
+    t = np.arange(scs[0].steps) * scs[0].dt
     runs: dict = {}
     for i, (name, key) in enumerate(keys):
         sm = float(np.mean(scs[i].sigma_at(t)))
