@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
               "best_fixed_sigma": off["best_fixed_sigma"], "best_fixed_costs": off["best_fixed_costs"],
               "replays": {r.name: replay_info(r) for r in replays},
               "offline": {"conditions": summarise(table, off_pt), "per_trace": off_pt,
-                          "seconds": time.monotonic() - t0}}
+                          "schedules": off["schedules"], "seconds": time.monotonic() - t0}}
     if args.offline:
         result["conditions"], result["per_trace"] = result["offline"]["conditions"], off_pt
         result["mode"] = "offline"
@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     (out / "results.md").write_text(md)
     (out / "results.json").write_text(json.dumps(result, indent=1, default=_json_default))
     if not args.no_plot:
-        plot(result, replays, off, Path(args.plot) if args.plot else out / "experiment.png")
+        plot(result, replays, Path(args.plot) if args.plot else out / "experiment.png")
     if args.json:
         print(json.dumps(result, indent=1, default=_json_default))
     else:
@@ -265,6 +265,10 @@ def _one_online(d: Path, csv: Path, rp, cond: str, best_fixed: float, mode: str,
               "sigma_mean": float(np.mean(ms["sigma"][win])) if win.any() else math.nan,
               "sigma_max": float(np.max(ms["sigma"][win])) if win.any() else math.nan,
               "master_ticks": int(win.sum()), "logs": [str(res.master_log), str(res.slave_log)]})
+    # sigma in force at the master, every 50 ms of the window (for the figure)
+    tw = (ms["t_ns"][win].astype(np.int64) - res.t_up_ns) / 1e9
+    sw = ms["sigma"][win]
+    m["sigma_series"] = [[round(float(a), 3), float(b)] for a, b in zip(tw[::50], sw[::50])]
     return m
 
 
@@ -327,29 +331,36 @@ def markdown(r: dict) -> str:
                    f"Pairwise (costs within {rk['tolerance'] * 100:g} % tie): "
                    f"{'agree' if rk['agree'] else 'DISAGREE'}; "
                    f"opposite: {rk['disagreeing_pairs'] or 'none'}; "
-                   f"tied in one mode only: {rk['tied_in_one'] or 'none'}.")
+                   f"tied in one mode only: {rk['tied_in_one'] or 'none'}; "
+                   f"ordered the same way in both: {rk['ordered_in_both'] or 'none'}"
+                   + (" (so the agreement is vacuous)." if not rk["ordered_in_both"] else "."))
     return "\n".join(out) + "\n"
 
 
-def plot(r: dict, replays, off: dict, path: Path) -> None:
+def plot(r: dict, replays, path: Path) -> None:
+    """Errors and cost per condition (offline and online), and the first trace's delay and sigma(t)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     modes = [k for k in ("offline", "online") if k in r]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4.4))
     x = np.arange(len(CONDITIONS))
     w = 0.8 / len(modes)
     for i, mkey in enumerate(modes):
         conds = r[mkey]["conditions"]
-        for ax, k in ((axes[0], "F_rms"), (axes[1], "xdot_rms")):
+        for ax, k in ((axes[0], "F_rms"), (axes[1], "xdot_rms"), (axes[2], "cost")):
             ax.bar(x + i * w, [conds[c][k] for c in CONDITIONS], w, label=mkey)
-    for ax, title in ((axes[0], "F_rms (N), mean over traces"), (axes[1], "ẋ_rms (m/s), mean over traces")):
+    for ax, title in ((axes[0], "F_rms (N), mean over traces"), (axes[1], "ẋ_rms (m/s), mean over traces"),
+                      (axes[2], "cost vs σ = 0 (table objective), mean")):
         ax.set_xticks(x + w * (len(modes) - 1) / 2, [LABELS[c] for c in CONDITIONS], rotation=15, fontsize=8)
-        ax.set_title(title)
-        ax.legend()
-    ax = axes[2]
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=8)
+    lo = min(r[k]["conditions"][c]["cost"] for k in modes for c in CONDITIONS)
+    hi = max(r[k]["conditions"][c]["cost"] for k in modes for c in CONDITIONS)
+    axes[2].set_ylim(max(0.0, lo - 0.1), hi + 0.05)
+    ax = axes[3]
     rp = replays[0]
     t = np.arange(rp.oneway_s.size) * rp.step_s
     ax.step(t, rp.oneway_s * 1e3, where="post", color="k", label=f"T = RTT/2 ({rp.name})")
@@ -357,15 +368,22 @@ def plot(r: dict, replays, off: dict, path: Path) -> None:
     ax.set_ylabel("one-way delay (ms)")
     ax.set_xlim(0, r["duration_s"])
     ax2 = ax.twinx()
+    top = r["best_fixed_sigma"]
     for cond, style in (("scheduled_ar24", "--"), ("scheduled_default", ":")):
-        sch = off["schedules"].get(f"{rp.name}/{cond}", [])
+        sch = r["offline"]["schedules"].get(f"{rp.name}/{cond}", [])
         ts = [0.0] + [a for a, _ in sch] + [r["duration_s"]]
         ss = [0.0] + [b for _, b in sch] + [sch[-1][1] if sch else 0.0]
         ax2.step(ts, ss, where="post", ls=style, label=f"σ offline, {cond}")
+        top = max(top, max(ss))
+        if "online" in r:
+            ser = r["online"]["per_trace"][rp.name][cond].get("sigma_series") or []
+            if ser:
+                ax2.plot([a for a, _ in ser], [b for _, b in ser], lw=0.8, alpha=0.7, label=f"σ online, {cond}")
+                top = max(top, max(b for _, b in ser))
     ax2.axhline(r["best_fixed_sigma"], color="g", lw=0.8, label="best fixed σ")
     ax2.set_ylabel("σ (1/s)")
-    ax2.set_ylim(bottom=-0.1)
-    ax.set_title("delay replay and scheduled σ")
+    ax2.set_ylim(-0.05 * max(top, 1.0), 1.1 * max(top, 1.0))
+    ax.set_title("delay replay and scheduled σ", fontsize=10)
     ax2.legend(fontsize=7, loc="upper right")
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()

@@ -216,7 +216,8 @@ def ranking(conditions: dict[str, dict]) -> list[str]:
 def compare_rankings(a: dict[str, dict], b: dict[str, dict], tol: float = 0.02) -> dict:
     """Pairwise order of mean cost in two result sets. A pair counts as ordered in a set only if the
     costs differ by more than ``tol`` (relative) or the unstable counts differ; ``disagree`` lists
-    the pairs ordered oppositely, ``tied`` those tied in one set and ordered in the other."""
+    the pairs ordered oppositely, ``tied_in_one`` those tied in one set and ordered in the other,
+    ``ordered_in_both`` the agreeing pairs that are not ties (if empty, agreement says nothing)."""
     def order(m, x, y):
         if m[x]["unstable"] != m[y]["unstable"]:
             return -1 if m[x]["unstable"] < m[y]["unstable"] else 1
@@ -242,7 +243,9 @@ def compare_rankings(a: dict[str, dict], b: dict[str, dict], tol: float = 0.02) 
             out += (" = " if order(m, x, y) == 0 else " > ") + y
         return out
 
-    return {"agree": not disagree, "tolerance": tol, "agreeing_pairs": agree, "tied_in_one": tied,
+    both = [p for p in agree if order(a, *p) != 0]
+    return {"agree": not disagree, "tolerance": tol, "agreeing_pairs": agree, "ordered_in_both": both,
+            "tied_in_one": tied,
             "disagreeing_pairs": disagree, "ranking_a": ranking(a), "ranking_b": ranking(b),
             "ranking_a_text": text(a), "ranking_b_text": text(b)}
 
