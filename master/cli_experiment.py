@@ -76,6 +76,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rtt-scale", type=float, default=1.0,
                    help="multiply every RTT by this (a synthetic longer path; default 1 = as measured)")
     p.add_argument("--seed", type=int, default=0, help="loss/probe randomness (default 0)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="online: run every condition this many times (means reported, spread in cost_runs)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
                    help="online: netns (root) or local (loopback, emulated delay); default auto")
     p.add_argument("--plot", metavar="PNG", help="where to draw the figure (default OUT/experiment.png)")
@@ -100,6 +102,8 @@ def _step(args) -> float | None:
 def run(args: argparse.Namespace) -> int:
     if not (0 <= args.loss < 1):
         raise UserError("--loss must be in [0, 1)")
+    if not (1 <= args.repeat <= 20):
+        raise UserError("--repeat must be in 1..20")
     if not (0 < args.duration <= 3600):
         raise UserError("--duration must be in (0, 3600] s")
     try:
@@ -150,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
                             "mode": on["mode"], "note": on["note"], "seconds": time.monotonic() - t1}
         result["conditions"], result["per_trace"] = result["online"]["conditions"], on["per_trace"]
         result["mode"] = on["mode"]
+        result["repeat"] = on["repeat"]
         result["rankings"] = compare_rankings(result["offline"]["conditions"], result["online"]["conditions"])
     md = markdown(result)
     (out / "results.md").write_text(md)
@@ -199,22 +204,45 @@ def run_online(args, table: SigmaTable, replays, best_fixed: float, out: Path, o
         note = (f"local ({why or 'requested'}): both daemons on loopback, trace delay emulated in-process at "
                 "each receiver, no loss injected, predictor fed by in-band RTT")
     print(f"online mode: {note}", file=sys.stderr)
-    per_trace: dict = {}
-    jobs = [(rp, c) for rp in replays for c in CONDITIONS]
+    runs: dict = {}
+    k = args.repeat
+    # repeat-major order, so slow drifts of the machine's load spread over all conditions
+    jobs = [(i, rp, c) for i in range(k) for rp in replays for c in CONDITIONS]
     with Progress(len(jobs), "online", enabled=False if args.no_progress else None) as bar:
-        for rp, cond in jobs:
-            d = out / "runs" / rp.name / cond
+        for i, rp, cond in jobs:
+            d = out / "runs" / rp.name / cond / (f"rep{i}" if k > 1 else "")
             d.mkdir(parents=True, exist_ok=True)
             csv = rp.write_csv(d / "replay.csv")
             m = _one_online(d, csv, rp, cond, best_fixed, mode, args, read_log, run_pair)
-            per_trace.setdefault(rp.name, {})[cond] = m
+            runs.setdefault(rp.name, {}).setdefault(cond, []).append(m)
             bar.update(1)
-    for conds in per_trace.values():
+    per_trace = {name: {c: merge_runs(rs) for c, rs in conds.items()} for name, conds in runs.items()}
+    for name, conds in per_trace.items():
         ref = conds["sigma0"]
-        for m in conds.values():
-            m["cost"] = (cost(table, m["F_rms"], m["xdot_rms"], m["F_err"], m["xdot_err"], ref)
-                         if m.get("ok") and ref.get("ok") else math.nan)
-    return {"mode": mode, "note": note, "per_trace": per_trace}
+        for c, m in conds.items():
+            ok = m.get("ok") and ref.get("ok")
+            m["cost"] = cost(table, m["F_rms"], m["xdot_rms"], m["F_err"], m["xdot_err"], ref) if ok else math.nan
+            # each run against the mean sigma0 run: the run-to-run spread of the cost
+            m["cost_runs"] = [cost(table, r["F_rms"], r["xdot_rms"], r["F_err"], r["xdot_err"], ref)
+                              for r in runs[name][c] if r.get("ok")] if ref.get("ok") else []
+    return {"mode": mode, "note": note, "per_trace": per_trace, "repeat": k}
+
+
+def merge_runs(rs: list[dict]) -> dict:
+    """Repeats of one condition: numbers averaged over the runs that worked, ``unstable`` counts
+    unstable runs (a run that failed counts as unstable), the single runs kept under ``runs``."""
+    good = [r for r in rs if r.get("ok")]
+    if len(rs) == 1:
+        m = dict(rs[0])
+        m["unstable"] = int(bool(m["unstable"]))
+        m["runs"] = 1
+        return m
+    m = {"ok": bool(good), "runs": len(rs), "unstable": sum(int(bool(r["unstable"])) for r in rs)}
+    for key in ("F_err", "xdot_err", "F_rms", "xdot_rms", "energy_generated", "sigma_mean", "sigma_max"):
+        m[key] = float(np.mean([r[key] for r in good])) if good else math.nan
+    m["sigma_series"] = good[0].get("sigma_series", []) if good else []
+    m["single_runs"] = [{k: v for k, v in r.items() if k != "sigma_series"} for r in rs]
+    return m
 
 
 def _one_online(d: Path, csv: Path, rp, cond: str, best_fixed: float, mode: str, args, read_log, run_pair) -> dict:
@@ -304,8 +332,10 @@ def _per_trace(pt: dict) -> list[str]:
         cells = []
         for c in CONDITIONS:
             m = conds[c]
-            flag = " (unstable)" if m.get("unstable") else ""
-            cells.append(f"{_fmt(m['F_rms'])} / {_fmt(m['xdot_rms'])} / {m['cost']:.4f}{flag}")
+            flag = f" ({int(m['unstable'])} unstable)" if m.get("unstable") else ""
+            cr = m.get("cost_runs") or []
+            spread = f" [{min(cr):.3f}-{max(cr):.3f}]" if len(cr) > 1 else ""
+            cells.append(f"{_fmt(m['F_rms'])} / {_fmt(m['xdot_rms'])} / {m['cost']:.4f}{spread}{flag}")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return lines
 
@@ -318,13 +348,15 @@ def markdown(r: dict) -> str:
         f"T {i['oneway_ms']['min']:.1f}-{i['oneway_ms']['max']:.1f} ms"
         for n, i in r["replays"].items()))
     out.append("")
+    spread_note = " [single runs' min-max]" if r.get("repeat", 1) > 1 else ""
     for key in ("offline", "online"):
         if key not in r:
             continue
         sec = r[key]
         title = "Offline (simulator)" if key == "offline" else f"Online ({sec['note']})"
         out += [f"**{title}**, overall over {len(sec['per_trace'])} traces:", "", *_table(sec["conditions"]), "",
-                "Per trace, F_rms N / ẋ_rms m/s / cost:", "", *_per_trace(sec["per_trace"]), ""]
+                f"Per trace, F_rms N / ẋ_rms m/s / cost{spread_note if key == 'online' else ''}:", "",
+                *_per_trace(sec["per_trace"]), ""]
     if "rankings" in r:
         rk = r["rankings"]
         out.append(f"Ranking offline: {rk['ranking_a_text']}; online: {rk['ranking_b_text']}. "

@@ -196,10 +196,10 @@ def summarise(table: SigmaTable, per_trace: dict[str, dict[str, dict]]) -> dict[
         runs = [per_trace[t][c] for t in names]
         m = {k: float(np.mean([r[k] for r in runs])) for k in METRICS}
         m["F_err_max"] = float(np.max([r["F_err"] for r in runs]))
-        m["unstable"] = int(sum(bool(r["unstable"]) for r in runs))
+        m["unstable"] = int(sum(int(r["unstable"]) for r in runs))  # a bool per run, or a count of repeats
         m["cost"] = float(np.mean([r["cost"] for r in runs]))
         m["sigma_mean"] = float(np.mean([r["sigma_mean"] for r in runs]))
-        m["runs"] = len(runs)
+        m["runs"] = int(sum(int(r.get("runs", 1)) for r in runs))
         out[c] = m
     for c in CONDITIONS:
         # ties (within 0.1 %) are shared wins: identical runs must not credit whichever comes first
