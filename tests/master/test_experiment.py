@@ -189,12 +189,14 @@ def test_offline_real_traces(table):
     assert rps[1].compression == 1.0
     out = run_offline(table, rps, ExperimentParams(duration_s=3.0, loss=0.02))
     assert set(out["per_trace"]) == {"ripe-13746", "ping-cloud-cmWave"}
+    flat = {rp.name: all(table.lookup(d)[0] == 0 for d in rp.oneway_s) for rp in rps}
+    assert flat["ripe-13746"]  # 147-148 ms one-way over these 3 s: between two grid delays, path 0
     for rp in rps:
         conds = out["per_trace"][rp.name]
         assert not conds["sigma0"]["unstable"]
         # the schedule is the table's sigma-path at these delays; where it is 0 throughout, the
         # scheduled runs must be the sigma = 0 run exactly
-        if all(table.lookup(d)[0] == 0 for d in rp.oneway_s):
+        if flat[rp.name]:
             for c in ("scheduled_ar24", "scheduled_default"):
                 assert conds[c]["sigma_mean"] == 0
                 assert conds[c]["F_rms"] == conds["sigma0"]["F_rms"]
