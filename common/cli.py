@@ -83,4 +83,8 @@ def console() -> None:
 
 
 if __name__ == "__main__":
-    console()
+    # `python -m common.cli` runs this file as __main__, a second copy of the module: delegate to the
+    # imported one so subcommands raise the same UserError class this entry point catches.
+    from common.cli import console as _console
+
+    _console()
