@@ -78,6 +78,23 @@ def emulator(link: LinkConfig) -> DelayLine | None:
         raise UserError(f"link.emulate_delay: {e}") from None
 
 
+def _realtime_thread(thread, priority: int) -> str:
+    """Put an already running thread (the MCAP writer) under SCHED_FIFO below the loop's priority.
+
+    Why: a SCHED_FIFO loop only lifts its own thread. With the writer left at SCHED_OTHER on 2 loaded
+    cores (load average 7.5, both daemons' loops and the NFQUEUE workers real-time), a SIGKILLed slave's
+    log ended 1.5 s before the kill: the writer had not been scheduled, so "bounded by flush_s" did not
+    hold. The writer sleeps when its queue is empty, so this costs the loop nothing."""
+    tid = getattr(thread, "native_id", None)
+    if tid is None:
+        return "no thread"
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        return f"SCHED_FIFO: {e}"
+    return f"SCHED_FIFO {priority}"
+
+
 class Loop:
     """Run ``core`` at ``rate_hz`` until the duration, a signal, or ``stop()``.
 
@@ -110,6 +127,8 @@ class Loop:
         if self.run_cfg.realtime or self.run_cfg.cpu is not None:
             rt = try_realtime(self.run_cfg.rt_priority if self.run_cfg.realtime else 0,
                               {self.run_cfg.cpu} if self.run_cfg.cpu is not None else None)
+        if rt.get("policy") == "SCHED_FIFO":
+            rt["logger"] = _realtime_thread(getattr(self.log, "_thread", None), max(1, rt["priority"] - 10))
         # The logger and prober threads share the GIL with this loop. With the default 5 ms switch interval
         # a woken loop can wait up to 5 ms for a thread that holds the GIL: measured 600+ missed ticks in
         # 6 s with SCHED_FIFO. 100 us bounds that wait below the spin margin.
@@ -126,6 +145,15 @@ class Loop:
             for k, now in self.ticker.ticks():
                 if end_ns is not None and now >= end_ns:
                     break
+                # liveliness first: a peer that came back must be reset *before* its first packets of this
+                # tick are taken, else the reset throws them away (and the resume goes unlogged)
+                for ev in tr.poll_liveliness(now):
+                    log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
+                    if not ev.alive:
+                        self.peer_seen_gone = True
+                    elif self.peer_seen_gone:
+                        core.peer_restarted()
+                        self.peer_seen_gone = False
                 for d in tr.poll():
                     if emu is None:
                         core.receive(d, now)
@@ -134,13 +162,6 @@ class Loop:
                 if emu is not None:
                     for d in emu.pop(now):
                         core.receive(d, now)
-                for ev in tr.poll_liveliness(now):
-                    log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
-                    if not ev.alive:
-                        self.peer_seen_gone = True
-                    elif self.peer_seen_gone:
-                        core.peer_restarted()
-                        self.peer_seen_gone = False
                 if self.before_tick is not None:
                     self.before_tick(now)
                 out = core.tick(k, now)

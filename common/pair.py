@@ -33,6 +33,10 @@ class PairResult:
     stderr: dict = field(default_factory=dict)
     t_up_ns: int | None = None
     link_up: dict = field(default_factory=dict)
+    # daemons started again by ``ctx.restart(role)``: (role, log path, monotonic s when started), and the
+    # exit codes of the processes they replaced ("master", "slave" in ``returncodes`` are the last ones)
+    restarts: list = field(default_factory=list)
+    replaced_returncodes: dict = field(default_factory=dict)
 
 
 RT = [] if os.environ.get("WAVETELEOP_NO_RT") else ["--realtime"]
@@ -68,7 +72,7 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
              step_at: float | None = None, jitter_frac: float = 0.1, loss: float = 0.0, mode: str = "auto",
              extra_master: list[str] | None = None, extra_slave: list[str] | None = None,
              during=None, startup_timeout: float = 30.0, spec=None, attacker: bool = False,
-             emulate: str | None = None) -> PairResult:
+             emulate: str | None = None, proto: str = "udp", before_start=None) -> PairResult:
     """Run both daemons until ``duration`` s after teleoperation started (both daemons reported their
     link up), with the one-way delay stepping from ``delay_ms`` to ``step_to_ms`` at ``step_at`` s after
     that (default: half-way). ``during(ctx)`` is called once the link is up (tests kill or partition
@@ -76,6 +80,12 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
     ``spec`` (a probe.netem.NetemSpec, e.g. with ``trace=``) replaces delay_ms/jitter/loss on the netns
     link; ``emulate`` (a delay spec string such as ``trace:FILE.csv``) does so in local mode.
     ``attacker`` adds a third namespace ``ctx.lab.c`` linked to the slave's host.
+    ``proto`` is the Zenoh link scheme in netns mode (``udp``, ``tcp``, ``tls``); ``before_start(lab)``
+    (netns mode) runs once the namespaces exist and returns ``(extra_master, extra_slave)`` argument lists
+    to append (e.g. a TOML config with TLS certificates made for the hosts' addresses).
+    ``ctx.restart(role)`` (from ``during``) starts that daemon again with the same arguments but its own
+    log ``<role>-<n>.mcap`` (after a kill: tests of resumption); later ``ctx.master``/``ctx.slave`` and
+    the run's end refer to the new process.
     The result's ``t_up_ns`` is the link-up moment on the monotonic clock (comparable with log stamps)."""
     out.mkdir(parents=True, exist_ok=True)
     ok, why = netns_possible()
@@ -115,9 +125,13 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
                 ctx.injectors.append(inj)
             port = 7447
             # root here: real-time scheduling measurably holds the 1 kHz deadlines on 2 shared cores
-            s_args += [*RT, "--listen", f"udp/{lab.b.addr}:{port}", "--echo-bind", f"{lab.b.addr}:7450"]
-            m_args += [*RT, "--connect", f"udp/{lab.b.addr}:{port}", "--probe", "udp", "--probe-target",
+            s_args += [*RT, "--listen", f"{proto}/{lab.b.addr}:{port}", "--echo-bind", f"{lab.b.addr}:7450"]
+            m_args += [*RT, "--connect", f"{proto}/{lab.b.addr}:{port}", "--probe", "udp", "--probe-target",
                        lab.b.addr]
+            if before_start is not None:
+                em, es = before_start(lab)
+                m_args += list(em)
+                s_args += list(es)
             s_cmd = ["ip", "netns", "exec", lab.b.ns, *base, *s_args]
             m_cmd = ["ip", "netns", "exec", lab.a.ns, *base, *m_args]
         else:
@@ -139,6 +153,28 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
                    for r, p in (("master", master), ("slave", slave))]
         for t in readers:
             t.start()
+        cmds = {"master": m_cmd, "slave": s_cmd}
+        logs = {"master": str(mlog), "slave": str(slog)}
+        procs = [master, slave]
+
+        def restart(role: str) -> subprocess.Popen:
+            old = getattr(ctx, role)
+            if old.poll() is None:
+                raise RuntimeError(f"restart({role!r}): the old {role} is still running")
+            res.replaced_returncodes.setdefault(role, []).append(old.returncode)
+            n = 1 + sum(1 for r in res.restarts if r[0] == role)
+            new_log = out / f"{role}-{n}.mcap"
+            cmd = [str(new_log) if a == logs[role] else a for a in cmds[role]]
+            p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
+            procs.append(p)
+            t = threading.Thread(target=_reader, args=(p.stderr, role, lines[role], {}), daemon=True)
+            t.start()
+            readers.append(t)
+            setattr(ctx, role, p)
+            res.restarts.append((role, new_log, time.monotonic()))
+            return p
+
+        ctx.restart = restart
         try:
             t_start = time.monotonic()
             while len(up) < 2:
@@ -153,6 +189,7 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
                 res.t_up_ns = time.monotonic_ns() - int((time.monotonic() - t_up) * 1e9)
                 if during is not None:
                     during(ctx)
+                master, slave = ctx.master, ctx.slave
                 stepped = mode != "netns" or step_to_ms is None
                 while time.monotonic() - t_up < duration:
                     if not stepped and time.monotonic() - t_up >= step_at:
@@ -182,7 +219,7 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
             res.link_up = dict(up)
             res.injector = {f"{i}": inj.stats() for i, inj in enumerate(ctx.injectors)}
         finally:
-            for p in (master, slave):
+            for p in procs:
                 if p.poll() is None:
                     p.kill()
     return res

@@ -1,0 +1,129 @@
+"""Helpers shared by the fault and attack tests: a hand-made sigma table and readers of the daemons'
+MCAP state rows (safe onsets, watchdog gaps, peaks, port power). Everything works on what the logs
+hold; nothing here talks to the daemons."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from master.table import SCHEMA_VERSION
+
+SIGMA_HI = 3.0
+FLAG_SAFE = 0x01
+REPO = Path(__file__).resolve().parents[2]
+
+
+def write_table(path: Path) -> Path:
+    """sigma 0 up to 50 ms one-way, SIGMA_HI from 80 to 400 ms (the table ends at 400 ms)."""
+    d = [0.01, 0.05, 0.08, 0.12, 0.2, 0.4]
+    grid = [[0.0, 0.0] for _ in d]
+    obj = {"schema_version": SCHEMA_VERSION, "delays_s": d, "sigmas": [0.0, SIGMA_HI], "F_err": grid,
+           "xdot_err": grid, "unstable": [[False, False] for _ in d], "objective": {"name": "force"},
+           "sigma_path": [0.0, 0.0, SIGMA_HI, SIGMA_HI, SIGMA_HI, SIGMA_HI], "scenario": {"test": True}}
+    path.write_text(json.dumps(obj))
+    return path
+
+
+def safe_mask(st: np.ndarray) -> np.ndarray:
+    """Per tick: the side is in its safe state (master and slave rows both carry FLAG_SAFE in flags)."""
+    return (st["flags"].astype(np.int64) & FLAG_SAFE) != 0
+
+
+def t_ns(st: np.ndarray) -> np.ndarray:
+    return st["t_ns"].astype(np.int64)
+
+
+def new_packet_ticks(st: np.ndarray) -> np.ndarray:
+    """Indices of the ticks at which a new peer packet was taken (peer_seq changed)."""
+    seq = st["peer_seq"].astype(np.int64)
+    return np.nonzero(np.diff(seq) != 0)[0] + 1
+
+
+def safe_onsets(st: np.ndarray) -> list[int]:
+    """Indices of ticks where the side went from live to safe."""
+    s = safe_mask(st)
+    return list(np.nonzero(s[1:] & ~s[:-1])[0] + 1)
+
+
+def resumes(st: np.ndarray) -> list[int]:
+    """Indices of ticks where the side went from safe to live."""
+    s = safe_mask(st)
+    return list(np.nonzero(~s[1:] & s[:-1])[0] + 1)
+
+
+def watchdog_gap_ms(st: np.ndarray, onset: int) -> float:
+    """Time from the last new peer packet before ``onset`` to the first safe tick (ms)."""
+    ticks = new_packet_ticks(st)
+    before = ticks[ticks < onset]
+    assert before.size, "no packet before the safe onset"
+    t = t_ns(st)
+    return (int(t[onset]) - int(t[before[-1]])) / 1e6
+
+
+def port_power(st: np.ndarray, role: str) -> np.ndarray:
+    """Power flowing from the channel into this side's port, W: master (v_used^2 - u^2)/2,
+    slave (u_used^2 - v^2)/2 (eq. 1: the port power is the difference of the wave powers)."""
+    used, out = st["wave_used"].astype(float), st["wave_out"].astype(float)
+    return 0.5 * (used * used - out * out)
+
+
+def window(st: np.ndarray, t0_ns: int, t1_ns: int) -> np.ndarray:
+    t = t_ns(st)
+    return st[(t >= t0_ns) & (t < t1_ns)]
+
+
+def log_summary_json(path: Path) -> dict:
+    """``teleop log summary --json FILE`` run as a user runs it."""
+    r = subprocess.run([sys.executable, "-m", "common.cli", "log", "summary", "--json", str(path)],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def ticks_per_wall(st: np.ndarray, t0_ns: int, t1_ns: int) -> float:
+    """Ticks logged in [t0, t1) per ms of wall time there (1.0 = the full 1 kHz)."""
+    w = window(st, t0_ns, t1_ns)
+    span_ms = (int(w["t_ns"][-1]) - int(w["t_ns"][0])) / 1e6
+    return (len(w) - 1) / span_ms
+
+
+def channel_energy(ms: np.ndarray, ss: np.ndarray, t0_ns: int | None = None) -> dict:
+    """Energy the wave channel holds over the run, from both logs (common.metrics' definition):
+    E(t) = integral P_m dt - integral P_s dt with P_m = (u_m^2 - v_used^2)/2 (into the channel at the
+    master), P_s = (u_used^2 - v_s^2)/2 (out of it at the slave). The two hosts share CLOCK_MONOTONIC
+    (namespaces of one machine), so the integrals are aligned on time directly. Returns min E, final E,
+    the throughput (integral |P_m| + |P_s|) and ``generated`` = max(0, -min E)."""
+    dt = 1e-3
+    tm, ts = t_ns(ms), t_ns(ss)
+    if t0_ns is not None:
+        ms, ss, tm, ts = ms[tm >= t0_ns], ss[ts >= t0_ns], tm[tm >= t0_ns], ts[ts >= t0_ns]
+    pm = 0.5 * (ms["wave_out"] ** 2 - ms["wave_used"] ** 2)
+    ps = 0.5 * (ss["wave_used"] ** 2 - ss["wave_out"] ** 2)
+    em, es = np.cumsum(pm) * dt, np.cumsum(ps) * dt
+    grid = np.union1d(tm, ts)
+    grid = grid[(grid >= max(tm[0], ts[0])) & (grid <= min(tm[-1], ts[-1]))]
+    e = np.interp(grid, tm, em) - np.interp(grid, ts, es)
+    thru = float((np.abs(pm).sum() + np.abs(ps).sum()) * dt)
+    return {"min_j": float(e.min()), "final_j": float(e[-1]), "throughput_j": thru,
+            "generated_j": max(0.0, -float(e.min()))}
+
+
+def open_loop_delta(st: np.ndarray, dt: float = 1e-3) -> np.ndarray:
+    """The integral mismatch a receiver would have accumulated with sigma = 0 on the same packets:
+    Delta_open(k) = (I_rx(k) - I_rx(k0)) - dt * sum_{j=k0+1..k} wave_hat(j) from the first row given."""
+    i_rx = st["int_in"].astype(float)
+    w = st["wave_in"].astype(float)
+    return (i_rx - i_rx[0]) - dt * np.concatenate([[0.0], np.cumsum(w[1:])])
+
+
+def counters_at(log, t_ns_: int) -> dict:
+    """The last /net/counters row at or before ``t_ns_`` as a dict."""
+    nc = log.channels["/net/counters"]
+    i = int(np.searchsorted(nc["t_ns"].astype(np.int64), t_ns_, side="right")) - 1
+    i = max(i, 0)
+    return {k: int(nc[k][i]) for k in nc.dtype.names}
