@@ -23,13 +23,18 @@ from master.scheduler import PassivityObserver, SigmaScheduler
 @dataclass(frozen=True)
 class MasterParams:
     """rate_hz: loop rate; b: wave impedance (N s/m, must equal the slave's); timeout_ms: watchdog;
-    sigma_master: apply eq. (5) to v here too; oneway_factor: one-way delay = factor x RTT forecast."""
+    sigma_master: apply eq. (5) to v here too; oneway_factor: one-way delay = factor x RTT forecast;
+    forecast_max_age_ms: the forecast counts as missing (sigma 0) when no valid RTT sample has arrived
+    for this long -- the predictors skip lost probes, so without it a delay beyond the probe timeout
+    froze the forecast at the last value measured and the table kept its sigma (measured: sigma back
+    at 3 with the delay at 2 s)."""
 
     rate_hz: float = 1000.0
     b: float = 10.0
     timeout_ms: float = field(default=100.0, metadata={"min": 1})
     sigma_master: bool = True
     oneway_factor: float = 0.5
+    forecast_max_age_ms: float = field(default=1000.0, metadata={"min": 1})
     plant: PlantParams = field(default_factory=PlantParams)
     operator: OperatorProfile = field(default_factory=OperatorProfile)
 
@@ -60,6 +65,8 @@ class MasterCore:
         self.observer_ok = True
         self._events: list[tuple[str, dict]] = []
         self.k0: int | None = None  # tick at which the link first came up: the operator's time origin
+        self.last_valid_rtt_ns: int | None = None  # arrival of the newest usable RTT sample
+        self.forecast_stale = False
 
     # -- inputs ------------------------------------------------------------------------------------------
     def receive(self, datagram: bytes, now_ns: int) -> None:
@@ -74,9 +81,12 @@ class MasterCore:
             return
         self.rx.accept(pkt.seq, pkt.send_ns, pkt.wave, pkt.integral, now_ns)
 
-    def rtt(self, rtt_ms: float) -> None:
-        """A probe result (NaN = lost) for the predictor."""
+    def rtt(self, rtt_ms: float, now_ns: int | None = None) -> None:
+        """A probe result (NaN = lost) for the predictor; ``now_ns`` (when given) dates it, so a forecast
+        that no valid sample has refreshed for ``forecast_max_age_ms`` is treated as missing."""
         self.last_rtt_ms = rtt_ms
+        if now_ns is not None and math.isfinite(rtt_ms) and rtt_ms >= 0:
+            self.last_valid_rtt_ns = now_ns
         if self.predictor is not None:
             self.predictor.update(rtt_ms)
             self.forecast_ms = self.predictor.forecast(1)
@@ -98,7 +108,16 @@ class MasterCore:
             self.k0 = k
             events.append(("operator_start", {"tick": k}))
         F_h = 0.0 if self.k0 is None else float(self.p.operator.force((k - self.k0) * self.dt))
-        sigma, changed = self.sched.update(now_ns, self.forecast_oneway_s, link_up, self.observer_ok)
+        forecast = self.forecast_oneway_s
+        last = self.last_valid_rtt_ns
+        stale = last is not None and now_ns - last > self.p.forecast_max_age_ms * 1e6
+        if stale != self.forecast_stale:
+            self.forecast_stale = stale
+            events.append(("forecast_stale" if stale else "forecast_fresh",
+                           {"last_sample_age_ms": (now_ns - last) / 1e6, "forecast_oneway_ms": forecast * 1e3}))
+        if stale:
+            forecast = math.nan  # sigma 0: the scheduler's rule for a missing forecast
+        sigma, changed = self.sched.update(now_ns, forecast, link_up, self.observer_ok)
         if changed:
             events.append(("sigma", {"sigma_target": self.sched.target, "reason": changed,
                                      "forecast_oneway_ms": self.forecast_oneway_s * 1e3}))

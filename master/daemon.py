@@ -196,14 +196,14 @@ def run(args: argparse.Namespace) -> int:
         if prober is not None:
             while prober.samples:
                 t, seq, rtt = prober.samples.popleft()
-                core.rtt(rtt)
+                core.rtt(rtt, now)
                 log.write(delay_ch["/probe/rtt"], now, (now, seq, rtt))
                 fresh = True
         elif cfg.probe.kind == "inband" and (now // 1_000_000) % inband_every == 0:
             r = core.link.last_rtt_ns
             if r is not None and r != last_inband[0]:
                 last_inband[0] = r
-                core.rtt(r / 1e6)
+                core.rtt(r / 1e6, now)
                 fresh = True
         if fresh:
             ib = core.link.last_rtt_ns

@@ -297,3 +297,49 @@ def test_loss_reordering_duplicates(tmp_path, table, require):
         assert o["slow_delta_max"] < 0.02, f"{role}: Delta diverges with sigma = {fl.SIGMA_HI}: {o}"
         assert o["slow_delta_rms"] < o["slow_delta_open_rms"], f"{role}: slow Delta not restored: {o}"
         assert o["delta_rms"] <= 1.05 * o["delta_open_rms"], f"{role}: Delta worse with feedback: {o}"
+
+
+def test_delay_step_far_beyond_the_table(tmp_path, table, require):
+    """One-way delay 150 ms (sigma = SIGMA_HI from the table) stepping to 2 s, far beyond the table's
+    400 ms: sigma is forced to 0 and stays there, and the loop stays passive."""
+    require("iptables", "ip")
+    step_at, duration = 4.0, 11.0
+    # Zenoh's lease (1 s) is shorter than the 2 s silence the step makes: the session would close and,
+    # with a 4 s handshake RTT, not come back within the run (measured: peer_gone 1.2 s after the step,
+    # then nothing). A 5 s lease keeps the session, so the sigma schedule itself is tested.
+    cfg = tmp_path / "lease.toml"
+    cfg.write_text("[transport]\nlease_ms = 5000\n")
+    res = run_pair(tmp_path / "run", table, duration, delay_ms=150, step_to_ms=2000, step_at=step_at, jitter_frac=0.0,
+                   mode="netns", extra_master=["--config", str(cfg)], extra_slave=["--config", str(cfg)])
+    assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
+    up = res.t_up_ns
+    m, s = read_log(res.master_log), read_log(res.slave_log)
+    ms, ss = m.channels["/master/state"], s.channels["/slave/state"]
+    tm = (fl.t_ns(ms) - up) / 1e9
+    sig = ms["sigma"]
+    before = sig[(tm > 1.0) & (tm < step_at)]
+    # the table's sigma was in force before the step (not all the time: the passivity observer may
+    # trip on the start-up transient at 150 ms and hold sigma at 0 for 2 s; a late packet on a loaded
+    # machine can trip the watchdog)
+    hi_before = float(np.mean(before == fl.SIGMA_HI))
+    assert hi_before > 0.2, f"sigma at the table's value only {hi_before:.0%} of the time before the step"
+    after = tm > step_at
+    zero_from = tm[after & (sig == 0.0)]
+    assert zero_from.size, "sigma never went to 0 after the step"
+    t_zero = float(zero_from[0] - step_at)
+    # once forced to 0 it stays 0 for the rest of the 2 s delay
+    assert np.all(sig[tm > zero_from[0]] == 0.0), "sigma came back while the delay was beyond the table"
+    reasons = [e.get("reason", "") for e in m.events if e["kind"] == "sigma" and e["t_ns"] > up + step_at * 1e9]
+    en = fl.channel_energy(ms, ss, up)
+    f_max = max(np.max(np.abs(ms["F"])), np.max(np.abs(ss["F"])))
+    _report("delay_step_2s", sigma_hi_before=hi_before, sigma_zero_after_s=t_zero, reasons=reasons, energy=en,
+            F_max=f_max,
+            safe_events=[(e["kind"], (e["t_ns"] - up) / 1e9) for e in m.events + s.events
+                         if e["kind"] in ("safe", "resume", "observer", "peer_gone", "peer_alive")])
+    assert en["generated_j"] <= 1e-3 + 0.10 * en["throughput_j"], en
+    assert np.isfinite(f_max) and f_max < 20.0, f_max
+    # the link came back with the 2 s delay (so sigma = 0 there is the schedule's doing, not the
+    # watchdog's), and the master said why: no valid delay sample (every probe times out at 1 s)
+    live_after = ~fl.safe_mask(ms)[tm > step_at + 2.5]
+    assert live_after.mean() > 0.5, "the link did not come back after the step"
+    assert any(e["kind"] == "forecast_stale" and e["t_ns"] > up + step_at * 1e9 for e in m.events)
