@@ -1,0 +1,218 @@
+"""The attacker of tests/integration/test_attacks.py, run inside the third namespace as a process:
+
+    python -m tests.integration.attacker raw HOST --zenoh-port 7447 --echo-port 7450 --replay FILE --n N
+    python -m tests.integration.attacker zenoh HOST --zenoh-port 7447 --replay FILE --n N [--session NAME]
+    python -m tests.integration.attacker tls HOST --zenoh-port 7447 --ca CA --cert CERT --key KEY
+
+``raw``: plain UDP datagrams straight at the slave's Zenoh port and its echo port (truncated, oversized,
+random, replayed whole captured Zenoh frames; for the echo port also well-formed requests at a high
+rate). ``zenoh``: joins the slave's Zenoh session as a peer -- nothing stops that on a udp/ endpoint --
+and publishes on the master's key: packets forged with a wrong key and with no key, truncated,
+oversized and random payloads, and replays of captured genuine master packets. ``tls``: tries to join
+a tls/ endpoint with the given certificate and reports whether it got a peer. Every loop is bounded in
+count and in time. Prints one JSON line: what was sent, per kind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import socket
+import struct
+import sys
+import time
+
+MAX_S = 10.0  # no phase runs longer than this, whatever n is
+
+
+def _junk(rng: random.Random, kind: str) -> bytes:
+    if kind == "truncated":
+        return rng.randbytes(rng.randint(0, 95))
+    if kind == "oversized":
+        return rng.randbytes(rng.randint(97, 1400))
+    return rng.randbytes(96)  # "random": the right length, random content
+
+
+def _pace(i: int, t0: float, rate: float) -> None:
+    due = t0 + i / rate
+    d = due - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+
+
+def raw(host: str, zport: int, eport: int, replay: list[bytes], frames: list[bytes], n: int, rate: float) -> dict:
+    from probe.udpecho import KIND_REQUEST, encode
+
+    rng = random.Random(7)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent: dict = {}
+    t0 = time.monotonic()
+    i = 0
+    plan = [("zenoh", k) for k in ("truncated", "oversized", "random", "frame_replay", "packet_raw")] + \
+           [("echo", k) for k in ("truncated", "oversized", "random", "request_flood")]
+    for target, kind in plan:
+        port = zport if target == "zenoh" else eport
+        # the echo server's per-source bucket holds one second of requests (2000): flood beyond it
+        for j in range(3 * n if kind == "request_flood" else n):
+            if time.monotonic() - t0 > MAX_S:
+                break
+            if kind == "frame_replay":
+                data = frames[j % len(frames)] if frames else b""
+            elif kind == "packet_raw":
+                data = replay[j % len(replay)] if replay else b""
+            elif kind == "request_flood":
+                data = encode(KIND_REQUEST, j, time.monotonic_ns())
+            else:
+                data = _junk(rng, kind)
+            try:
+                s.sendto(data, (host, port))
+                sent[f"{target}/{kind}"] = sent.get(f"{target}/{kind}", 0) + 1
+            except OSError:
+                sent[f"{target}/{kind}/error"] = sent.get(f"{target}/{kind}/error", 0) + 1
+            i += 1
+            _pace(i, t0, rate)
+    # answers the echo server gave us (well-formed requests only), read back without blocking
+    s.setblocking(False)
+    answers = 0
+    for _ in range(100_000):
+        try:
+            s.recvfrom(2048)
+            answers += 1
+        except BlockingIOError:
+            break
+    s.close()
+    return {"sent": sent, "echo_answers": answers, "elapsed_s": time.monotonic() - t0}
+
+
+def _zenoh_config(endpoint: str, tls: dict | None = None):
+    import zenoh
+
+    c = zenoh.Config()
+    for k, v in (("mode", "peer"), ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
+                 ("listen/endpoints", []), ("connect/endpoints", [endpoint])):
+        c.insert_json5(k, json.dumps(v))
+    for k, v in (tls or {}).items():
+        c.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+    return c
+
+
+def _wait_peer(session, timeout: float) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if list(session.info.peers_zid()):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def zenoh_attack(host: str, zport: int, replay: list[bytes], n: int, rate: float, session_name: str) -> dict:
+    import zenoh
+
+    from common.daemon import session_id
+    from common.packet import Packet, encode
+
+    sess = session_id(session_name)
+    z = zenoh.open(_zenoh_config(f"udp/{host}:{zport}"))
+    try:
+        joined = _wait_peer(z, 5.0)
+        time.sleep(0.5)  # let the declarations (the slave's subscriber) arrive
+        pub = z.declare_publisher(f"teleop/{session_name}/m2s", congestion_control=zenoh.CongestionControl.BLOCK)
+        rng = random.Random(11)
+        wrong_key = os.urandom(32)
+        sent: dict = {}
+        t0 = time.monotonic()
+        i = 0
+        for kind in ("wrong_key", "no_key", "truncated", "oversized", "random", "replay"):
+            for j in range(n):
+                if time.monotonic() - t0 > MAX_S:
+                    break
+                if kind in ("wrong_key", "no_key"):
+                    # a huge seq: accepted, it would also push the replay window past every genuine packet
+                    pkt = Packet(sess, (1 << 62) + j, time.monotonic_ns(), 5.0, 0.0, 0.0, 0)
+                    data = encode(pkt, wrong_key if kind == "wrong_key" else None)
+                elif kind == "replay":
+                    if not replay:
+                        break
+                    data = replay[j % len(replay)]
+                else:
+                    data = _junk(rng, kind)
+                pub.put(data)
+                sent[kind] = sent.get(kind, 0) + 1
+                i += 1
+                _pace(i, t0, rate)
+        elapsed = time.monotonic() - t0
+        time.sleep(0.3)
+        pub.undeclare()
+    finally:
+        z.close()
+    return {"joined": joined, "sent": sent, "elapsed_s": elapsed}
+
+
+def tls_try(host: str, zport: int, ca: str, cert: str, key: str) -> dict:
+    import zenoh
+
+    tls = {"root_ca_certificate": ca, "connect_certificate": cert, "connect_private_key": key,
+           "enable_mtls": True}
+    z = zenoh.open(_zenoh_config(f"tls/{host}:{zport}", tls))
+    try:
+        joined = _wait_peer(z, 4.0)
+    finally:
+        z.close()
+    return {"joined": joined}
+
+
+def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
+    """(our 96-byte packets, whole UDP payloads) from a pcap of the master's traffic."""
+    if not path:
+        return [], []
+    data = open(path, "rb").read()
+    pkts, frames = [], []
+    off = 24
+    linktype = struct.unpack_from("<I", data, 20)[0] if len(data) >= 24 else 1
+    while off + 16 <= len(data):
+        _, _, caplen, _ = struct.unpack_from("<IIII", data, off)
+        rec = data[off + 16: off + 16 + caplen]
+        off += 16 + caplen
+        l2 = 14 if linktype == 1 else 16  # Ethernet, or Linux cooked capture
+        if len(rec) < l2 + 28:
+            continue
+        ihl = (rec[l2] & 0x0F) * 4
+        payload = rec[l2 + ihl + 8:]
+        frames.append(payload)
+        k = payload.find(b"WTLP")
+        if k >= 0 and len(payload) - k >= 96:
+            pkts.append(payload[k:k + 96])
+    return pkts, frames
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("mode", choices=("raw", "zenoh", "tls"))
+    ap.add_argument("host")
+    ap.add_argument("--zenoh-port", type=int, default=7447)
+    ap.add_argument("--echo-port", type=int, default=7450)
+    ap.add_argument("--replay")
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--rate", type=float, default=5000.0)
+    ap.add_argument("--session", default="default")
+    ap.add_argument("--ca")
+    ap.add_argument("--cert")
+    ap.add_argument("--key")
+    a = ap.parse_args(argv)
+    pkts, frames = read_replay(a.replay)
+    if a.mode == "raw":
+        out = raw(a.host, a.zenoh_port, a.echo_port, pkts, frames, a.n, a.rate)
+    elif a.mode == "zenoh":
+        out = zenoh_attack(a.host, a.zenoh_port, pkts, a.n, a.rate, a.session)
+    else:
+        out = tls_try(a.host, a.zenoh_port, a.ca, a.cert, a.key)
+    out["replay_packets"], out["replay_frames"] = len(pkts), len(frames)
+    print(json.dumps(out))
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""Attacks from a third namespace on the real daemon pair (issue 5, "Attacks and bad input"), asserted
+from the MCAP logs and the daemons' own reports: raw junk at the slave's Zenoh UDP port and its echo
+port, then a rogue Zenoh peer publishing forged, malformed and replayed packets on the master's key.
+Everything that reaches our decoder is refused and counted by reason; every tick the slave ran was
+driven by a genuine master packet; the loop keeps 1 kHz. And Zenoh over mutual TLS between the two
+namespaces works while a peer with a certificate from another CA cannot join."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from common.mcaplog import read_log
+from common.pair import run_pair
+from tests.integration import faultlib as fl
+
+pytestmark = [pytest.mark.root, pytest.mark.slow]
+
+N = 2000  # datagrams per kind; the attacker also stops any phase after 10 s
+RATE = 5000.0  # per second
+
+
+def _report(name: str, **numbers) -> None:
+    print(f"MEASURED {name} " + json.dumps(numbers, default=float))
+
+
+def _attacker(host, *args, timeout=30.0) -> dict:
+    r = host.run(["env", f"PYTHONPATH={fl.REPO}", sys.executable, "-m", "tests.integration.attacker",
+                  *map(str, args)], timeout=timeout, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _last_json(text: str, role: str) -> dict:
+    for line in reversed(text.splitlines()):
+        if line.startswith('{"role": "' + role + '"'):
+            return json.loads(line)
+    raise AssertionError(f"no final report from the {role}: {text[-2000:]}")
+
+
+@pytest.fixture
+def table(tmp_path):
+    return fl.write_table(tmp_path / "table.json")
+
+
+def test_attacks_from_a_third_namespace(tmp_path, table, require):
+    require("iptables", "ip", "tcpdump")
+    marks: dict = {}
+    pcap = tmp_path / "capture.pcap"
+
+    def attack(ctx):
+        lab = ctx.lab
+        a, b, c = lab.a, lab.b, lab.c
+        # the attacker reaches the slave's address on the master link through the slave's host
+        c.run(["ip", "route", "add", a.addr.rsplit(".", 1)[0] + ".0/24", "via", b.addr_to("c")])
+        time.sleep(0.8)
+        # capture genuine master->slave traffic on the wire (the master's side of the link)
+        a.run(["timeout", "5", "tcpdump", "-n", "-U", "-i", a.dev, "-c", "400", "-w", str(pcap),
+               f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)
+        marks["raw0"] = time.monotonic_ns()
+        marks["raw"] = _attacker(c, "raw", b.addr, "--replay", pcap, "--n", N, "--rate", 4 * RATE)
+        marks["raw1"] = time.monotonic_ns()
+        time.sleep(0.3)
+        marks["z0"] = time.monotonic_ns()
+        marks["zenoh"] = _attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", N, "--rate", RATE)
+        marks["z1"] = time.monotonic_ns()
+
+    res = run_pair(tmp_path / "run", table, 12.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
+                   attacker=True, during=attack)
+    assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
+    raw, zen = marks["raw"], marks["zenoh"]
+    assert raw["replay_packets"] > 100 and raw["replay_frames"] > 100, raw
+    m, s = read_log(res.master_log), read_log(res.slave_log)
+    ms, ss = m.channels["/master/state"], s.channels["/slave/state"]
+
+    # 1. raw datagrams at the Zenoh port: Zenoh refuses them (no session from that address); none
+    #    reaches our decoder, and the link is not disturbed
+    c0, c1 = fl.counters_at(s, marks["raw0"]), fl.counters_at(s, marks["raw1"] + 150_000_000)
+    refusals = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
+                "duplicate", "too_old", "stale")
+    raw_reached = {k: c1[k] - c0[k] for k in refusals if c1[k] != c0[k]}
+    assert raw_reached == {}, f"raw junk reached the decoder: {raw_reached}"
+    sent_raw_zenoh = sum(v for k, v in raw["sent"].items() if k.startswith("zenoh/") and "error" not in k)
+    sent_raw_echo = sum(v for k, v in raw["sent"].items() if k.startswith("echo/") and "error" not in k)
+    assert sent_raw_zenoh >= 4 * N * 0.9 and sent_raw_echo >= 3 * N * 0.9, raw
+
+    # 2. the rogue Zenoh peer: joined, and everything it published that reached us is refused by reason
+    assert zen["joined"], "the rogue peer could not join the slave's udp/ session (then it tests nothing)"
+    z0, z1 = fl.counters_at(s, marks["z0"]), fl.counters_at(s, marks["z1"] + 300_000_000)
+    got = {k: z1[k] - z0[k] for k in (*refusals, "rx_ok")}
+    sent = zen["sent"]
+    forged = sent.get("wrong_key", 0) + sent.get("no_key", 0)
+    malformed_len = sent.get("truncated", 0) + sent.get("oversized", 0)
+    replays = sent.get("replay", 0)
+    # Zenoh delivers what the rogue peer publishes (BLOCK on its side, no reordering on this link); allow
+    # a few losses in the slave's 64-slot receive ring, never more arrivals than were sent
+    for reason, n_sent in (("bad_tag", forged), ("length", malformed_len), ("magic", sent.get("random", 0))):
+        assert 0.95 * n_sent <= got[reason] <= n_sent, (reason, got[reason], n_sent, got)
+    replay_refused = got["duplicate"] + got["too_old"] + got["stale"]
+    assert 0.95 * replays <= replay_refused <= replays, (replay_refused, replays, got)
+    for reason in ("version", "reserved", "session", "direction", "non_finite"):
+        assert got[reason] == 0, got
+
+    # 3. the slave did not move because of them: every packet it held came from the master, unchanged
+    mseq = ms["seq"].astype(np.int64)
+    order = np.argsort(mseq)
+    held = ss[ss["has_peer"].astype(bool)]
+    pos = np.searchsorted(mseq[order], held["peer_seq"].astype(np.int64))
+    pos = np.minimum(pos, len(order) - 1)
+    idx = order[pos]
+    genuine = (mseq[idx] == held["peer_seq"].astype(np.int64)) & \
+              (ms["t_ns"][idx] == held["peer_send_ns"]) & (ms["wave_out"][idx] == held["wave_in"])
+    # the master's log may end a flush earlier than the slave's: only the ticks it covers are checked
+    covered = held["peer_seq"].astype(np.int64) <= mseq.max()
+    assert covered.sum() > 5000 and genuine[covered].all(), f"{(~genuine[covered]).sum()} ticks held a foreign packet"
+    w = fl.window(ss, marks["raw0"], marks["z1"])
+    live_frac = float(np.mean(~fl.safe_mask(w)))
+    assert live_frac > 0.99, f"slave live only {live_frac:.1%} of the attack"
+
+    # 4. the loop kept 1 kHz through the attacks
+    rate_s = fl.ticks_per_wall(ss, marks["raw0"], marks["z1"])
+    rate_m = fl.ticks_per_wall(ms, marks["raw0"], marks["z1"])
+    assert rate_s >= 0.99 and rate_m >= 0.99, (rate_s, rate_m)
+
+    # 5. the echo port: junk dropped by reason, the request flood rate-limited, the prober still served
+    echo = _last_json(res.stderr["slave"], "slave")["echo"]
+    dropped = echo["dropped"]
+    assert sum(dropped.get(k, 0) for k in ("short", "bad_magic", "bad_version", "bad_kind", "bad_length")) >= \
+        0.9 * (raw["sent"].get("echo/truncated", 0) + raw["sent"].get("echo/oversized", 0)
+               + raw["sent"].get("echo/random", 0)), dropped
+    assert dropped.get("rate_limited", 0) > 0, dropped
+    probe = m.channels["/probe/rtt"]
+    pw = probe[(probe["t_ns"].astype(np.int64) >= marks["raw0"]) & (probe["t_ns"].astype(np.int64) <= marks["raw1"])]
+    assert len(pw) and np.isfinite(pw["rtt_ms"]).mean() > 0.9, "the master's probes were starved by the flood"
+    _report("attacks", raw_sent=raw["sent"], raw_reached_decoder=raw_reached, raw_s=raw["elapsed_s"],
+            echo=echo, echo_answers_to_attacker=raw["echo_answers"], zenoh_sent=sent, zenoh_s=zen["elapsed_s"],
+            slave_counted=got, ticks_per_ms_slave=rate_s, ticks_per_ms_master=rate_m, live=live_frac,
+            genuine_ticks=int(covered.sum()))
+
+
+def _certs(d, lab) -> dict:
+    """A CA, master and slave certificates from it (the slave's for its address on the link), and a
+    rogue CA with its own client certificate."""
+    d.mkdir(parents=True, exist_ok=True)
+
+    def run(*cmd):
+        subprocess.run(cmd, cwd=d, check=True, capture_output=True, timeout=60)
+
+    for ca in ("ca", "rogue-ca"):
+        run("openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}.key", "-out", f"{ca}.pem",
+            "-days", "2", "-subj", f"/CN={ca}")
+    for name, ca, ip in (("slave", "ca", lab.b.addr), ("master", "ca", lab.a.addr), ("rogue", "rogue-ca", "")):
+        run("openssl", "req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+            "-subj", f"/CN={name}")
+        san = f"DNS:{name}" + (f",IP:{ip}" if ip else "")
+        (d / f"{name}.ext").write_text(f"subjectAltName={san}\nbasicConstraints=CA:FALSE\n"
+                                       "keyUsage=digitalSignature,keyEncipherment\n"
+                                       "extendedKeyUsage=serverAuth,clientAuth\n")
+        run("openssl", "x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
+            "-CAcreateserial", "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
+    return {n: d / n for n in ("ca.pem", "slave.pem", "slave.key", "master.pem", "master.key", "rogue.pem",
+                                "rogue.key")}
+
+
+def test_zenoh_mutual_tls_between_namespaces(tmp_path, table, require):
+    """tls/ endpoints with certificates made in the test: the pair runs at 1 kHz over it; a peer with a
+    certificate from another CA cannot join (and one with a genuine certificate can, so the check bites)."""
+    require("iptables", "ip", "openssl")
+    files: dict = {}
+
+    def before_start(lab):
+        f = _certs(tmp_path / "certs", lab)
+        files.update(f)
+        out = []
+        for role in ("master", "slave"):
+            t = tmp_path / f"{role}-tls.toml"
+            t.write_text("[transport]\n"
+                         f'tls_cert = "{f[role + ".pem"]}"\ntls_key = "{f[role + ".key"]}"\n'
+                         f'tls_ca = "{f["ca.pem"]}"\nmtls = true\n')
+            out.append(["--config", str(t)])
+        return out[0], out[1]
+
+    marks: dict = {}
+
+    def intruders(ctx):
+        lab = ctx.lab
+        lab.c.run(["ip", "route", "add", lab.a.addr.rsplit(".", 1)[0] + ".0/24", "via", lab.b.addr_to("c")])
+        time.sleep(0.5)
+        marks["tcp"] = lab.b.run(["ss", "-Htln", f"src {lab.b.addr}:7447"]).stdout
+        marks["udp"] = lab.b.run(["ss", "-Huan", f"src {lab.b.addr}:7447"]).stdout
+        marks["rogue"] = _attacker(lab.c, "tls", lab.b.addr, "--ca", files["ca.pem"], "--cert", files["rogue.pem"],
+                                   "--key", files["rogue.key"])
+        marks["genuine"] = _attacker(lab.c, "tls", lab.b.addr, "--ca", files["ca.pem"], "--cert",
+                                     files["master.pem"], "--key", files["master.key"])
+
+    res = run_pair(tmp_path / "run", table, 8.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
+                   proto="tls", before_start=before_start, attacker=True, during=intruders)
+    assert res.t_up_ns is not None, res.stderr
+    assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
+    m, s = read_log(res.master_log), read_log(res.slave_log)
+    ms, ss = m.channels["/master/state"], s.channels["/slave/state"]
+    for st in (ms, ss):
+        live = st[~fl.safe_mask(st)]
+        assert len(live) > 5000, "teleoperation over TLS did not run"
+    rate = fl.ticks_per_wall(ss, res.t_up_ns, res.t_up_ns + 7_000_000_000)
+    assert rate >= 0.99, rate
+    # the daemons really talk TLS (over TCP): the slave listens on TCP 7447 and has no UDP socket there
+    assert "7447" in marks["tcp"] and marks["udp"].strip() == "", (marks["tcp"], marks["udp"])
+    assert not marks["rogue"]["joined"], "a peer with a certificate from another CA joined the session"
+    assert marks["genuine"]["joined"], "a peer with a genuine certificate could not join: the check tests nothing"
+    _report("tls", ticks_per_ms=rate, rogue=marks["rogue"], genuine=marks["genuine"])
