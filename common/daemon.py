@@ -51,6 +51,30 @@ class RunConfig:
     max_catch_up: int = field(default=20, metadata={"min": 0})
 
 
+def check_finite(cfg, prefix: str = "") -> None:
+    """Refuse a config holding NaN or an infinity anywhere (TOML allows ``nan`` and ``inf``), naming the
+    dotted key: measured before this check, ``control.b = nan`` ran the whole loop on NaN and
+    ``control.timeout_ms = nan`` died with a traceback."""
+    import dataclasses
+    import math
+
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            check_finite(v, key + ".")
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise UserError(f"{key}: {v} is not a finite number")
+        elif isinstance(v, (tuple, list)):
+            for i, x in enumerate(v):
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise UserError(f"{key}[{i}]: {x} is not a finite number")
+                if isinstance(x, (tuple, list)):
+                    for j, y in enumerate(x):
+                        if isinstance(y, float) and not math.isfinite(y):
+                            raise UserError(f"{key}[{i}][{j}]: {y} is not a finite number")
+
+
 def session_id(name: str) -> int:
     """The packet session id (u64) both daemons derive from the session name."""
     return int.from_bytes(hashlib.sha256(b"waveteleop:" + name.encode()).digest()[:8], "little")

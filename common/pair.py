@@ -52,7 +52,10 @@ def netns_possible() -> tuple[bool, str]:
 
 
 def teleop_cmd() -> list[str]:
-    return [sys.executable, "-m", "common.cli"]
+    # Not ``-m common.cli``: run as __main__, that module's UserError is a different class from the
+    # ``common.cli.UserError`` the daemons raise, so a refused config escaped as a traceback (exit 1)
+    # instead of the clean message and exit 2.
+    return [sys.executable, "-c", "import sys; sys.argv[0] = 'teleop'; from common.cli import console; console()"]
 
 
 def write_key(path: Path) -> Path:

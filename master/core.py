@@ -29,7 +29,7 @@ class MasterParams:
     froze the forecast at the last value measured and the table kept its sigma (measured: sigma back
     at 3 with the delay at 2 s)."""
 
-    rate_hz: float = 1000.0
+    rate_hz: float = field(default=1000.0, metadata={"min": 1.0, "max": 100_000.0})
     b: float = 10.0
     timeout_ms: float = field(default=100.0, metadata={"min": 1})
     sigma_master: bool = True
@@ -37,6 +37,11 @@ class MasterParams:
     forecast_max_age_ms: float = field(default=1000.0, metadata={"min": 1})
     plant: PlantParams = field(default_factory=PlantParams)
     operator: OperatorProfile = field(default_factory=OperatorProfile)
+
+    def __post_init__(self) -> None:
+        # b = 0 ran (every wave then 0/0); rate_hz = 0 died in a ZeroDivisionError
+        if not self.b > 0:
+            raise ValueError(f"b must be > 0 N s/m, got {self.b}")
 
 
 @dataclass

@@ -22,7 +22,7 @@ from pathlib import Path
 from common import logschema
 from common.cli import UserError
 from common.config import load_config, to_dict
-from common.daemon import LinkConfig, Loop, RunConfig, default_log_path, emulator, packet_key, session_id
+from common.daemon import LinkConfig, Loop, RunConfig, check_finite, default_log_path, emulator, packet_key, session_id
 from common.link import Link
 from common.mcaplog import McapLog
 from common.transport import TransportConfig
@@ -139,10 +139,14 @@ def config_from_args(args: argparse.Namespace) -> MasterConfig:
         "transport.listen": args.listen, "transport.connect": args.connect,
     }
     cfg = load_config(MasterConfig, args.config, ov)
+    check_finite(cfg)
     if cfg.session != cfg.transport.session:
         from dataclasses import replace
 
-        cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
+        try:
+            cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
+        except ValueError as e:  # measured: session = "a/b" escaped as a traceback
+            raise UserError(f"session: {e}") from None
     return cfg
 
 

@@ -21,11 +21,15 @@ from common.receiver import WaveReceiver
 class SlaveParams:
     """rate_hz: loop rate; b: wave impedance (N s/m, must equal the master's); timeout_ms: watchdog."""
 
-    rate_hz: float = 1000.0
+    rate_hz: float = field(default=1000.0, metadata={"min": 1.0, "max": 100_000.0})
     b: float = 10.0
     timeout_ms: float = field(default=100.0, metadata={"min": 1})
     plant: PlantParams = field(default_factory=PlantParams)
     wall: Wall = field(default_factory=Wall)
+
+    def __post_init__(self) -> None:
+        if not self.b > 0:
+            raise ValueError(f"b must be > 0 N s/m, got {self.b}")
 
 
 @dataclass

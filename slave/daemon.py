@@ -18,7 +18,7 @@ from pathlib import Path
 
 from common.cli import UserError
 from common.config import load_config, to_dict
-from common.daemon import LinkConfig, Loop, RunConfig, default_log_path, emulator, packet_key, session_id
+from common.daemon import LinkConfig, Loop, RunConfig, check_finite, default_log_path, emulator, packet_key, session_id
 from common.link import Link
 from common.mcaplog import McapLog
 from common.transport import TransportConfig
@@ -68,8 +68,12 @@ def config_from_args(args: argparse.Namespace) -> SlaveConfig:
           "run.realtime": args.realtime, "run.spin_us": args.spin_us, "transport.listen": args.listen,
           "transport.connect": args.connect}
     cfg = load_config(SlaveConfig, args.config, ov)
+    check_finite(cfg)
     if cfg.session != cfg.transport.session:
-        cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
+        try:
+            cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
+        except ValueError as e:  # measured: session = "a/b" escaped as a traceback
+            raise UserError(f"session: {e}") from None
     return cfg
 
 
