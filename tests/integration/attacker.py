@@ -52,7 +52,9 @@ def raw(host: str, zport: int, eport: int, replay: list[bytes], frames: list[byt
     i = 0
     plan = [("zenoh", k) for k in ("truncated", "oversized", "random", "frame_replay", "packet_raw")] + \
            [("echo", k) for k in ("truncated", "oversized", "random", "request_flood")]
+    spans: dict = {}
     for target, kind in plan:
+        k0 = time.monotonic()
         port = zport if target == "zenoh" else eport
         # the echo server's per-source bucket holds one second of requests (2000): flood beyond it
         for j in range(3 * n if kind == "request_flood" else n):
@@ -73,6 +75,7 @@ def raw(host: str, zport: int, eport: int, replay: list[bytes], frames: list[byt
                 sent[f"{target}/{kind}/error"] = sent.get(f"{target}/{kind}/error", 0) + 1
             i += 1
             _pace(i, t0, rate)
+        spans[f"{target}/{kind}"] = time.monotonic() - k0
     # answers the echo server gave us (well-formed requests only), read back without blocking
     s.setblocking(False)
     answers = 0
@@ -83,7 +86,7 @@ def raw(host: str, zport: int, eport: int, replay: list[bytes], frames: list[byt
         except BlockingIOError:
             break
     s.close()
-    return {"sent": sent, "echo_answers": answers, "elapsed_s": time.monotonic() - t0}
+    return {"sent": sent, "spans_s": spans, "echo_answers": answers, "elapsed_s": time.monotonic() - t0}
 
 
 def _zenoh_config(endpoint: str, tls: dict | None = None):

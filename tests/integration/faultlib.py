@@ -65,6 +65,16 @@ def watchdog_gap_ms(st: np.ndarray, onset: int) -> float:
     return (int(t[onset]) - int(t[before[-1]])) / 1e6
 
 
+def watchdog_on_time(st: np.ndarray, onset: int, timeout_ms: float) -> bool:
+    """The watchdog fired at the first tick past the timeout: the tick before the onset was still within
+    it. (Measured in ms from the last new packet; a tick the OS ran late shows up as a longer gap, not as
+    a watchdog fault.)"""
+    ticks = new_packet_ticks(st)
+    last = int(t_ns(st)[ticks[ticks < onset][-1]])
+    t = t_ns(st)
+    return (int(t[onset]) - last) / 1e6 > timeout_ms and (int(t[onset - 1]) - last) / 1e6 <= timeout_ms
+
+
 def port_power(st: np.ndarray, role: str) -> np.ndarray:
     """Power flowing from the channel into this side's port, W: master (v_used^2 - u^2)/2,
     slave (u_used^2 - v^2)/2 (eq. 1: the port power is the difference of the wave powers)."""

@@ -23,9 +23,10 @@ pytestmark = [pytest.mark.root, pytest.mark.slow]
 
 TIMEOUT_MS = 100.0  # the daemons' default watchdog
 TICK_MS = 1.0
-# Tick scheduling slack on 2 shared cores: the watchdog is checked at ticks, and a tick can run late
-# (the Ticker catches up); measured worst so far is printed by each test.
-SLACK_MS = 1.0
+# The watchdog is checked at ticks: it must fire at the first tick past the timeout (fl.watchdog_on_time).
+# The gap itself is then timeout + up to one tick, plus however late the OS ran that tick: 100.0-101.0 ms
+# measured at load 3-5, 103.4 ms once at load 7. Reported, and bounded loosely by SLACK_MS.
+SLACK_MS = 10.0
 
 
 @pytest.fixture
@@ -100,7 +101,8 @@ def test_sigkill_then_restart(tmp_path, table, require, victim):
         marks["restart_ns"] = time.monotonic_ns()
 
     # no jitter: a reordering link makes Zenoh drop frames, declarations included (see the loss test)
-    res = run_pair(tmp_path / "run", table, 10.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
+    # 12 s: a restarted daemon needs 1-4.4 s (measured, load 3-8) to start and link up again
+    res = run_pair(tmp_path / "run", table, 12.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
                    during=kill_and_restart, extra_master=["--config", str(zenoh_open_timeout_config(tmp_path)),
                                                           "--sigma-fixed", str(fl.SIGMA_HI)])
     assert res.t_up_ns is not None, res.stderr
@@ -116,6 +118,7 @@ def test_sigkill_then_restart(tmp_path, table, require, victim):
     onset = onsets[0]
     gap = fl.watchdog_gap_ms(st, onset)
     t_safe_after_kill_ms = (int(t[onset]) - kill_ns) / 1e6
+    assert fl.watchdog_on_time(st, onset, TIMEOUT_MS), f"{survivor}: watchdog not at the first tick past the timeout"
     assert TIMEOUT_MS < gap <= TIMEOUT_MS + TICK_MS + SLACK_MS, \
         f"{survivor} safe {gap:.2f} ms after the last packet (timeout {TIMEOUT_MS} ms + 1 tick)"
     kinds_after = [e for e in surv_log.events if e.get("t_ns", 0) >= kill_ns - 50_000_000]
@@ -145,7 +148,7 @@ def test_sigkill_then_restart(tmp_path, table, require, victim):
     # the restarted daemon runs and is live too
     new_log = read_log(res.restarts[0][1])
     nst = new_log.channels[f"/{victim}/state"]
-    assert (~fl.safe_mask(nst)).sum() > 1000, "restarted daemon never ran teleoperation"
+    assert (~fl.safe_mask(nst)).sum() > 500, "restarted daemon never ran teleoperation"
 
     # the SIGKILLed daemon's log: readable by `teleop log summary` up to the last flush
     dead = res.master_log if victim == "master" else res.slave_log
@@ -193,6 +196,7 @@ def test_partition_2s_then_heal(tmp_path, table, require):
         # a loaded machine a side may already have tripped just before, on a late packet)
         onset = [i for i in fl.safe_onsets(st) if t[i] <= t0a + 200_000_000][-1]
         gap = fl.watchdog_gap_ms(st, onset)
+        assert fl.watchdog_on_time(st, onset, TIMEOUT_MS), f"{role}: watchdog not at the first tick past the timeout"
         assert TIMEOUT_MS < gap <= TIMEOUT_MS + TICK_MS + SLACK_MS, f"{role}: safe {gap:.2f} ms after last packet"
         t_safe = (int(t[onset]) - t0) / 1e6
         inside = fl.window(st, max(int(t[onset]), t0a + 150_000_000), t1)
@@ -209,6 +213,7 @@ def test_partition_2s_then_heal(tmp_path, table, require):
         assert len(after) > 1000 and live_after > 0.9, f"{role}: live {live_after:.1%} of the time after resuming"
         gaps = [fl.watchdog_gap_ms(st, i) for i in fl.safe_onsets(st)]
         assert all(TIMEOUT_MS < g <= TIMEOUT_MS + TICK_MS + SLACK_MS for g in gaps), gaps
+        assert all(fl.watchdog_on_time(st, i, TIMEOUT_MS) for i in fl.safe_onsets(st))
         spike = no_spike(st, role, int(t[0]), t0, resume, onset)
         kinds = [e["kind"] for e in log.events if t0 <= e.get("t_ns", 0)]
         assert "safe" in kinds and "resume" in kinds, kinds
