@@ -36,6 +36,13 @@ def _attacker(host, *args, timeout=30.0) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def _udp_snmp(host) -> dict:
+    """The namespace's kernel UDP counters (/proc/net/snmp): RcvbufErrors counts datagrams dropped
+    because a socket's receive buffer was full -- they never reach any decoder."""
+    lines = [ln.split() for ln in host.run(["cat", "/proc/net/snmp"]).stdout.splitlines() if ln.startswith("Udp:")]
+    return dict(zip(lines[0][1:], map(int, lines[1][1:]), strict=True))
+
+
 def _last_json(text: str, role: str) -> dict:
     for line in reversed(text.splitlines()):
         if line.startswith('{"role": "' + role + '"'):
@@ -62,10 +69,12 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
         # capture genuine master->slave traffic on the wire (the master's side of the link)
         a.run(["timeout", "5", "tcpdump", "-n", "-U", "-i", a.dev, "-c", "400", "-w", str(pcap),
                f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)
+        marks["snmp0"] = _udp_snmp(b)
         marks["raw0"] = time.monotonic_ns()
         marks["raw"] = _attacker(c, "raw", b.addr, "--replay", pcap, "--n", N, "--rate", 4 * RATE)
         marks["raw1"] = time.monotonic_ns()
         time.sleep(0.3)
+        marks["snmp1"] = _udp_snmp(b)
         marks["z0"] = time.monotonic_ns()
         marks["zenoh"] = _attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", N, "--rate", RATE)
         marks["z1"] = time.monotonic_ns()
@@ -140,9 +149,12 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     # 5. the echo port: junk dropped by reason, the request flood rate-limited, the prober still served
     echo = _last_json(res.stderr["slave"], "slave")["echo"]
     dropped = echo["dropped"]
-    assert sum(dropped.get(k, 0) for k in ("short", "bad_magic", "bad_version", "bad_kind", "bad_length")) >= \
-        0.9 * (raw["sent"].get("echo/truncated", 0) + raw["sent"].get("echo/oversized", 0)
-               + raw["sent"].get("echo/random", 0)), dropped
+    # every junk datagram is either counted by the echo decoder or was dropped by the kernel because the
+    # server's buffer was full (its thread is not real-time: under load it falls behind a 20 kHz flood)
+    junk = sum(raw["sent"].get(f"echo/{k}", 0) for k in ("truncated", "oversized", "random"))
+    echo_counted = sum(dropped.get(k, 0) for k in ("short", "bad_magic", "bad_version", "bad_kind", "bad_length"))
+    rcvbuf = marks["snmp1"]["RcvbufErrors"] - marks["snmp0"]["RcvbufErrors"]
+    assert echo_counted <= junk and echo_counted + rcvbuf >= 0.9 * junk, (dropped, rcvbuf, junk)
     # the per-source bucket (2000/s, burst 2000) must bite when the flood outruns it; on a loaded machine
     # the attacker itself may not (then it is only reported)
     flood_rate = raw["sent"].get("echo/request_flood", 0) / max(raw["spans_s"].get("echo/request_flood", 1.0), 1e-3)
@@ -155,7 +167,7 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     _report("attacks", raw_sent=raw["sent"], raw_reached_decoder=raw_reached, raw_s=raw["elapsed_s"],
             echo=echo, echo_answers_to_attacker=raw["echo_answers"], zenoh_sent=sent, zenoh_s=zen["elapsed_s"],
             slave_counted=got, ticks_per_ms_slave=rate_s, ticks_per_ms_master=rate_m, after_attack=(base_s, base_m),
-            live=live_frac, echo_flood_rate=flood_rate,
+            live=live_frac, echo_flood_rate=flood_rate, kernel_rcvbuf_drops=rcvbuf,
             genuine_ticks=int(covered.sum()))
 
 
