@@ -51,6 +51,30 @@ class RunConfig:
     max_catch_up: int = field(default=50, metadata={"min": 0})
 
 
+def check_finite(cfg, prefix: str = "") -> None:
+    """Refuse a config holding NaN or an infinity anywhere (TOML allows ``nan`` and ``inf``), naming the
+    dotted key: measured before this check, ``control.b = nan`` ran the whole loop on NaN and
+    ``control.timeout_ms = nan`` died with a traceback."""
+    import dataclasses
+    import math
+
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            check_finite(v, key + ".")
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise UserError(f"{key}: {v} is not a finite number")
+        elif isinstance(v, (tuple, list)):
+            for i, x in enumerate(v):
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise UserError(f"{key}[{i}]: {x} is not a finite number")
+                if isinstance(x, (tuple, list)):
+                    for j, y in enumerate(x):
+                        if isinstance(y, float) and not math.isfinite(y):
+                            raise UserError(f"{key}[{i}][{j}]: {y} is not a finite number")
+
+
 def session_id(name: str) -> int:
     """The packet session id (u64) both daemons derive from the session name."""
     return int.from_bytes(hashlib.sha256(b"waveteleop:" + name.encode()).digest()[:8], "little")
@@ -76,6 +100,23 @@ def emulator(link: LinkConfig) -> DelayLine | None:
         return DelayLine(ChannelSpec(model, link.emulate_loss), seed=link.emulate_seed, start_ns=time.monotonic_ns())
     except ValueError as e:
         raise UserError(f"link.emulate_delay: {e}") from None
+
+
+def _realtime_thread(thread, priority: int) -> str:
+    """Put an already running thread (the MCAP writer) under SCHED_FIFO below the loop's priority.
+
+    Why: a SCHED_FIFO loop only lifts its own thread. With the writer left at SCHED_OTHER on 2 loaded
+    cores (load average 7.5, both daemons' loops and the NFQUEUE workers real-time), a SIGKILLed slave's
+    log ended 1.5 s before the kill: the writer had not been scheduled, so "bounded by flush_s" did not
+    hold. The writer sleeps when its queue is empty, so this costs the loop nothing."""
+    tid = getattr(thread, "native_id", None)
+    if tid is None:
+        return "no thread"
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as e:
+        return f"SCHED_FIFO: {e}"
+    return f"SCHED_FIFO {priority}"
 
 
 class Loop:
@@ -110,6 +151,8 @@ class Loop:
         if self.run_cfg.realtime or self.run_cfg.cpu is not None:
             rt = try_realtime(self.run_cfg.rt_priority if self.run_cfg.realtime else 0,
                               {self.run_cfg.cpu} if self.run_cfg.cpu is not None else None)
+        if rt.get("policy") == "SCHED_FIFO":
+            rt["logger"] = _realtime_thread(getattr(self.log, "_thread", None), max(1, rt["priority"] - 10))
         # The logger and prober threads share the GIL with this loop. With the default 5 ms switch interval
         # a woken loop can wait up to 5 ms for a thread that holds the GIL: measured 600+ missed ticks in
         # 6 s with SCHED_FIFO. 100 us bounds that wait below the spin margin.
@@ -126,6 +169,15 @@ class Loop:
             for k, now in self.ticker.ticks():
                 if end_ns is not None and now >= end_ns:
                     break
+                # liveliness first: a peer that came back must be reset *before* its first packets of this
+                # tick are taken, else the reset throws them away (and the resume goes unlogged)
+                for ev in tr.poll_liveliness(now):
+                    log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
+                    if not ev.alive:
+                        self.peer_seen_gone = True
+                    elif self.peer_seen_gone:
+                        core.peer_restarted()
+                        self.peer_seen_gone = False
                 for d in tr.poll():
                     if emu is None:
                         core.receive(d, now)
@@ -134,13 +186,6 @@ class Loop:
                 if emu is not None:
                     for d in emu.pop(now):
                         core.receive(d, now)
-                for ev in tr.poll_liveliness(now):
-                    log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
-                    if not ev.alive:
-                        self.peer_seen_gone = True
-                    elif self.peer_seen_gone:
-                        core.peer_restarted()
-                        self.peer_seen_gone = False
                 if self.before_tick is not None:
                     self.before_tick(now)
                 out = core.tick(k, now)
