@@ -135,6 +135,10 @@ def build_zenoh_config(cfg: TransportConfig):
     # Zenoh's default reconnect back-off grows to many seconds: a daemon started before its peer (or a
     # peer restarted after a crash) would wait that long. Retry every 100 ms .. 1 s instead.
     put("connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
+    # One connection attempt waits open_timeout (Zenoh default 10 s) for the handshake: a connector whose
+    # peer died and restarted would sit out those 10 s after one lost InitSyn (measured: a slave restarted
+    # 2 s after a SIGKILL was not reconnected within 4.6 s). 500 ms bounds it.
+    put("transport/unicast/open_timeout", 500)
     tls = {}
     if cfg.tls_ca is not None:
         tls["root_ca_certificate"] = str(cfg.tls_ca)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import signal
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,20 +31,6 @@ SLACK_MS = 10.0
 @pytest.fixture
 def table(tmp_path):
     return fl.write_table(tmp_path / "table.json")
-
-
-def zenoh_open_timeout_config(d: Path, ms: int = 500) -> Path:
-    """A daemon TOML whose Zenoh config bounds one connection attempt to ``ms``.
-
-    Why: Zenoh's default ``transport/unicast/open_timeout`` is 10 s. A connector whose peer died sends
-    one InitSyn into the void and then waits those 10 s before it tries again, so a slave restarted
-    2 s after a SIGKILL was not reconnected within 4.6 s (measured; tcpdump on the slave's host showed
-    a single InitSyn). common/transport.py does not set it; the user config passes it through."""
-    z = d / "zenoh-open-timeout.json5"
-    z.write_text("{transport: {unicast: {open_timeout: " + str(ms) + "}}}\n")
-    t = d / "open-timeout.toml"
-    t.write_text(f'[transport]\nzenoh_config = "{z}"\n')
-    return t
 
 
 # Resuming re-engages two plants that drifted apart during the outage (the master kept moving under the
@@ -103,8 +88,7 @@ def test_sigkill_then_restart(tmp_path, table, require, victim):
     # no jitter: a reordering link makes Zenoh drop frames, declarations included (see the loss test)
     # 12 s: a restarted daemon needs 1-4.4 s (measured, load 3-8) to start and link up again
     res = run_pair(tmp_path / "run", table, 12.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
-                   during=kill_and_restart, extra_master=["--config", str(zenoh_open_timeout_config(tmp_path)),
-                                                          "--sigma-fixed", str(fl.SIGMA_HI)])
+                   during=kill_and_restart, extra_master=["--sigma-fixed", str(fl.SIGMA_HI)])
     assert res.t_up_ns is not None, res.stderr
     assert res.replaced_returncodes == {victim: [-signal.SIGKILL]}, res.stderr
     assert res.returncodes == {"master": 0, "slave": 0}, res.stderr

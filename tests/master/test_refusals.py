@@ -149,9 +149,6 @@ def test_installed_teleop_exits_2_with_one_clean_line(tmp_path):
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "control: b must be > 0" in r.stderr, r.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="common/cli.py run as `python -m common.cli` is __main__: its UserError "
-                   "is another class than common.cli.UserError, so refusals escape as a traceback (exit 1); "
-                   "common.pair launches the daemons differently for that reason")
 def test_python_dash_m_common_cli_refuses_cleanly(tmp_path):
     f = tmp_path / "m.toml"
     f.write_text("[control]\nb = nan\n")
