@@ -59,6 +59,9 @@ class TransportConfig:
     # best-effort samples over UDP. On a udp/-only link a lost or reordered declaration is never
     # repeated, and the peer never learns of the subscriber (seen under injected jitter).
     tcp_control: bool = True
+    # how long one connection attempt may take (ms): > 3 RTTs of the path, short enough to re-dial a
+    # restarted peer quickly (Zenoh's default is 10 s)
+    open_timeout_ms: int = field(default=2500, metadata={"min": 100})
 
     def __post_init__(self):
         if not self.session or any(c in self.session for c in "/*$?#"):
@@ -137,8 +140,9 @@ def build_zenoh_config(cfg: TransportConfig):
     put("connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
     # One connection attempt waits open_timeout (Zenoh default 10 s) for the handshake: a connector whose
     # peer died and restarted would sit out those 10 s after one lost InitSyn (measured: a slave restarted
-    # 2 s after a SIGKILL was not reconnected within 4.6 s). 500 ms bounds it.
-    put("transport/unicast/open_timeout", 500)
+    # 2 s after a SIGKILL was not reconnected within 4.6 s). The handshake itself takes ~3 RTTs (TCP +
+    # Init/Open), so the bound must stay above that: 500 ms never connected over a 300 ms RTT.
+    put("transport/unicast/open_timeout", cfg.open_timeout_ms)
     tls = {}
     if cfg.tls_ca is not None:
         tls["root_ca_certificate"] = str(cfg.tls_ca)
