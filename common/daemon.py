@@ -225,3 +225,42 @@ class Loop:
         self.log.write(self.ch[logschema.LOOP_TIMING], now, logschema.timing_row(now, self.ticker.stats()))
         self.log.write(self.ch[logschema.NET_COUNTERS], now,
                        logschema.counters_row(now, self.core.link.counters.as_dict(), self.log.dropped))
+
+
+def add_common_arguments(p, role: str) -> None:
+    """The flags both daemons take (each overrides its config key only when given)."""
+    peer = "slave" if role == "master" else "master"
+    p.add_argument("--config", metavar="TOML", help=f"{role} config (see deploy/{role}.toml)")
+    p.add_argument("--session", help=f"session name (must match the {peer}'s)")
+    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. udp/0.0.0.0:7447")
+    p.add_argument("--connect", action="append", help=f"Zenoh endpoint of the {peer}, e.g. udp/10.0.0.2:7447")
+    p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
+    p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
+    p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")
+    p.add_argument("--timeout-ms", type=float, help="watchdog: safe state after this long without a valid packet")
+    p.add_argument("--log", help="MCAP log path")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
+    p.add_argument("--spin-us", type=int, help="busy-wait this long before each tick (default 250)")
+    p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
+
+
+def load_daemon_config(cls, args, overrides: dict):
+    """``cls`` from defaults, ``--config`` and the common flags plus ``overrides``; refuses non-finite
+    numbers and gives the transport the session name."""
+    from dataclasses import replace
+
+    from common.config import load_config
+
+    ov = {"session": args.session, "link.key_file": args.key_file, "link.insecure": args.insecure,
+          "link.emulate_delay": args.emulate_delay, "control.timeout_ms": args.timeout_ms, "run.log": args.log,
+          "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
+          "transport.listen": args.listen, "transport.connect": args.connect, **overrides}
+    cfg = load_config(cls, args.config, ov)
+    check_finite(cfg)
+    if cfg.session != cfg.transport.session:
+        try:
+            cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
+        except ValueError as e:  # measured: session = "a/b" escaped as a traceback
+            raise UserError(f"session: {e}") from None
+    return cfg

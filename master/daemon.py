@@ -21,8 +21,18 @@ from pathlib import Path
 
 from common import logschema
 from common.cli import UserError
-from common.config import load_config, to_dict
-from common.daemon import LinkConfig, Loop, RunConfig, check_finite, default_log_path, emulator, packet_key, session_id
+from common.config import to_dict
+from common.daemon import (
+    LinkConfig,
+    Loop,
+    RunConfig,
+    add_common_arguments,
+    default_log_path,
+    emulator,
+    load_daemon_config,
+    packet_key,
+    session_id,
+)
 from common.link import Link
 from common.mcaplog import McapLog
 from common.transport import TransportConfig
@@ -109,45 +119,18 @@ class ProbeThread:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="TOML", help="master config (see deploy/master.toml)")
-    p.add_argument("--session", help="session name (must match the slave's)")
-    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. udp/0.0.0.0:7447")
-    p.add_argument("--connect", action="append", help="Zenoh endpoint of the slave, e.g. udp/10.0.0.2:7447")
+    add_common_arguments(p, "master")
     p.add_argument("--table", help="sigma table JSON from `teleop table`")
     p.add_argument("--sigma-fixed", type=float, help="use this sigma instead of the table")
     p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
     p.add_argument("--probe-target", help="slave host for udp/icmp probes")
     p.add_argument("--predictor", help="predictor name (default adaptive; ar24 = the seed's)")
-    p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
-    p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
-    p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")
-    p.add_argument("--timeout-ms", type=float, help="watchdog: safe state after this long without a valid packet")
-    p.add_argument("--log", help="MCAP log path")
-    p.add_argument("--duration", type=float, help="stop after S seconds")
-    p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
-    p.add_argument("--spin-us", type=int, help="busy-wait this long before each tick (default 250)")
-    p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
 
 
 def config_from_args(args: argparse.Namespace) -> MasterConfig:
-    ov = {
-        "session": args.session, "table": args.table, "scheduler.fixed": args.sigma_fixed,
-        "probe.kind": args.probe, "probe.target": args.probe_target, "probe.predictor": args.predictor,
-        "link.key_file": args.key_file, "link.insecure": args.insecure, "link.emulate_delay": args.emulate_delay,
-        "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration,
-        "run.realtime": args.realtime, "run.spin_us": args.spin_us,
-        "transport.listen": args.listen, "transport.connect": args.connect,
-    }
-    cfg = load_config(MasterConfig, args.config, ov)
-    check_finite(cfg)
-    if cfg.session != cfg.transport.session:
-        from dataclasses import replace
-
-        try:
-            cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
-        except ValueError as e:  # measured: session = "a/b" escaped as a traceback
-            raise UserError(f"session: {e}") from None
-    return cfg
+    return load_daemon_config(MasterConfig, args, {
+        "table": args.table, "scheduler.fixed": args.sigma_fixed, "probe.kind": args.probe,
+        "probe.target": args.probe_target, "probe.predictor": args.predictor})
 
 
 def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:

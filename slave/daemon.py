@@ -13,12 +13,22 @@ import json
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.cli import UserError
-from common.config import load_config, to_dict
-from common.daemon import LinkConfig, Loop, RunConfig, check_finite, default_log_path, emulator, packet_key, session_id
+from common.config import to_dict
+from common.daemon import (
+    LinkConfig,
+    Loop,
+    RunConfig,
+    add_common_arguments,
+    default_log_path,
+    emulator,
+    load_daemon_config,
+    packet_key,
+    session_id,
+)
 from common.link import Link
 from common.mcaplog import McapLog
 from common.transport import TransportConfig
@@ -45,36 +55,12 @@ class SlaveConfig:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="TOML", help="slave config (see deploy/slave.toml)")
-    p.add_argument("--session", help="session name (must match the master's)")
-    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on")
-    p.add_argument("--connect", action="append", help="Zenoh endpoint of the master")
+    add_common_arguments(p, "slave")
     p.add_argument("--echo-bind", help="UDP echo responder host:port ('' = off)")
-    p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
-    p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
-    p.add_argument("--emulate-delay", help="in-process delay on received packets")
-    p.add_argument("--timeout-ms", type=float, help="watchdog: safe state after this long without a valid packet")
-    p.add_argument("--log", help="MCAP log path")
-    p.add_argument("--duration", type=float, help="stop after S seconds")
-    p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
-    p.add_argument("--spin-us", type=int, help="busy-wait this long before each tick (default 250)")
-    p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
 
 
 def config_from_args(args: argparse.Namespace) -> SlaveConfig:
-    ov = {"session": args.session, "echo.bind": args.echo_bind, "link.key_file": args.key_file,
-          "link.insecure": args.insecure, "link.emulate_delay": args.emulate_delay,
-          "control.timeout_ms": args.timeout_ms, "run.log": args.log, "run.duration_s": args.duration,
-          "run.realtime": args.realtime, "run.spin_us": args.spin_us, "transport.listen": args.listen,
-          "transport.connect": args.connect}
-    cfg = load_config(SlaveConfig, args.config, ov)
-    check_finite(cfg)
-    if cfg.session != cfg.transport.session:
-        try:
-            cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))
-        except ValueError as e:  # measured: session = "a/b" escaped as a traceback
-            raise UserError(f"session: {e}") from None
-    return cfg
+    return load_daemon_config(SlaveConfig, args, {"echo.bind": args.echo_bind})
 
 
 def run(args: argparse.Namespace) -> int:
