@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -261,6 +262,7 @@ class ZenohTransport:
         if self._closed:
             return
         self._closed = True
+        self.close_error: str | None = None
         if os.getpid() != self._pid:
             return  # a forked child must not touch the parent's session
         for ent in (self._live, self._token, self._sub, self._pub):
@@ -268,7 +270,14 @@ class ZenohTransport:
                 ent.undeclare()
             except Exception:  # noqa: BLE001
                 pass
-        self.session.close()
+        try:
+            self.session.close()
+        except Exception as e:  # noqa: BLE001 -- zenoh's own error types
+            # measured under 30 % loss: close() waits for the peer over the lossy link and gives up
+            # ("operation timed out"); the session is gone either way, and the daemon must still exit
+            # cleanly with its log closed
+            self.close_error = str(e)
+            print(f"zenoh: session close: {e}", file=sys.stderr)
 
     def __enter__(self) -> ZenohTransport:
         return self
