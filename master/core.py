@@ -14,9 +14,9 @@ import math
 from dataclasses import dataclass, field
 
 from common.link import Link
-from common.packet import FLAG_BYE, FLAG_SAFE
+from common.packet import FLAG_SAFE
+from common.peer import PeerPort, TickOut
 from common.plant import MasterCoeffs, OperatorProfile, PlantParams, master_step
-from common.receiver import WaveReceiver
 from master.scheduler import PassivityObserver, SigmaScheduler
 
 
@@ -44,48 +44,25 @@ class MasterParams:
             raise ValueError(f"b must be > 0 N s/m, got {self.b}")
 
 
-@dataclass
-class TickOut:
-    datagram: bytes
-    state: tuple  # /master/state row
-    events: list[tuple[str, dict]]
-
-
-class MasterCore:
+class MasterCore(PeerPort):
     def __init__(self, params: MasterParams, link: Link, scheduler: SigmaScheduler, predictor=None):
+        super().__init__(params.rate_hz, params.timeout_ms, link)
         self.p = params
-        self.dt = 1.0 / params.rate_hz
-        self.link = link
         self.sched = scheduler
         self.predictor = predictor
-        self.rx = WaveReceiver(self.dt, int(params.timeout_ms * 1e6))
         self.mc = MasterCoeffs.make(params.b, self.dt, params.plant.m_master, params.plant.b_master,
                                     params.plant.k_master)
         self.observer = PassivityObserver(self.dt)
         self.x = self.xdot = 0.0
-        self.int_out = 0.0
         self.sigma = 0.0
         self.last_rtt_ms = math.nan
         self.forecast_ms = math.nan
         self.observer_ok = True
-        self._events: list[tuple[str, dict]] = []
         self.k0: int | None = None  # tick at which the link first came up: the operator's time origin
         self.last_valid_rtt_ns: int | None = None  # arrival of the newest usable RTT sample
         self.forecast_stale = False
 
     # -- inputs ------------------------------------------------------------------------------------------
-    def receive(self, datagram: bytes, now_ns: int) -> None:
-        pkt = self.link.receive(datagram, now_ns)
-        if pkt is None:
-            return
-        if pkt.flags & FLAG_BYE:
-            self._events.append(("peer_bye", {"seq": pkt.seq}))
-            self.rx.last_rx_ns = None  # straight to safe, no waiting for the watchdog
-            self.link.reset_peer()
-            self.rx.reset_peer()
-            return
-        self.rx.accept(pkt.seq, pkt.send_ns, pkt.wave, pkt.integral, now_ns)
-
     def rtt(self, rtt_ms: float, now_ns: int | None = None) -> None:
         """A probe result (NaN = lost) for the predictor; ``now_ns`` (when given) dates it, so a forecast
         that no valid sample has refreshed for ``forecast_max_age_ms`` is treated as missing."""
@@ -96,18 +73,13 @@ class MasterCore:
             self.predictor.update(rtt_ms)
             self.forecast_ms = self.predictor.forecast(1)
 
-    def peer_restarted(self) -> None:
-        """Liveliness saw the slave vanish and come back: accept its fresh sequence space."""
-        self.link.reset_peer()
-        self.rx.reset_peer()
-
     @property
     def forecast_oneway_s(self) -> float:
         return self.forecast_ms * self.p.oneway_factor / 1e3
 
     # -- the tick ----------------------------------------------------------------------------------------
     def tick(self, k: int, now_ns: int) -> TickOut:
-        events, self._events = self._events, []
+        events = self.take_events()
         link_up = not self.rx.safe
         if self.k0 is None and self.rx.last_rx_ns is not None:
             self.k0 = k
@@ -147,7 +119,3 @@ class MasterCore:
                  s.wave_used, self.int_out, s.int_rx, s.int_used, s.delta, sigma, F_h,
                  FLAG_SAFE if s.safe else 0, int(has and not s.safe))
         return TickOut(datagram, state, events)
-
-    def bye(self, now_ns: int) -> bytes:
-        """The last packet: tells the slave to go safe now rather than after its watchdog."""
-        return self.link.encode(now_ns, 0.0, self.int_out, 0.0, FLAG_BYE | FLAG_SAFE)

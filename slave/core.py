@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from common.link import Link
-from common.packet import FLAG_BYE, FLAG_SAFE
+from common.packet import FLAG_SAFE
+from common.peer import PeerPort, TickOut
 from common.plant import PlantParams, SlaveCoeffs, Wall, slave_port, slave_step, wall_force
-from common.receiver import WaveReceiver
 
 
 @dataclass(frozen=True)
@@ -32,45 +32,23 @@ class SlaveParams:
             raise ValueError(f"b must be > 0 N s/m, got {self.b}")
 
 
-@dataclass
-class SlaveTick:
-    datagram: bytes
-    state: tuple  # /slave/state row
-    events: list[tuple[str, dict]]
-
-
-class SlaveCore:
+class SlaveCore(PeerPort):
     def __init__(self, params: SlaveParams, link: Link):
+        super().__init__(params.rate_hz, params.timeout_ms, link)
         self.p = params
-        self.dt = 1.0 / params.rate_hz
-        self.link = link
-        self.rx = WaveReceiver(self.dt, int(params.timeout_ms * 1e6))
         pl = params.plant
         self.sc = SlaveCoeffs.make(params.b, self.dt, pl.m_slave, pl.kp, pl.kd, pl.b_slave)
         self.x = self.xdot = self.x_sd = 0.0
-        self.int_out = 0.0
         self.sigma = 0.0
-        self._events: list[tuple[str, dict]] = []
 
-    def receive(self, datagram: bytes, now_ns: int) -> None:
-        pkt = self.link.receive(datagram, now_ns)
-        if pkt is None:
-            return
-        if pkt.flags & FLAG_BYE:
-            self._events.append(("peer_bye", {"seq": pkt.seq}))
-            self.rx.last_rx_ns = None
-            self.link.reset_peer()
-            self.rx.reset_peer()
-            return
-        if self.rx.accept(pkt.seq, pkt.send_ns, pkt.wave, pkt.integral, now_ns):
-            self.sigma = pkt.sigma if pkt.sigma >= 0 else 0.0
+    def receive(self, datagram: bytes, now_ns: int):
+        pkt = super().receive(datagram, now_ns)
+        if pkt is not None:
+            self.sigma = pkt.sigma if pkt.sigma >= 0 else 0.0  # the slave applies the master's sigma
+        return pkt
 
-    def peer_restarted(self) -> None:
-        self.link.reset_peer()
-        self.rx.reset_peer()
-
-    def tick(self, k: int, now_ns: int) -> SlaveTick:
-        events, self._events = self._events, []
+    def tick(self, k: int, now_ns: int) -> TickOut:
+        events = self.take_events()
         s = self.rx.step(now_ns, self.sigma)
         if s.event:
             events.append((s.event, {"side": "slave", "peer_seq": s.seq}))
@@ -87,7 +65,4 @@ class SlaveCore:
         state = (now_ns, seq, max(s.seq, 0), s.send_ns if has else 0, self.x, self.xdot, F_s, v, s.wave_hat,
                  u, self.int_out, s.int_rx, s.int_used, s.delta, self.sigma, F_env,
                  FLAG_SAFE if s.safe else 0, int(has and not s.safe), int(s.safe))
-        return SlaveTick(datagram, state, events)
-
-    def bye(self, now_ns: int) -> bytes:
-        return self.link.encode(now_ns, 0.0, self.int_out, 0.0, FLAG_BYE | FLAG_SAFE)
+        return TickOut(datagram, state, events)
