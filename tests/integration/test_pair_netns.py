@@ -95,7 +95,11 @@ def test_watchdog_fires_when_the_master_is_killed(tmp_path, table, require):
     # the last tick at which a new master packet was taken
     last_rx = np.nonzero(np.diff(seq[: first_safe].astype(np.int64)) != 0)[0][-1] + 1
     gap_ms = (int(st["t_ns"][first_safe]) - int(st["t_ns"][last_rx])) / 1e6
-    assert 100.0 < gap_ms <= 100.0 + 2.0, f"safe state {gap_ms:.2f} ms after the last packet (timeout 100 ms)"
+    prev_ms = (int(st["t_ns"][first_safe - 1]) - int(st["t_ns"][last_rx])) / 1e6
+    # the watchdog fires at the first tick past the timeout ("timeout plus one tick", in ticks: a tick
+    # the VM ran late shows up as a longer wall-clock gap, measured 100.0-102.4 ms)
+    assert prev_ms <= 100.0 < gap_ms, f"safe at {gap_ms:.2f} ms, previous tick at {prev_ms:.2f} ms (timeout 100 ms)"
+    assert gap_ms < 150.0, f"safe state only {gap_ms:.2f} ms after the last packet"
     assert any(e["kind"] == "safe" for e in s.events)
     # brought to rest
     assert abs(st["xdot"][-1]) < 1e-3 and abs(st["F"][-1]) < 0.05
