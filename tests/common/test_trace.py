@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,19 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.trace import Trace, TraceError, load_trace, parse_ping_output, parse_trace, write_trace
+from tests.shared_data import rtt_data
 
 ROOT = Path(__file__).resolve().parents[2]
-IN_CI = os.environ.get("CI", "").lower() not in ("", "0", "false", "no")
-
-
-def rtt_data() -> Path:
-    # ../shared from the repo root; one more level up when the repo is a git worktree under wt/.
-    for cand in (ROOT / ".." / "shared" / "data" / "rtt", ROOT / ".." / ".." / "shared" / "data" / "rtt"):
-        if cand.is_dir():
-            return cand
-    if IN_CI:
-        pytest.fail("real RTT traces (../shared/data/rtt) missing under CI")
-    pytest.skip("real RTT traces (../shared/data/rtt) not present")
 
 
 PING_D = """\

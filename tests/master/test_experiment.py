@@ -4,7 +4,6 @@ online run across two network namespaces."""
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -27,20 +26,11 @@ from master.experiment import (
 )
 from master.scheduler import SchedulerParams
 from master.table import SigmaTable
+from tests.shared_data import rtt_data as rtt_dir
 
 ROOT = Path(__file__).resolve().parents[2]
 TABLE = ROOT / "docs" / "table-default.json"
 M_KEYS = {"F_err", "xdot_err", "F_rms", "xdot_rms", "unstable", "energy_generated"}
-
-
-def rtt_dir() -> Path:
-    # ../shared from the repo root; one more level up when the repo is a git worktree under wt/.
-    for cand in (ROOT / ".." / "shared" / "data" / "rtt", ROOT / ".." / ".." / "shared" / "data" / "rtt"):
-        if cand.is_dir():
-            return cand
-    if os.environ.get("CI"):
-        pytest.fail("real RTT traces (../shared/data/rtt) missing under CI")
-    pytest.skip("real RTT traces (../shared/data/rtt) not present")
 
 
 @pytest.fixture(scope="module")

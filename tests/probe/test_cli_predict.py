@@ -3,26 +3,15 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
 
 from common.cli import main
+from tests.shared_data import rtt_data
 
 ROOT = Path(__file__).resolve().parents[2]
-IN_CI = os.environ.get("CI", "").lower() not in ("", "0", "false", "no")
 REQUIRED = ("last", "moving-mean", "moving-median", "srtt", "srtt+4var", "ar24")
-
-
-def rtt_data() -> Path:
-    # ../shared from the repo root; one more level up when the repo is a git worktree under wt/.
-    for cand in (ROOT / ".." / "shared" / "data" / "rtt", ROOT / ".." / ".." / "shared" / "data" / "rtt"):
-        if cand.is_dir():
-            return cand
-    if IN_CI:
-        pytest.fail("real RTT traces (../shared/data/rtt) missing under CI")
-    pytest.skip("real RTT traces (../shared/data/rtt) not present")
 
 
 @pytest.mark.slow
