@@ -55,3 +55,13 @@ def reconstruct(pending_int, pending_energy, dt, eps, alpha=1.0):
     # deliver E_p in one tick if the budget allows it, else spread it: u = E_p / tau, tau = E_p^2/U_p
     tau = np.maximum(dt, safe_e * safe_e / np.maximum(u_budget, 1e-300))
     return np.where(big, alpha * safe_e / tau, 0.0)
+
+
+def reconstruct_step(int_received, energy_received, int_used, energy_used, dt, eps):
+    """One tick of the eq. (4) receiver: work off the pending integral within the pending energy.
+
+    Returns ``(wave_used, int_used_new, energy_used_new, delta)`` with delta the pending integral left
+    after this tick (the eq. (5) Delta of this mode)."""
+    used = reconstruct(int_received - int_used, energy_received - energy_used, dt, eps)
+    delta = int_received - int_used - used * dt
+    return used, int_used + used * dt, energy_used + used * used * dt, delta

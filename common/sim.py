@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.channel import ChannelSpec, DelayModel, realise
-from common.integral import balance_step, reconstruct
+from common.integral import balance_step, reconstruct_step
 from common.metrics import StabilityBounds
 from common.plant import (
     MasterCoeffs,
@@ -262,10 +262,7 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
         v_hat = v_hist.take(ks)
         V_rx = V_hist.take(ks)
         if integral_mode:
-            v_used = reconstruct(V_rx - Iv, Ve_hist.take(ks) - Ive, dt, eps)
-            dv = V_rx - Iv - v_used * dt
-            Iv = Iv + v_used * dt
-            Ive = Ive + v_used * v_used * dt
+            v_used, Iv, Ive, dv = reconstruct_step(V_rx, Ve_hist.take(ks), Iv, Ive, dt, eps)
         else:
             v_used, Iv, dv = balance_step(v_hat, V_rx, Iv, sig_m, dt)
         F_hj = F_h_tab[:, j][pidx]
@@ -280,10 +277,7 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
         if integral_mode:
             Ue_m = Ue_m + u_m * u_m * dt
             Ue_hist[w] = Ue_m
-            u_used = reconstruct(U_rx - Iu, Ue_hist.take(km_) - Iue, dt, eps)
-            du = U_rx - Iu - u_used * dt
-            Iu = Iu + u_used * dt
-            Iue = Iue + u_used * u_used * dt
+            u_used, Iu, Iue, du = reconstruct_step(U_rx, Ue_hist.take(km_), Iu, Iue, dt, eps)
         else:
             u_used, Iu, du = balance_step(u_hat, U_rx, Iu, sig_s, dt)
         F_s, xd_sd, v_s = slave_port(u_used, x_sd, x_s, xd_s, scoef)
