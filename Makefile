@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# Root machines (CI) also get the NFQUEUE injector; it needs Debian libnetfilter-queue-dev (see .ci/run).
+# Root machines (CI) also get the NFQUEUE injector; it needs Debian libnetfilter-queue-dev (deploy/apt-packages.txt).
 EXTRAS := dev$(shell [ "$$(id -u)" = 0 ] && [ -e /usr/include/libnetfilter_queue/libnetfilter_queue.h ] && echo ,netem)
 
 .PHONY: venv test demo bench lint clean
@@ -17,6 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: venv
+	@[ -n "$$CI" ] || deploy/apt-packages.sh hint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 demo: venv

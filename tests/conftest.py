@@ -9,10 +9,26 @@ from __future__ import annotations
 
 import os
 import shutil
+from pathlib import Path
 
 import pytest
 
 IN_CI = os.environ.get("CI", "").lower() not in ("", "0", "false", "no")
+APT_LIST = Path(__file__).resolve().parent.parent / "deploy" / "apt-packages.txt"
+
+
+def apt_packages() -> dict[str, list[str]]:
+    """deploy/apt-packages.txt as {package: [commands it provides]} (the one list of system packages)."""
+    out: dict[str, list[str]] = {}
+    for line in APT_LIST.read_text().splitlines():
+        words = line.split("#", 1)[0].split()
+        if words:
+            out[words[0]] = words[1:]
+    return out
+
+
+def package_of(tool: str) -> str | None:
+    return next((p for p, tools in apt_packages().items() if tool in tools), None)
 
 
 def _root_problem() -> str | None:
@@ -41,7 +57,8 @@ def require(request):
     def _need(*tools: str) -> None:
         missing = [t for t in tools if shutil.which(t) is None]
         if missing:
-            msg = f"needs system tools: {', '.join(missing)}"
+            pkgs = sorted({package_of(t) or f"<{t}: not in deploy/apt-packages.txt>" for t in missing})
+            msg = f"needs system tools: {', '.join(missing)} (apt-get install -y {' '.join(pkgs)})"
             if IN_CI:
                 pytest.fail(msg)
             pytest.skip(msg)
