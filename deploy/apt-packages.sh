@@ -9,7 +9,10 @@ list="$(dirname "$0")/apt-packages.txt"
 pkgs() { sed -e 's/#.*//' "$list" | awk 'NF {print $1}'; }
 missing() {
   command -v dpkg >/dev/null || return 0   # not a Debian system: nothing we can check
-  for p in $(pkgs); do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done
+  # `dpkg -s` succeeds for a removed package whose config files remain: ask for the installed status
+  for p in $(pkgs); do
+    [ "$(dpkg-query -W -f='${Status}' "$p" 2>/dev/null)" = "install ok installed" ] || echo "$p"
+  done
 }
 case "${1:-}" in
   list) pkgs ;;
