@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "table": ("master.cli_table", "sweep delay x sigma and write the sigma lookup table (Fig. 5)"),
     "sweep-b": ("master.cli_sweep_b", "sweep the wave impedance b against force/velocity error (Fig. 4)"),
     "predict": ("probe.cli_predict", "evaluate delay predictors causally on RTT traces (Figs. 2, 3)"),
+    "synth": ("probe.cli_synth", "write a synthetic volatile RTT trace (cellular, handover, satellite, steady)"),
     "probe": ("probe.cli_probe", "measure the RTT to a host by ICMP or UDP echo"),
     "echo-server": ("probe.cli_echo", "run the UDP echo responder"),
     "netem": ("probe.cli_netem", "inject delay/jitter/loss on an interface (netem or NFQUEUE)"),
