@@ -24,6 +24,7 @@ from common.cli import UserError
 from common.progress import Progress
 from master.experiment import (
     CONDITIONS,
+    PREDICTORS,
     ExperimentParams,
     compare_rankings,
     conditions_of,
@@ -183,7 +184,7 @@ def master_args(cond: str, best_fixed: float) -> list[str]:
         return ["--sigma-fixed", "0"]
     if cond == "best_fixed":
         return ["--sigma-fixed", f"{best_fixed:g}"]
-    return ["--predictor", "ar24" if cond == "scheduled_ar24" else "adaptive"]
+    return ["--predictor", PREDICTORS[cond]]
 
 
 def run_online(args, table: SigmaTable, replays, best_fixed: float, out: Path, off_pt: dict) -> dict:

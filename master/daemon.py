@@ -44,14 +44,14 @@ from master.scheduler import SchedulerParams, SigmaScheduler
 class ProbeConfig:
     """kind: "udp" (our echo, embedded in the slave), "icmp", "inband" (the RTT the packets measure
     themselves) or "none"; target: slave host for udp/icmp; rate_hz: probes per second; predictor:
-    name from probe.predictors ("adaptive" default, "ar24" the seed's, ...)."""
+    name from probe.predictors ("jump-ar" default, "ar24" the seed's, "adaptive" the old default, ...)."""
 
     kind: str = field(default="inband", metadata={"choices": ("udp", "icmp", "inband", "none")})
     target: str = ""
     port: int = 7450
     rate_hz: float = field(default=20.0, metadata={"min": 0.1, "max": 1000.0})
     timeout_s: float = 1.0
-    predictor: str = "adaptive"
+    predictor: str = "jump-ar"
     key_file: Path | None = None
 
 
@@ -124,7 +124,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sigma-fixed", type=float, help="use this sigma instead of the table")
     p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
     p.add_argument("--probe-target", help="slave host for udp/icmp probes")
-    p.add_argument("--predictor", help="predictor name (default adaptive; ar24 = the seed's)")
+    p.add_argument("--predictor", help="predictor name (default jump-ar; ar24 = the seed's)")
 
 
 def config_from_args(args: argparse.Namespace) -> MasterConfig:

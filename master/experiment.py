@@ -42,9 +42,10 @@ from common.sim import Scenario, default_scenario, simulate_batch
 from common.trace import Trace, load_trace, write_trace
 from master.scheduler import SchedulerParams, SigmaScheduler
 from master.table import SigmaTable, objective_values
+from probe.predictors import DEFAULT_PREDICTOR
 
 CONDITIONS = ("sigma0", "best_fixed", "scheduled_ar24", "scheduled_default")
-PREDICTORS = {"scheduled_ar24": "ar24", "scheduled_default": "adaptive"}
+PREDICTORS = {"scheduled_ar24": "ar24", "scheduled_default": DEFAULT_PREDICTOR}
 METRICS = ("F_err", "xdot_err", "F_rms", "xdot_rms", "energy_generated")
 
 

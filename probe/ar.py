@@ -30,6 +30,8 @@ try:  # the compiled kernel behind scipy.linalg.solve_toeplitz (private, present
     from scipy.linalg._solve_toeplitz import levinson as _scipy_levinson
 except ImportError:  # pragma: no cover - depends on the scipy release
     _scipy_levinson = None
+# The kernel is a Cython fused function; its float64 specialisation skips the per-call type dispatch.
+_levinson64 = getattr(_scipy_levinson, "__signatures__", {}).get("float64_t", _scipy_levinson)
 
 
 def autocovariance(x: np.ndarray, maxlag: int, demean: bool = True) -> tuple[np.ndarray, float]:
@@ -249,3 +251,178 @@ class YuleWalkerKernel:
         r = out[p - 1 :] / n
         a, k = _solve(r, p)
         return a, k, max(float(r[0] - r[1:] @ a), 0.0), mean
+
+
+class IncrementalYuleWalker:
+    """Rolling Yule-Walker AR(``order``) over the last ``window`` values, updated sample by sample.
+
+    The lag sums S[k] = sum_t z_t z_{t-k} (k = 0..N) of the anchored window z = y - c are kept up to
+    date: a new value adds its N + 1 lag products, the value leaving the window subtracts its own
+    (O(N) per sample instead of the O(N W) autocovariance of :class:`YuleWalkerKernel`). :meth:`fit`
+    turns them into the biased autocovariance of the *demeaned* window exactly,
+
+        n r[k] = S[k] - m (2 T - P[k] - Q[k]) + (n - k) m^2,     m = T / n, T = sum z,
+
+    with P[k] / Q[k] the sums of the first / last k values of the window, and solves the Toeplitz
+    system with the compiled Levinson kernel (O(N^2)), so the coefficients are those of
+    ``statsmodels.regression.linear_model.yule_walker(window, N, method="mle", demean=...)``.
+
+    Rounding: adding and subtracting products accumulates error proportional to their size. So the
+    sums are recomputed from the window (and the anchor c moved to the window mean) every ``window``
+    values, and earlier whenever the magnitude added since the last recomputation exceeds
+    ``1e4 x n r[0]`` or the anchor is far from the mean (``n m^2 > 1e3 x n r[0]``): the relative
+    error of r stays near 1e-12, and a window with a huge spike passing through is simply recomputed
+    more often. ``recomputes`` counts them.
+
+    ``revise_last(y)`` replaces the newest value (an outlier rule that decides one sample late).
+    """
+
+    def __init__(self, order: int, window: int, demean: bool = True):
+        if order < 1 or window <= order:
+            raise ValueError(f"need 1 <= order < window, got order={order}, window={window}")
+        self.order, self.window, self.demean = order, window, demean
+        self._buf = np.zeros(2 * window)  # the window is always the contiguous view [end - n, end)
+        self._end = 0
+        self.n = 0
+        self._c = 0.0  # anchor: z = y - c
+        self._S = np.zeros(order + 1)
+        self._T = 0.0
+        self._mag = 0.0
+        self._since = 0
+        self._P = np.zeros(order + 1)
+        self._Q = np.zeros(order + 1)
+        self._nk = -np.arange(order + 1, dtype=float)
+        self._nkn, self._nkn_for = self._nk, -1
+        self._tmp = np.empty(order + 1)
+        # [r_{N-1} .. r_1, r_0 .. r_{N-1}]: the layout of the Levinson kernel's Toeplitz argument
+        self._lev_idx = np.concatenate((np.arange(order - 1, 0, -1), np.arange(order)))
+        self.recomputes = 0
+
+    def values(self) -> np.ndarray:
+        """The window in the original units (a copy)."""
+        return self._buf[self._end - self.n : self._end] + self._c
+
+    def last(self, m: int) -> np.ndarray:
+        """The newest ``m`` values of the anchored window (z, i.e. minus the anchor), a view."""
+        return self._buf[self._end - m : self._end]
+
+    @property
+    def anchor(self) -> float:
+        return self._c
+
+    def push(self, y: float) -> None:
+        z = y - self._c
+        p1 = self.order + 1
+        buf = self._buf
+        if self.n == self.window:
+            start = self._end - self.n
+            old = buf[start]
+            np.multiply(buf[start : start + p1], old, out=self._tmp)
+            self._S -= self._tmp
+            self._T -= old
+            self._mag += old * old
+            if self._end == 2 * self.window:  # shift the window down (once every W values)
+                buf[: self.window - 1] = buf[start + 1 : self._end]
+                self._end = self.window - 1
+            self.n -= 1
+        buf[self._end] = z
+        self._end += 1
+        self.n += 1
+        m = min(p1, self.n)
+        end = self._end
+        np.multiply(buf[end - m : end][::-1], z, out=self._tmp[:m])
+        self._S[:m] += self._tmp[:m]
+        self._T += z
+        self._mag += z * z
+        self._since += 1
+        if self._since >= self.window:
+            self.recompute()
+
+    def revise_last(self, y: float) -> None:
+        """Replace the newest value by ``y`` (O(N))."""
+        if self.n == 0:
+            raise ValueError("no value to revise")
+        end = self._end
+        old = self._buf[end - 1]
+        z = y - self._c
+        dz = z - old
+        m = min(self.order + 1, self.n)
+        self._S[0] += z * z - old * old
+        if m > 1:
+            np.multiply(self._buf[end - m : end - 1][::-1], dz, out=self._tmp[: m - 1])
+            self._S[1:m] += self._tmp[: m - 1]
+        self._buf[end - 1] = z
+        self._T += dz
+        self._mag += z * z + old * old
+
+    def recompute(self) -> None:
+        """Exact lag sums from the window, re-anchored at its mean (or 0 without demeaning)."""
+        n = self.n
+        self._since = 0
+        self._mag = 0.0
+        self.recomputes += 1
+        if n == 0:
+            return
+        w = self._buf[self._end - n : self._end]
+        if self.demean:
+            shift = float(w.sum()) / n
+            w -= shift
+            self._c += shift
+        p1 = min(self.order + 1, n)
+        self._S[:] = 0.0
+        self._S[:p1] = [float(w[k:] @ w[: n - k]) for k in range(p1)]
+        self._T = float(w.sum())
+
+    def _lagsums(self) -> tuple[np.ndarray, float]:
+        """``n r[0..N]`` (unscaled: the coefficients do not need the 1/n) and the mean removed."""
+        n = self.n
+        p = self.order
+        if n <= p:
+            raise ValueError(f"need more than {p} values, have {n}")
+        m = self._T / n if self.demean else -self._c
+        S, T = self._S, self._T
+        r0n = S[0] - m * (2 * T) + n * m * m
+        if self._mag > 1e4 * r0n or n * m * m > 1e3 * r0n:
+            self.recompute()
+            S, T = self._S, self._T
+            m = T / n if self.demean else -self._c
+        w = self._buf[self._end - n : self._end]
+        P, Q = self._P, self._Q
+        np.add.accumulate(w[:p], out=P[1:])
+        np.add.accumulate(w[: n - p - 1 : -1], out=Q[1:])
+        # n r[k] = S[k] - m (2T - P[k] - Q[k]) + (n - k) m^2
+        r = P + Q
+        r -= 2 * T
+        r *= m
+        r += S
+        if m != 0.0:
+            if self._nkn_for != n:
+                self._nkn = self._nk + n
+                self._nkn_for = n
+            r += self._nkn * (m * m)
+        return r, (m + self._c if self.demean else 0.0)
+
+    def autocovariance(self) -> tuple[np.ndarray, float]:
+        """Biased autocovariance r[0..N] of the (demeaned if ``demean``) window, and the mean removed."""
+        rn, mean = self._lagsums()
+        return rn / self.n, mean
+
+    def fit(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """``(coef, reflection, sigma2, mean)`` of the window's Yule-Walker AR(N) fit (as
+        :meth:`YuleWalkerKernel.fit`); all-zero coefficients for a constant window."""
+        r, mean = self._lagsums()
+        p = self.order
+        n = self.n
+        # A constant window (r0 at rounding level): no correlation to model, the forecast is the mean.
+        if not r[0] > 1e-300 or not r[0] > 1e-12 * abs(self._S[0]):
+            z = np.zeros(p)
+            return z, z.copy(), 0.0, mean
+        rhs = r[1:]
+        if _levinson64 is not None:
+            try:
+                a, k = _levinson64(r.take(self._lev_idx), rhs)
+                return a, k[1:], max(float(r[0] - rhs @ a) / n, 0.0), mean
+            except np.linalg.LinAlgError:
+                pass
+        a, k = _solve(r / n, p)
+        return a, k, max(float(r[0] - rhs @ a) / n, 0.0), mean

@@ -8,7 +8,9 @@ so that all predictors are judged on the same samples, only where *every* predic
 
 Metrics (milliseconds unless stated): ``mae``, ``rmse``, ``p95`` (95th percentile of |error|),
 ``mape`` (mean |error| / measured, in %), ``within20`` (% of forecasts within 20 % of the measured
-value, the seed's criterion), ``samples`` (forecasts scored).
+value, the seed's criterion), ``samples`` (forecasts scored); for the upper bound
+``forecast_upper(0.95)`` made at the same time: ``coverage95`` (share of scored samples at or below
+it) and ``width95`` (mean of bound minus point forecast, ms).
 """
 
 from __future__ import annotations
@@ -30,20 +32,31 @@ class Scores:
     mape: float
     within20: float
     samples: int
+    coverage95: float = math.nan
+    width95: float = math.nan
 
     def as_dict(self) -> dict[str, float | int]:
         return {"mae": self.mae, "rmse": self.rmse, "p95": self.p95, "mape": self.mape,
-                "within20": self.within20, "samples": self.samples}
+                "within20": self.within20, "coverage95": self.coverage95, "width95": self.width95,
+                "samples": self.samples}
 
 
-def score(measured: np.ndarray, forecast: np.ndarray) -> Scores:
-    """Metrics of ``forecast`` against ``measured`` over the positions where both are finite."""
+def score(measured: np.ndarray, forecast: np.ndarray, upper: np.ndarray | None = None) -> Scores:
+    """Metrics of ``forecast`` (and of the upper bound ``upper``, if given) against ``measured`` over
+    the positions where measured and forecast are finite."""
     m = np.asarray(measured, float)
     f = np.asarray(forecast, float)
     ok = np.isfinite(m) & np.isfinite(f)
     if not np.any(ok):
         nan = math.nan
         return Scores(nan, nan, nan, nan, nan, 0)
+    cov = width = math.nan
+    if upper is not None:
+        u = np.asarray(upper, float)[ok]
+        fin = np.isfinite(u)
+        if fin.any():
+            cov = float(np.mean(m[ok][fin] <= u[fin]))
+            width = float(np.mean(u[fin] - f[ok][fin]))
     e = np.abs(f[ok] - m[ok])
     mm = m[ok]
     pos = mm > 0
@@ -55,6 +68,8 @@ def score(measured: np.ndarray, forecast: np.ndarray) -> Scores:
         mape=float(100.0 * rel.mean()) if rel.size else math.nan,
         within20=float(100.0 * np.mean(e <= 0.2 * mm)),
         samples=int(ok.sum()),
+        coverage95=cov,
+        width95=width,
     )
 
 
@@ -64,14 +79,25 @@ def run_forecasts(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: 
 
     ``on_step(p, i)`` is called after predictor ``p`` has absorbed sample i (for plots: AR coefficients).
     """
+    return run_forecasts_upper(rtt_ms, predictors, horizon, on_step, None)[0]
+
+
+def run_forecasts_upper(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1,
+                        on_step: Callable[[Predictor, int], None] | None = None, q: float | None = 0.95
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
+    """As :func:`run_forecasts`, plus (unless ``q`` is None) each predictor's ``forecast_upper(q, H)``
+    made at the same moment as its forecast."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     x = np.asarray(rtt_ms, float)
     n = x.shape[0]
     out = np.full((len(predictors), n), math.nan)
+    upper = None if q is None else np.full((len(predictors), n), math.nan)
     for j, p in enumerate(predictors):
         row = out[j]
+        urow = None if upper is None else upper[j]
         fc = p.forecast
+        fu = p.forecast_upper
         up = p.update
         for i in range(n):
             up(x[i])
@@ -80,17 +106,26 @@ def run_forecasts(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: 
             t = i + horizon
             if t < n:
                 row[t] = fc(horizon)
-    return out
+                if urow is not None:
+                    urow[t] = fu(q, horizon)
+    return out, upper
 
 
 def evaluate(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1
              ) -> tuple[dict[str, Scores], np.ndarray, np.ndarray]:
     """Scores per predictor name on the common scored set, the forecasts, and the scored mask."""
+    res, fc, _, mask = evaluate_upper(rtt_ms, predictors, horizon)
+    return res, fc, mask
+
+
+def evaluate_upper(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1, q: float = 0.95
+                   ) -> tuple[dict[str, Scores], np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`evaluate` with the upper bounds: (scores, forecasts, upper bounds, scored mask)."""
     x = np.asarray(rtt_ms, float)
-    fc = run_forecasts(x, predictors, horizon)
+    fc, upper = run_forecasts_upper(x, predictors, horizon, None, q)
     mask = np.isfinite(x) & np.all(np.isfinite(fc), axis=0)
     res = {}
     for j, p in enumerate(predictors):
         f = np.where(mask, fc[j], math.nan)
-        res[p.name] = score(x, f)
-    return res, fc, mask
+        res[p.name] = score(x, f, upper[j])
+    return res, fc, upper, mask

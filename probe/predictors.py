@@ -36,69 +36,157 @@ from typing import Any
 
 import numpy as np
 
-from probe.ar import YuleWalkerKernel
+from probe.ar import IncrementalYuleWalker
 
-DEFAULT_PREDICTOR = "adaptive"
+DEFAULT_PREDICTOR = "jump-ar"
 
 
 def _valid(x: float) -> bool:
     return math.isfinite(x) and x >= 0.0
 
 
+def _laplace_z(q: float) -> float:
+    """The q-quantile of a Laplace error with mean |error| = 1: -ln(2(1 - q)) above the median."""
+    return -math.log(2.0 * (1.0 - q)) if q >= 0.5 else math.log(2.0 * q)
+
+
+@dataclass(frozen=True)
+class CalibSpec:
+    """The calibrated upper bound every predictor carries (:meth:`Predictor.forecast_upper`).
+
+    The one-step error e = x - forecast is standardised by a running scale s (exponentially weighted
+    mean |e|, half-life ``scale_halflife`` samples, each |e| clipped at 8 s so one timeout does not
+    blow it up); for each tracked level tau the tau-quantile z_tau of e / s is tracked online, the
+    quantile-tracking form of adaptive conformal inference (Gibbs & Candes 2021; Angelopoulos et al.
+    2023): z_tau += eta_tau * (1[e/s > z_tau] - (1 - tau)), eta_tau = ``step`` x 0.05 / (1 - tau)
+    (``step`` is the 0.95 level's). Whatever the error distribution, the
+    long-run share of samples above forecast + z_tau s is then 1 - tau (the sum of the miss
+    indicators minus (1 - tau) per sample equals the total movement of z_tau over ``step``), so the
+    bound stays calibrated through bursts, level shifts and heavy tails, where a Gaussian or a fixed
+    empirical quantile is not. ``z_tau`` starts at the Laplace value -ln(2(1 - tau)); the scale
+    starts at ``initial_scale`` x the first RTT.
+    """
+
+    levels: tuple[float, ...] = (0.5, 0.9, 0.95, 0.99)
+    step: float = 0.05
+    scale_halflife: float = 16.0
+    initial_scale: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not self.levels or any(not 0.5 <= q < 1.0 for q in self.levels) or list(self.levels) != sorted(
+                set(self.levels)):
+            raise ValueError(f"calibration levels must be increasing in [0.5, 1), got {self.levels}")
+        if not self.step > 0 or not self.scale_halflife > 0 or not self.initial_scale > 0:
+            raise ValueError("calibration step, scale_halflife and initial_scale must be > 0")
+
+
 class Predictor:
-    """Base: the loss policy, the residual record behind :meth:`forecast_upper`, and the interface."""
+    """Base: the loss policy, the calibrated upper bound (:class:`CalibSpec`) and the interface."""
 
     name: str = ""
-    RESIDUALS = 128
+    CALIB = CalibSpec()
 
     def __init__(self) -> None:
         self.n = 0
         self.lost = 0
-        self._resid: deque[float] = deque(maxlen=self.RESIDUALS)
         self._f1: float | None = None
+        c = self.CALIB
+        self._levels = c.levels
+        self._u = [_laplace_z(q) for q in c.levels]  # the Laplace shape: quantiles linear in u
+        self._z = list(self._u)
+        self._step = c.step
+        # the step of level tau is step * 0.05 / (1 - tau): every tracker then drifts down as fast while
+        # covered, and a high level catches up after a burst in as few misses as the 0.95 one
+        eta = [c.step * 0.05 / (1.0 - q) for q in c.levels]
+        self._miss = [e * q for e, q in zip(eta, c.levels)]  # step up after a miss
+        self._cover = [e * (1.0 - q) for e, q in zip(eta, c.levels)]  # step down after a covered sample
+        self._g = 1.0 - 0.5 ** (1.0 / c.scale_halflife)
+        self._scale = math.nan
 
     @property
     def ready(self) -> bool:
         return self.n >= 1
 
     def update(self, rtt_ms: float) -> None:
-        x = float(rtt_ms)
+        try:
+            x = float(rtt_ms)
+        except (TypeError, ValueError):
+            x = math.nan
         if not _valid(x):
             self.lost += 1
             return
-        if self.ready:
+        if self.n:
             f = self.forecast(1)
             if math.isfinite(f):
-                self._resid.append(x - f)
+                self._calibrate(x - f, x)
+        else:
+            self._scale = max(self.CALIB.initial_scale * x, 1e-3)
         self._f1 = None
         self._push(x)
         self.n += 1
 
+    def _calibrate(self, e: float, x: float) -> None:
+        s = self._scale
+        z = e / s
+        zs = self._z
+        for i in range(len(zs)):
+            if z > zs[i]:
+                zs[i] += self._miss[i]
+            else:
+                zs[i] -= self._cover[i]
+        a = abs(e)
+        lim = 8.0 * s
+        s += self._g * ((a if a < lim else lim) - s)
+        floor = 1e-6 * x + 1e-6
+        self._scale = s if s > floor else floor
+
     def forecast(self, h: int = 1) -> float:
         if h == 1:
-            # The one-step forecast is asked for again by update() (residuals) and by the adaptive
-            # chooser; it only changes when a sample arrives.
+            # The one-step forecast is asked for again by update() (calibration) and by ensembles; it
+            # only changes when a sample arrives.
             if self._f1 is None:
-                self._f1 = self._forecast(1) if self.ready else math.nan
+                self._f1 = self._forecast(1) if self.n else math.nan
             return self._f1
         if h < 1:
             raise ValueError(f"horizon must be >= 1, got {h}")
-        if not self.ready:
+        if not self.n:
             return math.nan
         return self._forecast(h)
 
-    def forecast_upper(self, q: float = 0.95, h: int = 1) -> float:
-        """Forecast plus the q-quantile of the last 128 one-step errors (scaled by sqrt(h) for h > 1).
-
-        Empirical, so it is honest about the heavy tails the Gaussian AR noise variance misses; NaN
-        until 8 errors have been seen.
-        """
+    def upper_z(self, q: float = 0.95) -> float:
+        """The tracked standardised q-quantile; between the tracked levels piecewise linear in the Laplace
+        coordinate -ln(2(1 - q)) over the trackers made monotone, extrapolated beyond them."""
         if not 0.0 < q < 1.0:
             raise ValueError(f"quantile must be in (0, 1), got {q}")
+        if q in self._levels:  # each tracker alone carries the coverage guarantee
+            return self._z[self._levels.index(q)]
+        zs = list(self._z)
+        for i in range(1, len(zs)):  # the trackers are independent; a quantile cannot fall with q
+            if zs[i] < zs[i - 1]:
+                zs[i] = zs[i - 1]
+        us = self._u
+        u = _laplace_z(q)
+        if len(us) == 1:
+            return zs[0] + (u - us[0])
+        j = 1
+        while j < len(us) - 1 and u > us[j]:
+            j += 1
+        slope = (zs[j] - zs[j - 1]) / (us[j] - us[j - 1])
+        return zs[j - 1] + slope * (u - us[j - 1])
+
+    def forecast_upper(self, q: float = 0.95, h: int = 1) -> float:
+        """A calibrated one-sided upper q-quantile of the RTT ``h`` samples ahead (ms).
+
+        forecast(h) + z_q * scale * sqrt(h), z_q the online-calibrated quantile of the standardised
+        one-step error (:class:`CalibSpec`). Calibrated for h = 1 at the tracked levels
+        (0.5, 0.9, 0.95, 0.99); other q are interpolated, and h > 1 widens by sqrt(h) (a random-walk
+        error growth, not calibrated). Finite from the first valid sample on.
+        """
+        z = self.upper_z(q)
         f = self.forecast(h)
-        if len(self._resid) < 8 or not math.isfinite(f):
+        if not math.isfinite(f):
             return math.nan
-        return f + max(float(np.quantile(np.fromiter(self._resid, float), q)), 0.0) * math.sqrt(h)
+        return f + z * self._scale * math.sqrt(h)
 
     def _push(self, x: float) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -202,8 +290,8 @@ class RollingARSpec:
     """AR(``order``) by Yule-Walker on the last ``window`` samples, refitted every ``refit_every``.
 
     ``diff=True`` models the first differences (forecast = last value + forecast difference), which
-    follows level shifts at once. ``clip_mads``/``clip_floor`` set the outlier band (module doc);
-    ``clip_mads=0`` disables clipping.
+    follows level shifts at once. ``clip_mads``/``clip_floor`` set the outlier band (module doc),
+    recomputed every ``band_every`` samples; ``clip_mads=0`` disables the outlier treatment.
     """
 
     order: int = 24
@@ -215,6 +303,7 @@ class RollingARSpec:
     clip_floor: float = 0.05
     outliers: str = "isolated"
     min_samples: int | None = None
+    band_every: int = 16
 
     def __post_init__(self) -> None:
         if self.order < 1:
@@ -223,6 +312,8 @@ class RollingARSpec:
             raise ValueError(f"window ({self.window}) must exceed order + 1 ({self.order + 1})")
         if self.refit_every < 1:
             raise ValueError(f"refit_every must be >= 1, got {self.refit_every}")
+        if self.band_every < 1:
+            raise ValueError(f"band_every must be >= 1, got {self.band_every}")
         if self.outliers not in ("isolated", "hold", "clip"):
             raise ValueError(f"outliers must be 'isolated', 'hold' or 'clip', got {self.outliers!r}")
         if self.clip_mads < 0 or self.clip_floor < 0:
@@ -236,62 +327,111 @@ class RollingARSpec:
 
 
 class RollingAR(Predictor):
+    """The rolling Yule-Walker AR predictor (paper eqs. 2-3) on an :class:`IncrementalYuleWalker`.
+
+    Each sample is classified once, when it arrives, against the current outlier band, and enters the
+    fitting series as it is or replaced (module doc); ``"isolated"`` decides one sample late: a value
+    outside the band whose predecessor was inside is replaced at once, and restored in the series
+    (``revise_last``) if the next value is outside the band too. Until the first fit (``warmup``
+    samples) the forecast is the last value, so the predictor is useful from the first sample.
+    """
+
     def __init__(self, spec: RollingARSpec = RollingARSpec(), name: str = "ar24"):
         super().__init__()
         self.spec, self.name = spec, name
         w = spec.window
-        # Twice the window, shifted down when full: the window is always one contiguous view.
-        self._buf = np.empty(2 * w)
-        self._end = 0
-        self._kernel = YuleWalkerKernel(spec.order, w - 1 if spec.diff else w, spec.demean)
+        self._raw = np.empty(2 * w)  # raw values, for the band: always one contiguous view
+        self._rend = 0
+        self._yw = IncrementalYuleWalker(spec.order, w - 1 if spec.diff else w, spec.demean)
         self._since = 0
         self._lo, self._hi, self._med = -math.inf, math.inf, 0.0
+        self._band_due = 0
         self.coef: np.ndarray | None = None  # a_1..a_N of the current fit
         self.sigma2 = math.nan
         self.refits = 0
         self.unstable = 0
+        self.replaced = 0
         self._rev = np.zeros(spec.order)
         self._mean = 0.0
-        self._work = np.empty(w)
+        self._last_raw = math.nan
+        self._last_clean = math.nan
+        self._prev_out = False
+        self._prov = False  # the newest value was replaced provisionally (isolated until confirmed)
         # Called with the predictor after every accepted refit (the CLI collects Fig. 2 from it).
         self.on_refit: Callable[[RollingAR], None] | None = None
 
     @property
-    def ready(self) -> bool:
+    def fitted(self) -> bool:
         return self.coef is not None
 
     def window(self) -> np.ndarray:
-        return self._buf[max(self._end - self.spec.window, 0) : self._end]
+        """The last ``window`` raw values."""
+        return self._raw[max(self._rend - self.spec.window, 0) : self._rend]
 
-    def _push(self, x: float) -> None:
-        w = self.spec.window
-        if self._end == 2 * w:
-            self._buf[: w - 1] = self._buf[w + 1 :]
-            self._end = w - 1
-        self._buf[self._end] = x
-        self._end += 1
-        self._since += 1
-        if self.n + 1 >= self.spec.warmup and (self.coef is None or self._since >= self.spec.refit_every):
-            self._refit()
-
-    def _refit(self) -> None:
+    def _band(self) -> None:
         s = self.spec
         win = self.window()
         n = win.shape[0]
-        work = self._work[:n]
-        if s.clip_mads > 0:
-            np.copyto(work, win)
-            med = float(np.partition(work, n // 2)[n // 2])
-            np.subtract(win, med, out=work)
-            np.abs(work, out=work)
-            mad = float(np.partition(work, n // 2)[n // 2])
-            band = s.clip_mads * max(1.4826 * mad, s.clip_floor * abs(med))
-            self._lo, self._hi, self._med = med - band, med + band, med
-            work = self._hold(win)
+        work = np.array(win)
+        med = float(np.partition(work, n // 2)[n // 2])
+        np.subtract(win, med, out=work)
+        np.abs(work, out=work)
+        mad = float(np.partition(work, n // 2)[n // 2])
+        band = s.clip_mads * max(1.4826 * mad, s.clip_floor * abs(med))
+        self._lo, self._hi, self._med = med - band, med + band, med
+
+    def _enter(self, c: float) -> None:
+        if self.spec.diff:
+            if not math.isnan(self._last_clean):
+                self._yw.push(c - self._last_clean)
         else:
-            np.copyto(work, win)
-        y = np.diff(work) if s.diff else work
-        a, k, sigma2, mean = self._kernel.fit(y)
+            self._yw.push(c)
+        self._last_clean = c
+
+    def _push(self, x: float) -> None:
+        s = self.spec
+        w = s.window
+        if self._rend == 2 * w:
+            self._raw[: w - 1] = self._raw[w + 1 :]
+            self._rend = w - 1
+        self._raw[self._rend] = x
+        self._rend += 1
+        seen = self.n + 1
+        if s.clip_mads > 0 and seen >= s.warmup:
+            self._band_due -= 1
+            if self._band_due <= 0:
+                self._band()
+                self._band_due = s.band_every
+        out = not (self._lo <= x <= self._hi)
+        c = x
+        if out:
+            mode = s.outliers
+            if mode == "clip":
+                c = min(max(x, self._lo), self._hi)
+            elif mode == "hold":
+                c = self._last_clean if not math.isnan(self._last_clean) else self._med
+            elif self._prov:  # the previous value was outside too: both are real, restore it
+                prev = self._last_raw
+                if s.diff:
+                    self._yw.revise_last(prev - self._last_clean)
+                else:
+                    self._yw.revise_last(prev)
+                self._last_clean = prev
+                self.replaced -= 1
+            elif not self._prev_out:  # isolated until the next value says otherwise
+                c = self._last_clean if not math.isnan(self._last_clean) else self._med
+            if c != x:
+                self.replaced += 1
+        self._prov = out and c != x and s.outliers == "isolated"
+        self._prev_out = out
+        self._last_raw = x
+        self._enter(c)
+        self._since += 1
+        if seen >= s.warmup and self._yw.n > s.order and (self.coef is None or self._since >= s.refit_every):
+            self._refit()
+
+    def _refit(self) -> None:
+        a, k, sigma2, mean = self._yw.fit()
         self._since = 0
         self.refits += 1
         if not (np.all(np.isfinite(a)) and np.all(np.abs(k) < 1.0)):
@@ -303,54 +443,182 @@ class RollingAR(Predictor):
         if self.on_refit is not None:
             self.on_refit(self)
 
-    def _hold(self, x: np.ndarray) -> np.ndarray:
-        """``x`` with outliers replaced by the value before them (the window median for the first).
-
-        ``outliers="hold"``: every value outside the band is an outlier. ``"isolated"``: only a value
-        outside the band whose neighbours are both inside it (the newest value counts as isolated
-        until the next one confirms it), so sustained high-delay episodes are modelled, not erased.
-        Replacing, unlike clipping to the band edge, leaves no artificial 5-sigma excursions behind.
-        """
-        ok = (x >= self._lo) & (x <= self._hi)
-        if ok.all():
-            return x.copy()
-        mode = self.spec.outliers
-        if mode == "clip":
-            return np.clip(x, self._lo, self._hi)
-        if mode == "hold":
-            idx = np.where(ok, np.arange(x.shape[0]), -1)
-            np.maximum.accumulate(idx, out=idx)
-            return np.where(idx >= 0, x[np.maximum(idx, 0)], self._med)
-        bad = ~ok
-        bad[1:] &= ok[:-1]
-        bad[:-1] &= ok[1:]
-        out = x.copy()
-        idx = np.flatnonzero(bad)
-        out[idx] = np.where(idx > 0, x[idx - 1], self._med)
-        return out
-
-    def _tail(self, m: int) -> np.ndarray:
-        return self._hold(self._buf[self._end - m : self._end])
-
     def _forecast(self, h: int) -> float:
+        if self.coef is None:
+            return self._last_raw  # before the first fit: the last value
         p = self.spec.order
-        if self.spec.diff:
-            t = self._tail(p + 1)
-            hist = np.diff(t) - self._mean
-            level = t[-1]
-        else:
-            hist = self._tail(p) - self._mean
-            level = 0.0
+        yw = self._yw
+        # the fitting series' newest p values, demeaned with the fit's mean (the window is anchored)
+        hist = yw.last(p) + (yw.anchor - self._mean)
         rev = self._rev
         if h == 1:
             y = float(rev @ hist) + self._mean
-            return level + y if self.spec.diff else y
+            return self._last_clean + y if self.spec.diff else y
         buf = np.empty(p + h)
         buf[:p] = hist
         for j in range(h):
             buf[p + j] = rev @ buf[j : p + j]
         fut = buf[p:] + self._mean
-        return float(level + fut.sum()) if self.spec.diff else float(fut[-1])
+        return float(self._last_clean + fut.sum()) if self.spec.diff else float(fut[-1])
+
+
+# --- jump-aware AR (the default) --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JumpARSpec:
+    """A robust AR on the differences with a learned jump gate (see :class:`JumpAR`).
+
+    ``order``/``window``/``refit_every``: the AR(N) on the last W differences (Yule-Walker, no mean).
+    ``winsor``: differences are clipped at ``winsor`` x their running scale (mean |difference|,
+    half-life ``diff_halflife``) before they enter the fit and the forecast, so a jump moves the level
+    but does not teach the AR to oscillate. ``jump``: a one-step error beyond ``jump`` x the running
+    error scale (half-life ``error_halflife``) is a jump. ``prior_up``/``prior_down``: pseudo-counts
+    (stayed, returned) for upward and downward jumps, forgotten with half-life ``persist_halflife``
+    jumps. ``follow``: below P(stay) = follow[0] a jump is ignored, above follow[1] followed, linear
+    in between.
+    """
+
+    order: int = 8
+    window: int = 256
+    refit_every: int = 1
+    winsor: float = 3.0
+    diff_halflife: float = 32.0
+    jump: float = 5.0
+    error_halflife: float = 16.0
+    persist_halflife: float = 16.0
+    prior_up: tuple[float, float] = (1.4, 0.6)
+    prior_down: tuple[float, float] = (1.6, 0.4)
+    follow: tuple[float, float] = (0.3, 0.6)
+
+    def __post_init__(self) -> None:
+        if self.order < 1 or self.window <= 2 * self.order + 2:
+            raise ValueError(f"need order >= 1 and window > 2 * order + 2, got {self.order}, {self.window}")
+        if self.refit_every < 1:
+            raise ValueError(f"refit_every must be >= 1, got {self.refit_every}")
+        for f in ("winsor", "diff_halflife", "jump", "error_halflife", "persist_halflife"):
+            if not getattr(self, f) > 0:
+                raise ValueError(f"{f} must be > 0, got {getattr(self, f)}")
+        for f in ("prior_up", "prior_down"):
+            v = getattr(self, f)
+            if len(v) != 2 or not all(c > 0 for c in v):
+                raise ValueError(f"{f} must be two positive pseudo-counts, got {v}")
+        lo, hi = self.follow
+        if not 0.0 <= lo < hi <= 1.0:
+            raise ValueError(f"follow must satisfy 0 <= lo < hi <= 1, got {self.follow}")
+
+
+class JumpAR(Predictor):
+    """Forecast = last value + AR(N) forecast of the winsorised differences, gated at jumps.
+
+    Volatile paths move in jumps: a handover or route change *steps* the RTT and it stays; a
+    satellite reconfiguration or a timeout *spikes* it and it returns; bufferbloat ramps it up over
+    many samples. Between jumps the jitter is a short-memory process the AR on differences models
+    (mean reversion, the overshoot after a switch, the slope of a ramp). At a jump, whether to
+    follow the new value or keep the old forecast is the question that decides the MAE, and its
+    answer is a property of the path. So the predictor learns it: after each jump (one-step error
+    beyond ``jump`` error scales) the next sample tells whether it stayed (nearer the jump value than
+    the old forecast) or returned, and P(stay) is estimated separately for upward and downward jumps
+    (a queue fills and spikes, it drains for good) from forgetful pseudo-counts. While a jump is
+    unresolved the forecast is old + w (core - old) with w = P(stay) mapped through ``follow``. The
+    core treats the newest value as real, so a followed level shift costs one sample, as for the
+    last value, and a spike the path has taught us to ignore costs nothing twice.
+    """
+
+    def __init__(self, spec: JumpARSpec = JumpARSpec(), name: str = "jump-ar"):
+        super().__init__()
+        self.spec, self.name = spec, name
+        self._yw = IncrementalYuleWalker(spec.order, spec.window, demean=False)
+        self._gd = 1.0 - 0.5 ** (1.0 / spec.diff_halflife)
+        self._ge = 1.0 - 0.5 ** (1.0 / spec.error_halflife)
+        self._forget = 0.5 ** (1.0 / spec.persist_halflife)
+        self._counts = [list(spec.prior_up), list(spec.prior_down)]
+        self._x = math.nan
+        self._dscale = math.nan
+        self._escale = math.nan
+        self._pending: tuple[bool, float] | None = None
+        self._rev: np.ndarray | None = None
+        self._since = 0
+        self._core1: float | None = None
+        self.coef: np.ndarray | None = None
+        self.jumps = 0
+        self.stayed = 0
+        self.refits = 0
+
+    def p_stay(self, up: bool = True) -> float:
+        """The current estimate of P(a jump stays) for upward / downward jumps."""
+        a, b = self._counts[0 if up else 1]
+        return a / (a + b)
+
+    def _core(self, h: int) -> float:
+        if self._rev is None:
+            return self._x
+        p = self.spec.order
+        hist = self._yw.last(p)
+        if h == 1:
+            return self._x + float(self._rev @ hist)
+        buf = np.empty(p + h)
+        buf[:p] = hist
+        for j in range(h):
+            buf[p + j] = self._rev @ buf[j : p + j]
+        return self._x + float(buf[p:].sum())
+
+    def _forecast(self, h: int) -> float:
+        fc = self._core(h)
+        if h == 1:
+            self._core1 = fc
+        if self._pending is None:
+            return fc
+        up, old = self._pending
+        lo, hi = self.spec.follow
+        w = (self.p_stay(up) - lo) / (hi - lo)
+        w = 0.0 if w < 0.0 else (1.0 if w > 1.0 else w)
+        return old + w * (fc - old)
+
+    def _push(self, v: float) -> None:
+        s = self.spec
+        if self.n == 0:
+            self._x = v
+            self._dscale = self._escale = max(0.05 * v, 1e-3)
+            return
+        fcore = self._core1 if self._core1 is not None else self._core(1)
+        self._core1 = None
+        floor = 1e-6 * v + 1e-6
+        if self._pending is not None:
+            up, old = self._pending
+            stay = abs(v - self._x) < abs(v - old)
+            c = self._counts[0 if up else 1]
+            prior = s.prior_up if up else s.prior_down
+            f = self._forget
+            c[0] = prior[0] + (c[0] - prior[0]) * f + (1.0 if stay else 0.0)
+            c[1] = prior[1] + (c[1] - prior[1]) * f + (0.0 if stay else 1.0)
+            self.stayed += stay
+            self._pending = None
+        else:
+            e = v - fcore
+            es = self._escale
+            if abs(e) > s.jump * es:
+                self._pending = (e > 0, fcore)
+                self.jumps += 1
+            lim = 2.0 * s.jump * es
+            es += self._ge * (min(abs(e), lim) - es)
+            self._escale = es if es > floor else floor
+        d = v - self._x
+        ds = self._dscale
+        lim = s.winsor * ds
+        dc = lim if d > lim else (-lim if d < -lim else d)
+        ds += self._gd * (min(abs(d), 2.0 * lim) - ds)
+        self._dscale = ds if ds > floor else floor
+        self._yw.push(dc)
+        self._x = v
+        self._since += 1
+        if self._yw.n >= 2 * s.order + 2 and (self._rev is None or self._since >= s.refit_every):
+            a, k, _, _ = self._yw.fit()
+            self._since = 0
+            self.refits += 1
+            if np.all(np.isfinite(a)) and np.all(np.abs(k) < 1.0):
+                self.coef = a
+                self._rev = a[::-1].copy()
 
 
 # --- adaptive --------------------------------------------------------------------------------------
@@ -428,6 +696,7 @@ _REGISTRY: dict[str, tuple[type, Any]] = {
     # No mean on the differences: a drift term has no business in an RTT model (measured: 0.5 % better).
     "ar-diff": (RollingAR, RollingARSpec(order=8, window=256, refit_every=1, diff=True, demean=False)),
     "adaptive": (Adaptive, AdaptiveSpec()),
+    "jump-ar": (JumpAR, JumpARSpec()),
 }
 
 PREDICTOR_NAMES: tuple[str, ...] = tuple(_REGISTRY)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from probe.evaluate import evaluate, run_forecasts, score
+from probe.evaluate import evaluate, evaluate_upper, run_forecasts, score
 from probe.predictors import make_predictor
 
 
@@ -49,4 +49,9 @@ def test_all_predictors_scored_on_the_same_samples():
     x[[10, 200]] = math.nan
     res, fc, mask = evaluate(x, [make_predictor("last"), make_predictor("ar24")])
     assert res["last"].samples == res["ar24"].samples == int(mask.sum())
-    assert not mask[:50].any() and mask[51] and not mask[200]  # AR ready after 50 samples
+    # every predictor forecasts from the first sample on (AR: the last value until its first fit)
+    assert not mask[0] and mask[1:10].all() and not mask[10] and not mask[200] and mask[201]
+    res, _, up, _ = evaluate_upper(x, [make_predictor("last"), make_predictor("jump-ar")])
+    assert 0.9 < res["jump-ar"].coverage95 < 1.0 and res["jump-ar"].width95 > 0
+    covered = np.mean((x <= up[1])[mask])
+    assert res["jump-ar"].coverage95 == pytest.approx(covered)
