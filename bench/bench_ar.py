@@ -1,11 +1,15 @@
-"""Rolling AR(24) Yule-Walker refit, W = 256: our kernel vs statsmodels ``yule_walker`` on the same windows.
+"""Rolling AR(24) Yule-Walker refit, W = 256: our incremental kernel vs statsmodels ``yule_walker``.
 
 Every update refits on the last 256 samples (refit period 1, the worst case). Both sides fit exactly
 the same windows of a real RIPE Atlas trace (a synthetic AR(2) series with spikes if the shared
-traces are absent). Times are process CPU time (the 2 cores are shared with other jobs, so wall time
-would count their slices), interleaved in rounds; the best round of each side is kept. The
-coefficients must agree to 1e-8 (the max difference is printed). For information the line also gives
-the full rolling predictor's cost per update (outlier band, refit, forecast, residual record).
+traces are absent). Ours: :class:`probe.ar.IncrementalYuleWalker`, ``push`` (add the newest lag
+products, drop the leaving ones: O(N)) + ``fit`` (autocovariance of the demeaned window from the lag
+sums + the compiled Levinson step: O(N^2)); for reference the O(N W) refit of the whole window
+(:class:`probe.ar.YuleWalkerKernel`, one ``np.correlate``) too. Times are process CPU time (the 2
+cores are shared with other jobs, so wall time would count their slices), interleaved in rounds; the
+best round of each side is kept. The coefficients must agree to 1e-10 (the max difference is
+printed). The line also gives the whole ``ar24`` predictor's cost per update (outlier band, lag-sum
+update, refit, forecast, calibrated-bound bookkeeping) and the floor set by the Levinson call alone.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 ORDER, WINDOW, UPDATES, ROUNDS = 24, 256, 1500, 5
-TARGET = 10.0
+TARGET_RATIO, TARGET_PREDICTOR_US = 30.0, 10.0
 
 
 def _series() -> tuple[np.ndarray, str]:
@@ -38,49 +42,90 @@ def _series() -> tuple[np.ndarray, str]:
     return x, "synthetic AR(2)"
 
 
+def _cpu_us(fn, count: int) -> float:
+    t0 = time.process_time_ns()
+    fn()
+    return (time.process_time_ns() - t0) / count / 1e3
+
+
 def main() -> int:
     from statsmodels.regression.linear_model import yule_walker
 
-    from probe.ar import YuleWalkerKernel
+    from probe.ar import IncrementalYuleWalker, YuleWalkerKernel, _levinson64
     from probe.predictors import make_predictor
 
     x, label = _series()
     windows = [x[i - WINDOW : i] for i in range(WINDOW, WINDOW + UPDATES)]
-    kernel = YuleWalkerKernel(ORDER, WINDOW)
-    ours_c = np.array([kernel.fit(w)[0] for w in windows])
+    inc = IncrementalYuleWalker(ORDER, WINDOW)
+    for v in x[:WINDOW - 1]:
+        inc.push(v)
+    ours_c = []
+    for v in x[WINDOW - 1 : WINDOW - 1 + UPDATES]:
+        inc.push(v)
+        ours_c.append(inc.fit()[0])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ref_c = np.array([yule_walker(w, ORDER, method="mle", result_object=True)[0] for w in windows])
-    maxdiff = float(np.max(np.abs(ours_c - ref_c)))
+    maxdiff = float(np.max(np.abs(np.array(ours_c) - ref_c)))
 
-    best_ours = best_ref = best_pred = float("inf")
-    fit = kernel.fit
+    tail = x[WINDOW - 1 : WINDOW - 1 + UPDATES]
+    kernel = YuleWalkerKernel(ORDER, WINDOW)
+    r = inc.autocovariance()[0]
+    toep, rhs = r.take(inc._lev_idx), np.ascontiguousarray(r[1:])
+    best = {"inc": np.inf, "ref": np.inf, "full": np.inf, "pred": np.inf, "lev": np.inf}
     for _ in range(ROUNDS):
-        t0 = time.process_time_ns()
-        for w in windows:
-            fit(w)
-        best_ours = min(best_ours, (time.process_time_ns() - t0) / UPDATES / 1e3)
-        t0 = time.process_time_ns()
-        for w in windows:
-            yule_walker(w, ORDER, method="mle", result_object=True)
-        best_ref = min(best_ref, (time.process_time_ns() - t0) / UPDATES / 1e3)
+        k = IncrementalYuleWalker(ORDER, WINDOW)
+        for v in x[:WINDOW - 1]:
+            k.push(v)
+        push, fit = k.push, k.fit
+
+        def run_inc(push=push, fit=fit) -> None:
+            for v in tail:
+                push(v)
+                fit()
+
+        best["inc"] = min(best["inc"], _cpu_us(run_inc, UPDATES))
+
+        def run_ref() -> None:
+            for w in windows:
+                yule_walker(w, ORDER, method="mle", result_object=True)
+
+        best["ref"] = min(best["ref"], _cpu_us(run_ref, UPDATES))
+        kfit = kernel.fit
+
+        def run_full(kfit=kfit) -> None:
+            for w in windows:
+                kfit(w)
+
+        best["full"] = min(best["full"], _cpu_us(run_full, UPDATES))
+
+        def run_lev() -> None:
+            for _ in range(UPDATES):
+                _levinson64(toep, rhs)
+
+        best["lev"] = min(best["lev"], _cpu_us(run_lev, UPDATES))
         p = make_predictor("ar24", order=ORDER, window=WINDOW, refit_every=1)
         for v in x[:WINDOW]:
             p.update(v)
-        t0 = time.process_time_ns()
-        for v in x[WINDOW:]:
-            p.update(v)
-            p.forecast()
-        best_pred = min(best_pred, (time.process_time_ns() - t0) / UPDATES / 1e3)
-    ratio = best_ref / best_ours
-    status = "met" if ratio >= TARGET else "MISSED"
+        up, fc = p.update, p.forecast
+
+        def run_pred(up=up, fc=fc) -> None:
+            for v in x[WINDOW:]:
+                up(v)
+                fc()
+
+        best["pred"] = min(best["pred"], _cpu_us(run_pred, len(x) - WINDOW))
+    ratio = best["ref"] / best["inc"]
     print(
         f"bench_ar: rolling AR({ORDER}) refit, W={WINDOW}, {UPDATES} updates of {label}: "
-        f"ours {best_ours:.1f} us/update, statsmodels yule_walker {best_ref:.1f} us/update, "
-        f"max |coef diff| {maxdiff:.1e}; whole ar24 predictor (band + refit + forecast) "
-        f"{best_pred:.1f} us/update; target {TARGET:.0f}x {status}; speedup {ratio:.1f}x"
+        f"incremental {best['inc']:.1f} us/update (O(W) refit {best['full']:.1f}, Levinson call alone "
+        f"{best['lev']:.1f}), statsmodels yule_walker {best['ref']:.1f} us/update, max |coef diff| {maxdiff:.1e}; "
+        f"whole ar24 predictor {best['pred']:.1f} us/update (target {TARGET_PREDICTOR_US:.0f}: "
+        f"{'met' if best['pred'] <= TARGET_PREDICTOR_US else 'MISSED'}); speedup {ratio:.1f}x "
+        f"(target {TARGET_RATIO:.0f}x {'met' if ratio >= TARGET_RATIO else 'MISSED'}; the Levinson call alone "
+        f"bounds it at {best['ref'] / best['lev']:.1f}x)"
     )
-    return 0 if maxdiff <= 1e-8 else 1
+    return 0 if maxdiff <= 1e-10 else 1
 
 
 if __name__ == "__main__":

@@ -1,11 +1,18 @@
-"""RTT traces: canonical CSV (``t_s,rtt_ms``; empty ``rtt_ms`` = lost probe) and raw iputils ``ping`` output.
+"""RTT traces: canonical CSV (``t_s,rtt_ms``; empty ``rtt_ms`` = lost probe), raw ``ping`` output
+(iputils with or without ``-D``, BusyBox, macOS), ``fping -D -e`` output and irtt's JSON output.
 
 Pure parsing over text; the only file access is in :func:`load_trace` and :func:`write_trace`.
 
 Raw ``ping`` output is read as follows (the choices are ours, iputils does not define a file format):
 
-* a reply line ``64 bytes from HOST: icmp_seq=N ttl=T time=X ms`` is one sample; busybox's ``seq=N``
-  and a ``time<X`` spelling are accepted too;
+* a reply line ``64 bytes from HOST: icmp_seq=N ttl=T time=X ms`` is one sample; BusyBox's ``seq=N``
+  and a ``time<X`` spelling are accepted too; BusyBox and macOS number probes from 0, iputils from 1;
+* ``From HOST icmp_seq=N Destination Host Unreachable`` (iputils), ``Request timeout for icmp_seq N``
+  (macOS) and ``no answer yet for icmp_seq=N`` (iputils ``-O``) mark probe N lost; they extend the
+  probe range like a reply does;
+* a truncated *last* line (a capture cut by Ctrl-C or a full disk: ``64 bytes from 10.6.1.6: icm``,
+  with no line end after it, beginning like a line ping writes) is dropped with a
+  :class:`TraceWarning` (kept in :attr:`Trace.warnings`), not an error;
 * with ``-D`` every reply line starts with ``[unix.seconds]`` (the *receive* time); the sample's
   ``t_s`` is then the send time, receive stamp minus the RTT, relative to the first send;
 * without ``-D`` the time axis is ``(icmp_seq - first seq) * interval``; the interval is the one given,
@@ -18,12 +25,23 @@ Raw ``ping`` output is read as follows (the choices are ours, iputils does not d
   ``no answer yet``, statistics, warnings) are skipped; a reply-looking line that does not parse and
   any other unrecognised line is an error naming the file and line, because it means the file is not
   what we think it is.
+
+``fping -D -e`` (or plain ``fping -c``) output: ``[stamp] HOST : [N], 64 bytes, X ms (Y avg, Z% loss)``
+per reply, ``HOST : [N], timed out (...)`` per loss, sequence numbers from 0; the ``-D`` stamp is the
+receive time as for ping; the summary ``HOST : xmt/rcv/%loss = T/R/L%`` gives trailing losses.
+Lines of a second target are an error (one trace is one path).
+
+irtt JSON (``irtt client -o FILE``): ``round_trips[]`` with ``seqno``, ``lost`` ("false", "true",
+"true_down", "true_up") and ``delay.rtt`` in ns; ``t_s`` from ``timestamps.client.send.wall`` (ns),
+else ``seqno`` x ``config.params.interval``.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +50,10 @@ import numpy as np
 
 class TraceError(ValueError):
     """A trace file that cannot be read; the message names the file and line."""
+
+
+class TraceWarning(UserWarning):
+    """Something in a trace file was dropped (e.g. a truncated last line); the message names file and line."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +67,7 @@ class Trace:
     t_s: np.ndarray
     rtt_ms: np.ndarray
     source: str = ""
+    warnings: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -113,6 +136,13 @@ _INFO = re.compile(
     r"\d+ packets transmitted|Unable|Destination |Time to live exceeded)"
 )
 _HEADER = re.compile(_STAMP + r"PING \S+")
+# How an interrupted write can begin: a stamp, a reply or statistics line, an informational line.
+_CUT = re.compile(r"(?:\[|\d|-|rtt|round|From|Request|no answer|PING)")
+# Informational lines that name a lost probe: iputils unreachable / -O, macOS "Request timeout".
+_LOST = re.compile(
+    _STAMP + r"(?:From .*?\b(?:icmp_)?seq=(?P<a>\d+)\b|Request timeout for icmp_seq[= ](?P<b>\d+)\b|"
+    r"no answer yet for icmp_seq=(?P<c>\d+)\b)"
+)
 
 
 def looks_like_ping(text: str) -> bool:
@@ -132,26 +162,37 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
     rtts: list[float] = []
     stamps: list[float] = []
     seen: set[int] = set()
+    lost_seqs: list[int] = []
     transmitted: int | None = None
     elapsed_ms: float | None = None
     wrap = 0
     last_raw: int | None = None
-    for n, line in enumerate(text.splitlines(), start=1):
+    dropped: list[str] = []
+    lines = text.splitlines()
+    last_line = max((i for i, ln in enumerate(lines, start=1) if ln.strip()), default=0)
+    cut = not text.endswith(("\n", "\r"))  # a writer interrupted mid-line leaves no line end
+    for n, line in enumerate(lines, start=1):
         s = line.strip()
         if not s:
             continue
         m = _REPLY.match(s)
         if m is None:
-            if _REPLY_LIKE.match(s):
-                raise TraceError(f"{source}:{n}: malformed ping reply: {line!r}")
+            lm = _LOST.match(s)
+            if lm is not None:
+                lost_seqs.append(int(lm["a"] or lm["b"] or lm["c"]))
+                continue
             st = _STATS.match(s)
             if st is not None:
                 transmitted = int(st["tx"])
                 elapsed_ms = float(st["ms"]) if st["ms"] else None
                 continue
-            if _INFO.match(s):
+            if _INFO.match(s) and not _REPLY_LIKE.match(s):
                 continue
-            raise TraceError(f"{source}:{n}: not a ping output line: {line!r}")
+            what = "malformed ping reply" if _REPLY_LIKE.match(s) else "not a ping output line"
+            if n == last_line and seqs and cut and _CUT.match(s):
+                dropped.append(_truncated(source, n, line, what))
+                break
+            raise TraceError(f"{source}:{n}: {what}: {line!r}")
         if "DUP!" in m["rest"]:
             continue
         raw = int(m["seq"])
@@ -186,9 +227,13 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
     seq_a = np.asarray(seqs, dtype=np.int64)[order]
     rtt_a = np.asarray(rtts, float)[order]
     first, last = int(seq_a[0]), int(seq_a[-1])
-    # iputils numbers probes from 1, so "transmitted" tells how many trailing probes went unanswered.
-    if transmitted is not None and first >= 1 and transmitted + first - 1 > last and not wrap:
-        last = transmitted + first - 1
+    if lost_seqs and not wrap:  # probes reported lost before the first / after the last reply
+        first, last = min(first, min(lost_seqs)), max(last, max(lost_seqs))
+    # iputils numbers probes from 1, BusyBox and macOS from 0; "transmitted" then tells how many
+    # trailing probes went unanswered.
+    origin = 0 if first == 0 else 1
+    if transmitted is not None and first >= origin and transmitted + origin - 1 > last and not wrap:
+        last = transmitted + origin - 1
     if last - first + 1 > 10_000_000:
         raise TraceError(f"{source}: icmp_seq range {first}..{last} is implausibly large")
     full = np.arange(first, last + 1)
@@ -214,21 +259,178 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
             else:
                 interval_s = 1.0
         t_full = (full - first) * interval_s
-    return Trace(np.asarray(t_full, float), rtt_full, source)
+    return Trace(np.asarray(t_full, float), rtt_full, source, tuple(dropped))
+
+
+def _truncated(source: str, n: int, line: str, what: str) -> str:
+    msg = f"{source}:{n}: dropped the truncated last line ({what}): {line!r}"
+    warnings.warn(msg, TraceWarning, stacklevel=3)
+    return msg
+
+
+# --- fping ---------------------------------------------------------------------------------------------
+
+_FPING = re.compile(
+    _STAMP + r"(?P<host>\S+)\s+:\s+\[(?P<seq>\d+)\],\s+(?:(?P<bytes>\d+) bytes,\s+(?P<rtt>[^\s]+) ms"
+    r"|(?P<lost>timed out))\b"
+)
+_FPING_LIKE = re.compile(_STAMP + r"\S+\s+:\s+\[")
+_FPING_SUMMARY = re.compile(r"(?P<host>\S+)\s+:\s+xmt/rcv/%(?:loss|return) = (?P<tx>\d+)/(?P<rx>\d+)/")
+
+
+def looks_like_fping(text: str) -> bool:
+    for line in text.splitlines():
+        s = line.strip()
+        if s:
+            return bool(_FPING_LIKE.match(s))
+    return False
+
+
+def parse_fping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
+    """Parse ``fping -D -e -c N HOST`` (or without ``-D``) output into a :class:`Trace` (module doc)."""
+    if interval_s is not None and not (math.isfinite(interval_s) and interval_s > 0):
+        raise TraceError(f"{source}: interval must be a positive number of seconds, got {interval_s!r}")
+    rtt_by_seq: dict[int, float] = {}
+    stamp_by_seq: dict[int, float] = {}
+    seen: set[int] = set()
+    host: str | None = None
+    transmitted: int | None = None
+    dropped: list[str] = []
+    lines = text.splitlines()
+    last_line = max((i for i, ln in enumerate(lines, start=1) if ln.strip()), default=0)
+    cut = not text.endswith(("\n", "\r"))  # a writer interrupted mid-line leaves no line end
+    for n, line in enumerate(lines, start=1):
+        s = line.strip()
+        if not s:
+            continue
+        m = _FPING.match(s)
+        if m is None:
+            sm = _FPING_SUMMARY.match(s)
+            if sm is not None:
+                transmitted = int(sm["tx"])
+                continue
+            what = "malformed fping line" if _FPING_LIKE.match(s) else "not an fping output line"
+            if n == last_line and seen and cut and (_FPING_LIKE.match(s) or _CUT.match(s)):
+                dropped.append(_truncated(source, n, line, what))
+                break
+            raise TraceError(f"{source}:{n}: {what}: {line!r}")
+        if host is None:
+            host = m["host"]
+        elif m["host"] != host:
+            raise TraceError(f"{source}:{n}: a second target {m['host']!r} (one trace is one path, {host!r})")
+        seq = int(m["seq"])
+        if seq in seen:
+            continue
+        seen.add(seq)
+        if m["lost"]:
+            continue
+        try:
+            rtt = float(m["rtt"])
+        except ValueError:
+            raise TraceError(f"{source}:{n}: RTT is not a number: {line!r}") from None
+        if not math.isfinite(rtt) or rtt < 0:
+            raise TraceError(f"{source}:{n}: RTT out of range: {line!r}")
+        rtt_by_seq[seq] = rtt
+        if m["stamp"] is not None:
+            stamp_by_seq[seq] = float(m["stamp"]) - rtt / 1000.0
+    if not rtt_by_seq:
+        raise TraceError(f"{source}: no fping replies found")
+    first, last = min(seen), max(seen)
+    if transmitted is not None and transmitted - 1 > last:
+        last = transmitted - 1  # fping numbers from 0
+    full = np.arange(first, last + 1)
+    rtt_full = np.full(full.size, math.nan)
+    for q, r in rtt_by_seq.items():
+        rtt_full[q - first] = r
+    if stamp_by_seq:
+        ks = np.array(sorted(stamp_by_seq))
+        st = np.array([stamp_by_seq[k] for k in ks])
+        step = float(np.median(np.diff(st) / np.diff(ks))) if ks.size >= 2 else (interval_s or 1.0)
+        t = np.interp(full, ks, st)
+        t[full > ks[-1]] = st[-1] + (full[full > ks[-1]] - ks[-1]) * step
+        t[full < ks[0]] = st[0] - (ks[0] - full[full < ks[0]]) * step
+        t = np.maximum.accumulate(t - t[0])
+    else:
+        t = (full - first) * (interval_s or 1.0)
+    return Trace(np.asarray(t, float), rtt_full, source, tuple(dropped))
+
+
+# --- irtt JSON ----------------------------------------------------------------------------------------
+
+
+def parse_irtt_json(text: str, source: str = "<text>") -> Trace:
+    """Parse irtt's JSON output (``irtt client -o FILE``) into a :class:`Trace` (module doc)."""
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise TraceError(f"{source}:{e.lineno}: not valid JSON: {e.msg}") from None
+    trips = doc.get("round_trips") if isinstance(doc, dict) else None
+    if not isinstance(trips, list) or not trips:
+        raise TraceError(f"{source}: no irtt round_trips found")
+    interval_ns = None
+    try:
+        interval_ns = float(doc["config"]["params"]["interval"])
+    except (KeyError, TypeError, ValueError):
+        pass
+    seqs, rtts, sends = [], [], []
+    for i, rt in enumerate(trips):
+        try:
+            seq = int(rt["seqno"])
+            lost = str(rt.get("lost", "false")).lower()
+            if lost in ("false", "0", ""):
+                rtt = float(rt["delay"]["rtt"]) / 1e6
+                if not math.isfinite(rtt) or rtt < 0:
+                    raise ValueError("rtt out of range")
+            else:
+                rtt = math.nan
+            send = rt.get("timestamps", {}).get("client", {}).get("send", {}).get("wall")
+            send = int(send) if send is not None else None  # ns since 1970: float64 would lose 0.2 us
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise TraceError(f"{source}: round_trips[{i}] is not an irtt round trip ({e})") from None
+        seqs.append(seq)
+        rtts.append(rtt)
+        sends.append(send)
+    t0 = next((v for v in sends if v is not None), 0)
+    sends = [math.nan if v is None else (v - t0) / 1e9 for v in sends]
+    order = np.argsort(np.asarray(seqs), kind="stable")
+    seq_a = np.asarray(seqs, np.int64)[order]
+    rtt_a = np.asarray(rtts, float)[order]
+    send_a = np.asarray(sends, float)[order]
+    keep = np.concatenate(([True], np.diff(seq_a) > 0))  # a duplicate seqno: the first one counts
+    seq_a, rtt_a, send_a = seq_a[keep], rtt_a[keep], send_a[keep]
+    ok = np.isfinite(send_a)
+    if ok.sum() >= 2:
+        t = np.interp(seq_a, seq_a[ok], send_a[ok])
+        t = np.maximum.accumulate(t - t[0])
+    else:
+        step = interval_ns / 1e9 if interval_ns and interval_ns > 0 else 1.0
+        t = (seq_a - seq_a[0]) * step
+    full = np.arange(seq_a[0], seq_a[-1] + 1)
+    if full.size != seq_a.size:  # seqnos missing from the file altogether: lost as well
+        r = np.full(full.size, math.nan)
+        r[seq_a - seq_a[0]] = rtt_a
+        t = np.interp(full, seq_a, t)
+        rtt_a = r
+    return Trace(np.asarray(t, float), rtt_a, source)
 
 
 def parse_trace(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
-    """Auto-detect the format (canonical CSV header or ping output) and parse."""
+    """Auto-detect the format (canonical CSV, irtt JSON, fping or ping output) and parse."""
     first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     if first.replace(" ", "") == CANONICAL_HEADER:
         return parse_canonical_csv(text, source)
+    if first.startswith("{"):
+        return parse_irtt_json(text, source)
     if looks_like_ping(text):
         return parse_ping_output(text, source, interval_s)
-    raise TraceError(f"{source}:1: neither a canonical trace CSV (header 't_s,rtt_ms') nor ping output")
+    if looks_like_fping(text):
+        return parse_fping_output(text, source, interval_s)
+    raise TraceError(f"{source}:1: neither a canonical trace CSV (header 't_s,rtt_ms'), ping or fping output"
+                     " nor irtt JSON")
 
 
 def load_trace(path: str | Path, interval_s: float | None = None) -> Trace:
-    """Read a trace file: canonical CSV or raw iputils ``ping`` output, detected from the content.
+    """Read a trace file: canonical CSV, ping/fping output or irtt JSON, detected from the content.
 
     ``interval_s`` is the probe interval for ping output without ``-D`` stamps (else inferred).
     """

@@ -258,13 +258,14 @@ class IncrementalYuleWalker:
 
     The lag sums S[k] = sum_t z_t z_{t-k} (k = 0..N) of the anchored window z = y - c are kept up to
     date: a new value adds its N + 1 lag products, the value leaving the window subtracts its own
-    (O(N) per sample instead of the O(N W) autocovariance of :class:`YuleWalkerKernel`). :meth:`fit`
-    turns them into the biased autocovariance of the *demeaned* window exactly,
+    (O(N) per sample instead of the O(N W) autocovariance of :class:`YuleWalkerKernel`). So are P[k]
+    and Q[k], the sums of the first and the last k values. :meth:`fit` turns them into the biased
+    autocovariance of the *demeaned* window exactly,
 
-        n r[k] = S[k] - m (2 T - P[k] - Q[k]) + (n - k) m^2,     m = T / n, T = sum z,
+        n r[k] = S[k] + m (P[k] + Q[k]) - (2 T m - n m^2) - m^2 k,     m = T / n, T = sum z,
 
-    with P[k] / Q[k] the sums of the first / last k values of the window, and solves the Toeplitz
-    system with the compiled Levinson kernel (O(N^2)), so the coefficients are those of
+    one matrix-vector product over the stacked rows [S, P, Q, 1, k], and solves the Toeplitz system
+    with the compiled Levinson kernel (O(N^2)), so the coefficients are those of
     ``statsmodels.regression.linear_model.yule_walker(window, N, method="mle", demean=...)``.
 
     Rounding: adding and subtracting products accumulates error proportional to their size. So the
@@ -278,22 +279,25 @@ class IncrementalYuleWalker:
     """
 
     def __init__(self, order: int, window: int, demean: bool = True):
-        if order < 1 or window <= order:
-            raise ValueError(f"need 1 <= order < window, got order={order}, window={window}")
+        if order < 1 or window <= order + 1:
+            raise ValueError(f"need 1 <= order < window - 1, got order={order}, window={window}")
         self.order, self.window, self.demean = order, window, demean
+        p1 = order + 1
         self._buf = np.zeros(2 * window)  # the window is always the contiguous view [end - n, end)
         self._end = 0
         self.n = 0
         self._c = 0.0  # anchor: z = y - c
-        self._S = np.zeros(order + 1)
+        # rows S, P, Q, 1, k (P has one element more, so that it can slide: see push)
+        self._M = np.zeros((5, p1))
+        self._M[3] = 1.0
+        self._M[4] = np.arange(p1)
+        self._S, self._P, self._Q = self._M[0], self._M[1], self._M[2]
+        self._Pl = 0.0  # P[N + 1]: the sum of the first N + 1 values (P slides onto it)
+        self._coef = np.zeros(5)
         self._T = 0.0
         self._mag = 0.0
         self._since = 0
-        self._P = np.zeros(order + 1)
-        self._Q = np.zeros(order + 1)
-        self._nk = -np.arange(order + 1, dtype=float)
-        self._nkn, self._nkn_for = self._nk, -1
-        self._tmp = np.empty(order + 1)
+        self._tmp = np.empty(p1)
         # [r_{N-1} .. r_1, r_0 .. r_{N-1}]: the layout of the Levinson kernel's Toeplitz argument
         self._lev_idx = np.concatenate((np.arange(order - 1, 0, -1), np.arange(order)))
         self.recomputes = 0
@@ -314,24 +318,44 @@ class IncrementalYuleWalker:
         z = y - self._c
         p1 = self.order + 1
         buf = self._buf
-        if self.n == self.window:
-            start = self._end - self.n
+        tmp = self._tmp
+        S = self._S
+        n = self.n
+        end = self._end
+        if n == self.window:
+            start = end - n
             old = buf[start]
-            np.multiply(buf[start : start + p1], old, out=self._tmp)
-            self._S -= self._tmp
+            np.multiply(buf[start : start + p1], old, out=tmp)
+            S -= tmp
             self._T -= old
             self._mag += old * old
-            if self._end == 2 * self.window:  # shift the window down (once every W values)
-                buf[: self.window - 1] = buf[start + 1 : self._end]
-                self._end = self.window - 1
-            self.n -= 1
-        buf[self._end] = z
-        self._end += 1
-        self.n += 1
-        m = min(p1, self.n)
-        end = self._end
-        np.multiply(buf[end - m : end][::-1], z, out=self._tmp[:m])
-        self._S[:m] += self._tmp[:m]
+            # P[k] of the window without `old` = P[k + 1] - old; the new last element adds one value
+            P = self._P
+            np.subtract(P[2:], old, out=P[1:-1])
+            pl = self._Pl - old
+            P[-1] = pl
+            self._Pl = pl + buf[start + p1]
+            if end == 2 * self.window:  # shift the window down (once every W values)
+                buf[: n - 1] = buf[start + 1 : end]
+                end = n - 1
+        else:
+            n += 1
+            self.n = n
+        buf[end] = z
+        end += 1
+        self._end = end
+        if n > p1:
+            np.multiply(buf[end - 1 : end - p1 - 1 : -1], z, out=tmp)
+            S += tmp
+        else:
+            np.multiply(buf[end - n : end][::-1], z, out=tmp[:n])
+            S[:n] += tmp[:n]
+            if n < p1:  # the head of the window is still growing
+                self._P[n] = self._P[n - 1] + z
+            else:
+                self._Pl = self._P[-1] + z
+        Q = self._Q
+        np.add(Q[:-1], z, out=Q[1:])  # the last k values: the newest one plus the last k - 1
         self._T += z
         self._mag += z * z
         self._since += 1
@@ -340,20 +364,28 @@ class IncrementalYuleWalker:
 
     def revise_last(self, y: float) -> None:
         """Replace the newest value by ``y`` (O(N))."""
-        if self.n == 0:
+        n = self.n
+        if n == 0:
             raise ValueError("no value to revise")
         end = self._end
         old = self._buf[end - 1]
         z = y - self._c
         dz = z - old
-        m = min(self.order + 1, self.n)
-        self._S[0] += z * z - old * old
+        p1 = self.order + 1
+        m = min(p1, n)
+        S = self._S
+        S[0] += z * z - old * old
         if m > 1:
             np.multiply(self._buf[end - m : end - 1][::-1], dz, out=self._tmp[: m - 1])
-            self._S[1:m] += self._tmp[: m - 1]
+            S[1:m] += self._tmp[: m - 1]
         self._buf[end - 1] = z
         self._T += dz
         self._mag += z * z + old * old
+        self._Q[1:] += dz  # every "last k" sum holds the newest value
+        if n < p1:  # ... and so do the "first k" sums that reach it
+            self._P[n:] += dz
+        if n <= p1:
+            self._Pl += dz
 
     def recompute(self) -> None:
         """Exact lag sums from the window, re-anchored at its mean (or 0 without demeaning)."""
@@ -368,9 +400,18 @@ class IncrementalYuleWalker:
             shift = float(w.sum()) / n
             w -= shift
             self._c += shift
-        p1 = min(self.order + 1, n)
-        self._S[:] = 0.0
-        self._S[:p1] = [float(w[k:] @ w[: n - k]) for k in range(p1)]
+        p1 = self.order + 1
+        m = min(p1, n)
+        S = self._S
+        S[:] = 0.0
+        S[:m] = [float(w[k:] @ w[: n - k]) for k in range(m)]
+        P, Q = self._P, self._Q
+        # P[k] / Q[k]: the sums of the first / last min(k, n) values, k = 0..N (P[N + 1] in _Pl)
+        head = np.concatenate(([0.0], np.add.accumulate(w[: min(p1, n)])))
+        P[:] = head[np.minimum(np.arange(p1), head.size - 1)]
+        self._Pl = float(head[-1])
+        tail = np.concatenate(([0.0], np.add.accumulate(w[::-1][: min(p1 - 1, n)])))
+        Q[:] = tail[np.minimum(np.arange(p1), tail.size - 1)]
         self._T = float(w.sum())
 
     def _lagsums(self) -> tuple[np.ndarray, float]:
@@ -380,27 +421,19 @@ class IncrementalYuleWalker:
         if n <= p:
             raise ValueError(f"need more than {p} values, have {n}")
         m = self._T / n if self.demean else -self._c
-        S, T = self._S, self._T
-        r0n = S[0] - m * (2 * T) + n * m * m
+        T = self._T
+        r0n = self._S[0] - m * (2 * T) + n * m * m
         if self._mag > 1e4 * r0n or n * m * m > 1e3 * r0n:
             self.recompute()
-            S, T = self._S, self._T
+            T = self._T
             m = T / n if self.demean else -self._c
-        w = self._buf[self._end - n : self._end]
-        P, Q = self._P, self._Q
-        np.add.accumulate(w[:p], out=P[1:])
-        np.add.accumulate(w[: n - p - 1 : -1], out=Q[1:])
-        # n r[k] = S[k] - m (2T - P[k] - Q[k]) + (n - k) m^2
-        r = P + Q
-        r -= 2 * T
-        r *= m
-        r += S
-        if m != 0.0:
-            if self._nkn_for != n:
-                self._nkn = self._nk + n
-                self._nkn_for = n
-            r += self._nkn * (m * m)
-        return r, (m + self._c if self.demean else 0.0)
+        M = self._M
+        c = self._coef
+        c[0] = 1.0
+        c[1] = c[2] = m
+        c[3] = n * m * m - 2.0 * T * m
+        c[4] = -m * m
+        return c @ M, (m + self._c if self.demean else 0.0)
 
     def autocovariance(self) -> tuple[np.ndarray, float]:
         """Biased autocovariance r[0..N] of the (demeaned if ``demean``) window, and the mean removed."""

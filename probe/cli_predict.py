@@ -13,15 +13,25 @@ import numpy as np
 from common.cli import UserError
 from common.progress import Progress
 from common.trace import Trace, TraceError, load_trace
-from probe.evaluate import evaluate, score
+from probe.evaluate import evaluate_upper, score
 from probe.predictors import DEFAULT_PREDICTOR, PREDICTOR_NAMES, Predictor, default_spec, make_predictor
+from probe.synthetic import KINDS, synthetic_trace
 
-METRICS = ("mae", "rmse", "p95", "mape", "within20")
+METRICS = ("mae", "rmse", "p95", "mape", "within20", "coverage95", "width95")
+# The issues' definition of a volatile path: RTT p95 / p5 >= 2.
+VOLATILE_RATIO = 2.0
+COVERAGE_BAND = (0.93, 0.97)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("traces", nargs="+", metavar="TRACE",
-                        help="canonical trace CSV (t_s,rtt_ms) or raw iputils ping output")
+    parser.add_argument("traces", nargs="*", metavar="TRACE",
+                        help="canonical trace CSV (t_s,rtt_ms), ping/fping output or irtt JSON")
+    parser.add_argument("--synthetic", default=None, metavar="KIND[,KIND...]",
+                        help=f"add synthetic paths (probe/synthetic.py: {', '.join(KINDS)}; 'all' = every kind)")
+    parser.add_argument("--seeds", type=int, default=10, help="synthetic traces per kind (seeds 0..N-1, default 10)")
+    parser.add_argument("--synthetic-interval", default="200ms",
+                        help="probe interval of the synthetic traces, comma-separated for several (default 200ms)")
+    parser.add_argument("--synthetic-duration", default="300s", help="length of each synthetic trace (default 300s)")
     parser.add_argument("--model", choices=("ar",), default="ar",
                         help="model family tuned by --order/--window/--refit (only 'ar' so far)")
     parser.add_argument("--order", type=int, default=24,
@@ -76,6 +86,58 @@ def _clean(v: float) -> float | None:
     return None if v is None or not math.isfinite(v) else round(float(v), 6)
 
 
+def _synthetic(args: argparse.Namespace) -> list[tuple[str, Trace]]:
+    if not args.synthetic:
+        return []
+    from common.channel import parse_duration
+
+    kinds = KINDS if args.synthetic == "all" else tuple(k.strip() for k in args.synthetic.split(","))
+    bad = [k for k in kinds if k not in KINDS]
+    if bad:
+        raise UserError(f"--synthetic: unknown kind {bad[0]!r}; known: {', '.join(KINDS)}, all")
+    if args.seeds < 1:
+        raise UserError(f"--seeds must be >= 1, got {args.seeds}")
+    try:
+        intervals = [parse_duration(v) for v in args.synthetic_interval.split(",")]
+        duration = parse_duration(args.synthetic_duration)
+        out = []
+        for iv in intervals:
+            for k in kinds:
+                for seed in range(args.seeds):
+                    out.append((f"synthetic:{k}:seed={seed}:interval={iv:g}s", synthetic_trace(k, duration, iv, seed)))
+    except ValueError as e:
+        raise UserError(f"--synthetic: {e}") from None
+    return out
+
+
+def path_class(rtt_ms: np.ndarray) -> tuple[str, float]:
+    """("volatile" | "steady", RTT p95 / p5) of a trace (lost samples ignored)."""
+    r = rtt_ms[np.isfinite(rtt_ms)]
+    if r.size == 0:
+        return "steady", math.nan
+    p5 = float(np.percentile(r, 5))
+    ratio = float(np.percentile(r, 95)) / p5 if p5 > 0 else math.inf
+    return ("volatile" if ratio >= VOLATILE_RATIO else "steady"), ratio
+
+
+def summarise_targets(result: dict) -> dict:
+    """Issue 14's targets per path class: how often the default's MAE is below both last-value and
+    SRTT, and how often its coverage95 lies in [0.93, 0.97] (same counts for every predictor)."""
+    out: dict = {}
+    for entry in result["traces"].values():
+        preds = entry["predictors"]
+        cls = out.setdefault(entry["class"], {"traces": 0, "beats_last_and_srtt": {}, "coverage95_in_band": {}})
+        cls["traces"] += 1
+        base = [preds[b]["mae"] for b in ("last", "srtt") if b in preds and preds[b]["mae"] is not None]
+        for name, s in preds.items():
+            wins = s["mae"] is not None and bool(base) and all(s["mae"] < b for b in base)
+            cls["beats_last_and_srtt"][name] = cls["beats_last_and_srtt"].get(name, 0) + int(wins)
+            c = s["coverage95"]
+            ok = c is not None and COVERAGE_BAND[0] <= c <= COVERAGE_BAND[1]
+            cls["coverage95_in_band"][name] = cls["coverage95_in_band"].get(name, 0) + int(ok)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     if args.horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {args.horizon}")
@@ -85,14 +147,20 @@ def run(args: argparse.Namespace) -> int:
             traces.append(load_trace(path, args.interval))
     except TraceError as e:
         raise UserError(str(e)) from None
+    synth = _synthetic(args)
+    if not traces and not synth:
+        raise UserError("give at least one TRACE or --synthetic KIND")
+    labels = list(args.traces) + [lbl for lbl, _ in synth]
+    traces += [tr for _, tr in synth]
     build_predictors(args)  # validate the options before the long part
     result: dict = {"default": DEFAULT_PREDICTOR, "horizon": args.horizon, "traces": {}}
     pooled_x: list[np.ndarray] = []
     pooled_f: dict[str, list[np.ndarray]] = {}
+    pooled_u: dict[str, list[np.ndarray]] = {}
     names: list[str] = []
     plot_data = None
     with Progress(len(traces), "predict") as bar:
-        for k, (path, tr) in enumerate(zip(args.traces, traces, strict=True)):
+        for k, (path, tr) in enumerate(zip(labels, traces, strict=True)):
             preds = build_predictors(args)
             names = [p.name for p in preds]
             coefs: list[np.ndarray] = []
@@ -106,24 +174,29 @@ def run(args: argparse.Namespace) -> int:
                         coefs.append(np.array(p.coef))
 
                 seed.on_refit = keep
-            scores, fc, mask = evaluate(tr.rtt_ms, preds, args.horizon)
+            scores, fc, upper, mask = evaluate_upper(tr.rtt_ms, preds, args.horizon)
+            cls, ratio = path_class(tr.rtt_ms)
             result["traces"][path] = {
                 "samples": int(mask.sum()),
                 "lost": int(np.isnan(tr.rtt_ms).sum()),
+                "class": cls,
+                "p95_p5": _clean(ratio),
                 "predictors": {n: {m: _clean(getattr(s, m)) for m in METRICS} for n, s in scores.items()},
             }
             pooled_x.append(np.where(mask, tr.rtt_ms, math.nan))
             for j, n in enumerate(names):
                 pooled_f.setdefault(n, []).append(np.where(mask, fc[j], math.nan))
+                pooled_u.setdefault(n, []).append(upper[j])
             if k == 0 and args.plot is not None:
                 plot_data = (path, tr, fc, names, coefs)
             bar.update()
     x = np.concatenate(pooled_x)
-    overall = {n: score(x, np.concatenate(pooled_f[n])) for n in names}
+    overall = {n: score(x, np.concatenate(pooled_f[n]), np.concatenate(pooled_u[n])) for n in names}
     result["overall"] = {
         "samples": int(next(iter(overall.values())).samples) if overall else 0,
         "predictors": {n: {m: _clean(getattr(s, m)) for m in METRICS} for n, s in overall.items()},
     }
+    result["targets"] = summarise_targets(result)
     if args.plot is not None and plot_data is not None:
         _plot(args.plot, *plot_data)
     if args.json:
@@ -136,17 +209,25 @@ def run(args: argparse.Namespace) -> int:
 def _print_table(result: dict) -> None:
     def block(title: str, entry: dict) -> None:
         print(f"{title}  ({entry['samples']} forecasts scored, horizon {result['horizon']})")
-        print(f"  {'predictor':<14}{'MAE ms':>9}{'RMSE ms':>9}{'p95 ms':>9}{'MAPE %':>8}{'<=20% %':>9}")
+        print(f"  {'predictor':<14}{'MAE ms':>9}{'RMSE ms':>9}{'p95 ms':>9}{'MAPE %':>8}{'<=20% %':>9}"
+              f"{'cov95':>7}{'width ms':>9}")
         for n, s in entry["predictors"].items():
             mark = " *" if n == result["default"] else ""
             v = {m: math.nan if s[m] is None else s[m] for m in METRICS}
             cells = "".join(f"{v[m]:>9.3f}" for m in ("mae", "rmse", "p95"))
-            print(f"  {n:<14}{cells}{v['mape']:>8.2f}{v['within20']:>9.2f}{mark}")
+            print(f"  {n:<14}{cells}{v['mape']:>8.2f}{v['within20']:>9.2f}{v['coverage95']:>7.3f}"
+                  f"{v['width95']:>9.3f}{mark}")
 
     for path, entry in result["traces"].items():
         block(path, entry)
     if len(result["traces"]) > 1:
         block("overall (pooled)", result["overall"])
+    d = result["default"]
+    for cls, t in result["targets"].items():
+        rel = ">=" if cls == "volatile" else "<"
+        print(f"{cls} paths (RTT p95/p5 {rel} {VOLATILE_RATIO:g}): {t['traces']} traces; "
+              f"{d} beats last and srtt on {t['beats_last_and_srtt'].get(d, 0)}, coverage95 in "
+              f"[{COVERAGE_BAND[0]}, {COVERAGE_BAND[1]}] on {t['coverage95_in_band'].get(d, 0)}")
     print(f"* default predictor: {result['default']}")
 
 

@@ -45,6 +45,13 @@ def _valid(x: float) -> bool:
     return math.isfinite(x) and x >= 0.0
 
 
+def _stable(k: np.ndarray) -> bool:
+    """All reflection coefficients inside the unit circle (so the AR poles are; NaN is not stable).
+    sum k^2 < 1 is sufficient and one call; the element-wise test only runs when it fails."""
+    ss = float(k @ k)
+    return ss < 1.0 or bool(np.abs(k).max() < 1.0)
+
+
 def _laplace_z(q: float) -> float:
     """The q-quantile of a Laplace error with mean |error| = 1: -ln(2(1 - q)) above the median."""
     return -math.log(2.0 * (1.0 - q)) if q >= 0.5 else math.log(2.0 * q)
@@ -434,12 +441,12 @@ class RollingAR(Predictor):
         a, k, sigma2, mean = self._yw.fit()
         self._since = 0
         self.refits += 1
-        if not (np.all(np.isfinite(a)) and np.all(np.abs(k) < 1.0)):
+        if not _stable(k):
             self.unstable += 1  # keep the previous (stable) fit; the first fit is taken regardless
             if self.coef is not None:
                 return
         self.coef, self.sigma2, self._mean = a, sigma2, mean
-        self._rev = a[::-1].copy()
+        self._rev = a[::-1]
         if self.on_refit is not None:
             self.on_refit(self)
 
@@ -616,9 +623,9 @@ class JumpAR(Predictor):
             a, k, _, _ = self._yw.fit()
             self._since = 0
             self.refits += 1
-            if np.all(np.isfinite(a)) and np.all(np.abs(k) < 1.0):
+            if _stable(k):
                 self.coef = a
-                self._rev = a[::-1].copy()
+                self._rev = a[::-1]
 
 
 # --- adaptive --------------------------------------------------------------------------------------
