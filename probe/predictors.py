@@ -1,28 +1,34 @@
 """Rolling one-sample-at-a-time RTT predictors behind one interface (evaluation and the master daemon).
 
-    p = make_predictor("adaptive")      # or "last", "moving-mean", "moving-median", "srtt", "srtt+4var",
-    p.update(rtt_ms)                    #    "ar24" (the seed: AR(24) Yule-Walker), "ar-diff"
-    p.forecast(h=1) -> ms               # NaN until ``p.ready``
-    p.forecast_upper(q=0.95) -> ms      # forecast + the q-quantile of its recent one-step errors
+    p = make_predictor("jump-ar")       # the default (DEFAULT_PREDICTOR); or "last", "moving-mean",
+    p.update(rtt_ms)                    #   "moving-median", "srtt", "srtt+4var", "ar24" (the seed:
+    p.forecast(h=1) -> ms               #   AR(24) Yule-Walker), "ar-diff", "adaptive" (the old default)
+    p.forecast_upper(q=0.95, h=1) -> ms # calibrated one-sided upper q-quantile (CalibSpec)
 
 Policies (the same for every predictor):
 
-* Lost probes: ``update(nan)`` (or any non-finite or negative value) is *skipped*: the sample is not
-  entered, the state and forecasts stay as they were, ``lost`` counts it. ``h`` steps therefore
-  count received samples.
-* ``ready``: after 1 sample for last/moving/SRTT/adaptive, after ``min_samples`` (default
-  ``2 * order + 2``) for the AR predictors.
-* Outliers (timeouts, multi-second spikes): at each AR refit a band
+* Lost probes: ``update(nan)`` (or any non-finite or negative value, or something that is not a
+  number) is *skipped*: the sample is not entered, the state and forecasts stay as they were,
+  ``lost`` counts it. ``h`` steps therefore count received samples. Nothing raises.
+* ``ready`` after the first valid sample: from then on ``forecast`` and ``forecast_upper`` are
+  finite (short sessions). The AR predictors forecast the last value until their first fit
+  (``fitted``, after ``min_samples``, default ``2 * order + 2``).
+* ``forecast_upper(q)``: the online-calibrated bound of :class:`CalibSpec`, the same for every
+  predictor (so its coverage measures the calibration, its width the forecast).
+* Outliers in the AR fits (timeouts, multi-second spikes): every ``band_every`` samples a band
   ``median +- clip_mads * max(1.4826 * MAD, clip_floor * median)`` of the window is computed (5 MADs,
   at least +-25 % of the median). A value outside it whose neighbours are both inside it (an
-  isolated spike; the newest value counts as isolated until the next one confirms it) is replaced by
-  the value before it, in the fitting copy of the window and in the recent values the forecast is
-  computed from. Measured on the real traces (README): this beats no treatment, holding every
+  isolated spike) is replaced by the value before it in the fitting series, which the forecast is
+  computed from too; the newest value counts as isolated until the next one confirms it (then it is
+  restored). Measured on the real traces (README): this beats no treatment, holding every
   out-of-band value (which erases sustained 5G high-delay episodes: MAE 6.13 vs 5.40 ms) and clipping
   to the band edge (which on a test AR(1) with 12 spikes of 3 s in 256 samples moved a_1 from 0.67
   to -0.07; replacing gives 0.69). ``outliers="hold"``/``"clip"`` select the alternatives.
-* Cost per update: O(1) for the baselines; for AR a ring-buffer append and, every ``refit_every``
-  samples, one O(N^2) Levinson refit of the window (+ two O(W) partitions for the band).
+* ``jump-ar`` (:class:`JumpAR`) instead winsorises the differences it models and leaves the
+  spike-or-shift decision to a gate that learns it from the path (docs/predictor.md).
+* Cost per update: O(1) for the baselines; for AR an O(N) update of the lag sums
+  (:class:`probe.ar.IncrementalYuleWalker`) and, every ``refit_every`` samples, one O(N^2)
+  Levinson step (+ two O(W) partitions for the band every ``band_every`` samples).
 """
 
 from __future__ import annotations
@@ -70,8 +76,9 @@ class CalibSpec:
     long-run share of samples above forecast + z_tau s is then 1 - tau (the sum of the miss
     indicators minus (1 - tau) per sample equals the total movement of z_tau over ``step``), so the
     bound stays calibrated through bursts, level shifts and heavy tails, where a Gaussian or a fixed
-    empirical quantile is not. ``z_tau`` starts at the Laplace value -ln(2(1 - tau)); the scale
-    starts at ``initial_scale`` x the first RTT.
+    empirical quantile is not. ``z_tau`` starts at the Laplace value -ln(2(1 - tau)), with 4x the
+    step at first (the excess halving every 32 samples) so that short sessions calibrate too; the
+    scale starts at ``initial_scale`` x the first RTT.
     """
 
     levels: tuple[float, ...] = (0.5, 0.9, 0.95, 0.99)
@@ -109,6 +116,7 @@ class Predictor:
         self._cover = [e * (1.0 - q) for e, q in zip(eta, c.levels)]  # step down after a covered sample
         self._g = 1.0 - 0.5 ** (1.0 / c.scale_halflife)
         self._scale = math.nan
+        self._boost = 4.0
 
     @property
     def ready(self) -> bool:
@@ -136,11 +144,18 @@ class Predictor:
         s = self._scale
         z = e / s
         zs = self._z
+        # A larger step while young (4x at first, half the excess every 32 samples): the Laplace start
+        # may be far from this path's truth, and a short session must not stay uncalibrated.
+        boost = self._boost
+        if boost > 1.0:
+            self._boost = 1.0 + (boost - 1.0) * 0.9786  # 0.5 ** (1 / 32)
+            if self._boost < 1.001:
+                self._boost = 1.0
         for i in range(len(zs)):
             if z > zs[i]:
-                zs[i] += self._miss[i]
+                zs[i] += self._miss[i] * boost
             else:
-                zs[i] -= self._cover[i]
+                zs[i] -= self._cover[i] * boost
         a = abs(e)
         lim = 8.0 * s
         s += self._g * ((a if a < lim else lim) - s)
