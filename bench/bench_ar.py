@@ -72,7 +72,7 @@ def main() -> int:
     kernel = YuleWalkerKernel(ORDER, WINDOW)
     r = inc.autocovariance()[0]
     toep, rhs = r.take(inc._lev_idx), np.ascontiguousarray(r[1:])
-    best = {"inc": np.inf, "ref": np.inf, "full": np.inf, "pred": np.inf, "lev": np.inf}
+    best = {"inc": np.inf, "ref": np.inf, "full": np.inf, "pred": np.inf, "lev": np.inf, "fit": np.inf}
     for _ in range(ROUNDS):
         k = IncrementalYuleWalker(ORDER, WINDOW)
         for v in x[:WINDOW - 1]:
@@ -85,6 +85,12 @@ def main() -> int:
                 fit()
 
         best["inc"] = min(best["inc"], _cpu_us(run_inc, UPDATES))
+
+        def run_fit(fit=fit) -> None:  # the refit alone, from the maintained sums (refit_every > 1)
+            for _ in range(UPDATES):
+                fit()
+
+        best["fit"] = min(best["fit"], _cpu_us(run_fit, UPDATES))
 
         def run_ref() -> None:
             for w in windows:
@@ -118,8 +124,9 @@ def main() -> int:
     ratio = best["ref"] / best["inc"]
     print(
         f"bench_ar: rolling AR({ORDER}) refit, W={WINDOW}, {UPDATES} updates of {label}: "
-        f"incremental {best['inc']:.1f} us/update (O(W) refit {best['full']:.1f}, Levinson call alone "
-        f"{best['lev']:.1f}), statsmodels yule_walker {best['ref']:.1f} us/update, max |coef diff| {maxdiff:.1e}; "
+        f"incremental {best['inc']:.1f} us/update (push + refit; the refit from the sums alone {best['fit']:.1f}, "
+        f"{best['ref'] / best['fit']:.1f}x; O(W) refit {best['full']:.1f}; Levinson call alone {best['lev']:.1f}), "
+        f"statsmodels yule_walker {best['ref']:.1f} us/update, max |coef diff| {maxdiff:.1e}; "
         f"whole ar24 predictor {best['pred']:.1f} us/update (target {TARGET_PREDICTOR_US:.0f}: "
         f"{'met' if best['pred'] <= TARGET_PREDICTOR_US else 'MISSED'}); speedup {ratio:.1f}x "
         f"(target {TARGET_RATIO:.0f}x {'met' if ratio >= TARGET_RATIO else 'MISSED'}; the Levinson call alone "

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from scipy.signal import lfilter
 from statsmodels.regression.linear_model import yule_walker
 
-from probe.ar import ARSpec, YuleWalkerKernel, autocovariance, levinson_durbin, select_order
+from probe.ar import ARSpec, IncrementalYuleWalker, YuleWalkerKernel, autocovariance, levinson_durbin, select_order
 
 
 def simulate(coef, n, seed, mean=0.0, burn=500):
@@ -99,3 +99,74 @@ def test_constant_and_bad_input():
         ARSpec(2).fit(np.array([1.0, np.nan, 2, 3, 4, 5]))
     with pytest.raises(ValueError):
         fit.forecast(np.arange(2.0))
+
+
+def _yw_ref(w, order, demean):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return yule_walker(w, order, method="mle", demean=demean, result_object=True)[:2]
+
+
+@pytest.mark.parametrize("order, window", [(24, 256), (8, 255), (3, 10), (1, 3)])
+@pytest.mark.parametrize("demean", [True, False])
+def test_incremental_equals_statsmodels_sample_by_sample(order, window, demean):
+    # a level shift, spikes of 2 s and revisions of the newest value: the sums stay exact to 1e-10
+    rng = np.random.default_rng(order + window)
+    x = 100 + np.cumsum(rng.normal(size=1200)) * 0.3 + rng.standard_t(3, size=1200)
+    x[600:] += 40
+    x[::97] += 2000
+    inc = IncrementalYuleWalker(order, window, demean)
+    worst = 0.0
+    for i, v in enumerate(x):
+        inc.push(v)
+        if i % 7 == 3:
+            inc.revise_last(v + rng.normal() * 50)
+        if inc.n > order and i % 3 == 0:
+            a, k, s2, mean = inc.fit()
+            w = inc.values()
+            assert w.shape[0] == min(i + 1, window)
+            rho, sigma = _yw_ref(w, order, demean)
+            worst = max(worst, float(np.max(np.abs(a - rho))))
+            assert np.sqrt(s2) == pytest.approx(sigma, rel=1e-9, abs=1e-9)
+            assert mean == pytest.approx(w.mean() if demean else 0.0, abs=1e-9)
+            r, _ = inc.autocovariance()
+            np.testing.assert_allclose(r, autocovariance(w, order, demean)[0], rtol=1e-10, atol=1e-12)
+    assert worst < 1e-10
+    assert inc.recomputes >= len(x) // window  # the periodic exact recomputation ran
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.0, 5000.0), min_size=30, max_size=200), st.integers(1, 12), st.integers(14, 60))
+def test_incremental_matches_the_batch_fit_on_arbitrary_data(values, order, window):
+    x = np.array(values)
+    inc = IncrementalYuleWalker(order, window)
+    for v in x:
+        inc.push(v)
+    w = x[-window:]
+    a, k, s2, mean = inc.fit()
+    ref = ARSpec(order).fit(w)
+    if np.var(w) > 1e-6 * max(1.0, np.mean(w) ** 2):
+        np.testing.assert_allclose(a, ref.coef, atol=1e-9 * max(1.0, np.abs(ref.coef).max()), rtol=0)
+    else:  # (near-)constant window: no correlation to model
+        assert np.all(np.isfinite(a))
+
+
+def test_incremental_rejects_bad_use():
+    with pytest.raises(ValueError):
+        IncrementalYuleWalker(0, 10)
+    with pytest.raises(ValueError):
+        IncrementalYuleWalker(5, 6)
+    inc = IncrementalYuleWalker(3, 10)
+    with pytest.raises(ValueError):
+        inc.revise_last(1.0)
+    for v in (1.0, 2.0, 3.0):
+        inc.push(v)
+    with pytest.raises(ValueError):
+        inc.fit()  # not more than `order` values yet
+    inc.push(7.0)
+    for _ in range(20):
+        inc.push(5.0)
+    a, k, s2, m = inc.fit()  # constant window
+    assert not np.any(a) and s2 == 0.0 and m == pytest.approx(5.0)
