@@ -440,9 +440,10 @@ class IncrementalYuleWalker:
         rn, mean = self._lagsums()
         return rn / self.n, mean
 
-    def fit(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+    def fit(self, sigma2: bool = True) -> tuple[np.ndarray, np.ndarray, float, float]:
         """``(coef, reflection, sigma2, mean)`` of the window's Yule-Walker AR(N) fit (as
-        :meth:`YuleWalkerKernel.fit`); all-zero coefficients for a constant window."""
+        :meth:`YuleWalkerKernel.fit`); all-zero coefficients for a constant window. ``sigma2=False``
+        skips the noise variance (returned as NaN) for callers that do not use it."""
         r, mean = self._lagsums()
         p = self.order
         n = self.n
@@ -454,7 +455,7 @@ class IncrementalYuleWalker:
         if _levinson64 is not None:
             try:
                 a, k = _levinson64(r.take(self._lev_idx), rhs)
-                return a, k[1:], max(float(r[0] - rhs @ a) / n, 0.0), mean
+                return a, k[1:], max(float(r[0] - rhs @ a) / n, 0.0) if sigma2 else math.nan, mean
             except np.linalg.LinAlgError:
                 pass
         a, k = _solve(r / n, p)

@@ -618,24 +618,28 @@ class JumpAR(Predictor):
             self._pending = None
         else:
             e = v - fcore
+            ae = e if e >= 0.0 else -e
             es = self._escale
-            if abs(e) > s.jump * es:
+            thr = s.jump * es
+            if ae > thr:
                 self._pending = (e > 0, fcore)
                 self.jumps += 1
-            lim = 2.0 * s.jump * es
-            es += self._ge * (min(abs(e), lim) - es)
+            lim = 2.0 * thr
+            es += self._ge * ((ae if ae < lim else lim) - es)
             self._escale = es if es > floor else floor
         d = v - self._x
+        ad = d if d >= 0.0 else -d
         ds = self._dscale
         lim = s.winsor * ds
         dc = lim if d > lim else (-lim if d < -lim else d)
-        ds += self._gd * (min(abs(d), 2.0 * lim) - ds)
+        lim2 = 2.0 * lim
+        ds += self._gd * ((ad if ad < lim2 else lim2) - ds)
         self._dscale = ds if ds > floor else floor
         self._yw.push(dc)
         self._x = v
         self._since += 1
         if self._yw.n >= 2 * s.order + 2 and (self._rev is None or self._since >= s.refit_every):
-            a, k, _, _ = self._yw.fit()
+            a, k, _, _ = self._yw.fit(sigma2=False)
             self._since = 0
             self.refits += 1
             if _stable(k):
