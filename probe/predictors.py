@@ -7,8 +7,8 @@
 
 Policies (the same for every predictor):
 
-* Lost probes: ``update(nan)`` (or any non-finite or negative value, or something that is not a
-  number) is *skipped*: the sample is not entered, the state and forecasts stay as they were,
+* Lost probes: ``update(nan)`` (or any non-finite, negative or absurd (> ``MAX_RTT_MS``) value, or
+  something that is not a number) is *skipped*: the sample is not entered, the state and forecasts stay as they were,
   ``lost`` counts it. ``h`` steps therefore count received samples. Nothing raises.
 * ``ready`` after the first valid sample: from then on ``forecast`` and ``forecast_upper`` are
   finite (short sessions). The AR predictors forecast the last value until their first fit
@@ -47,8 +47,13 @@ from probe.ar import IncrementalYuleWalker
 DEFAULT_PREDICTOR = "jump-ar"
 
 
+# An RTT above 10^7 ms (2.8 hours) is no measurement of a path; like NaN it counts as a lost probe
+# (and keeps the squares in the lag sums far from overflow).
+MAX_RTT_MS = 1e7
+
+
 def _valid(x: float) -> bool:
-    return math.isfinite(x) and x >= 0.0
+    return 0.0 <= x <= MAX_RTT_MS  # False for NaN
 
 
 def _stable(k: np.ndarray) -> bool:

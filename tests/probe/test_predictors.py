@@ -43,11 +43,11 @@ def test_lost_samples_are_skipped(name):
     x = 50 + 5 * np.sin(np.arange(200) / 5)
     for v in x:
         p.update(v)
-    before = p.forecast(1), p.forecast(3)
-    for bad in (math.nan, math.inf, -1.0):
+    before = p.forecast(1), p.forecast(3), p.forecast_upper(0.95)
+    for bad in (math.nan, math.inf, -1.0, 1e300, None, "x"):
         p.update(bad)
-    assert (p.forecast(1), p.forecast(3)) == before
-    assert p.lost == 3 and p.ready
+    assert (p.forecast(1), p.forecast(3), p.forecast_upper(0.95)) == before
+    assert p.lost == 6 and p.ready
 
 
 def test_ar_fitted_after_warmup_last_value_before_and_tracks_an_ar_process():
