@@ -30,6 +30,8 @@ try:  # the compiled kernel behind scipy.linalg.solve_toeplitz (private, present
     from scipy.linalg._solve_toeplitz import levinson as _scipy_levinson
 except ImportError:  # pragma: no cover - depends on the scipy release
     _scipy_levinson = None
+# The kernel is a Cython fused function; its float64 specialisation skips the per-call type dispatch.
+_levinson64 = getattr(_scipy_levinson, "__signatures__", {}).get("float64_t", _scipy_levinson)
 
 
 def autocovariance(x: np.ndarray, maxlag: int, demean: bool = True) -> tuple[np.ndarray, float]:
@@ -249,3 +251,212 @@ class YuleWalkerKernel:
         r = out[p - 1 :] / n
         a, k = _solve(r, p)
         return a, k, max(float(r[0] - r[1:] @ a), 0.0), mean
+
+
+class IncrementalYuleWalker:
+    """Rolling Yule-Walker AR(``order``) over the last ``window`` values, updated sample by sample.
+
+    The lag sums S[k] = sum_t z_t z_{t-k} (k = 0..N) of the anchored window z = y - c are kept up to
+    date: a new value adds its N + 1 lag products, the value leaving the window subtracts its own
+    (O(N) per sample instead of the O(N W) autocovariance of :class:`YuleWalkerKernel`). So are P[k]
+    and Q[k], the sums of the first and the last k values. :meth:`fit` turns them into the biased
+    autocovariance of the *demeaned* window exactly,
+
+        n r[k] = S[k] + m (P[k] + Q[k]) - (2 T m - n m^2) - m^2 k,     m = T / n, T = sum z,
+
+    one matrix-vector product over the stacked rows [S, P, Q, 1, k], and solves the Toeplitz system
+    with the compiled Levinson kernel (O(N^2)), so the coefficients are those of
+    ``statsmodels.regression.linear_model.yule_walker(window, N, method="mle", demean=...)``.
+
+    Rounding: adding and subtracting products accumulates error proportional to their size. So the
+    sums are recomputed from the window (and the anchor c moved to the window mean) every ``window``
+    values, and earlier whenever the magnitude added since the last recomputation exceeds
+    ``1e4 x n r[0]`` or the anchor is far from the mean (``n m^2 > 1e3 x n r[0]``): the relative
+    error of r stays near 1e-12, and a window with a huge spike passing through is simply recomputed
+    more often. ``recomputes`` counts them.
+
+    ``revise_last(y)`` replaces the newest value (an outlier rule that decides one sample late).
+    """
+
+    def __init__(self, order: int, window: int, demean: bool = True):
+        if order < 1 or window <= order + 1:
+            raise ValueError(f"need 1 <= order < window - 1, got order={order}, window={window}")
+        self.order, self.window, self.demean = order, window, demean
+        p1 = order + 1
+        self._buf = np.zeros(2 * window)  # the window is always the contiguous view [end - n, end)
+        self._end = 0
+        self.n = 0
+        self._c = 0.0  # anchor: z = y - c
+        # rows S, P, Q, 1, k (P has one element more, so that it can slide: see push)
+        self._M = np.zeros((5, p1))
+        self._M[3] = 1.0
+        self._M[4] = np.arange(p1)
+        self._S, self._P, self._Q = self._M[0], self._M[1], self._M[2]
+        self._Pl = 0.0  # P[N + 1]: the sum of the first N + 1 values (P slides onto it)
+        self._coef = np.zeros(5)
+        self._T = 0.0
+        self._mag = 0.0
+        self._since = 0
+        self._tmp = np.empty(p1)
+        # [r_{N-1} .. r_1, r_0 .. r_{N-1}]: the layout of the Levinson kernel's Toeplitz argument
+        self._lev_idx = np.concatenate((np.arange(order - 1, 0, -1), np.arange(order)))
+        self.recomputes = 0
+
+    def values(self) -> np.ndarray:
+        """The window in the original units (a copy)."""
+        return self._buf[self._end - self.n : self._end] + self._c
+
+    def last(self, m: int) -> np.ndarray:
+        """The newest ``m`` values of the anchored window (z, i.e. minus the anchor), a view."""
+        return self._buf[self._end - m : self._end]
+
+    @property
+    def anchor(self) -> float:
+        return self._c
+
+    def push(self, y: float) -> None:
+        z = y - self._c
+        p1 = self.order + 1
+        buf = self._buf
+        tmp = self._tmp
+        S = self._S
+        n = self.n
+        end = self._end
+        if n == self.window:
+            start = end - n
+            old = buf[start]
+            np.multiply(buf[start : start + p1], old, out=tmp)
+            S -= tmp
+            self._T -= old
+            self._mag += old * old
+            # P[k] of the window without `old` = P[k + 1] - old; the new last element adds one value
+            P = self._P
+            np.subtract(P[2:], old, out=P[1:-1])
+            pl = self._Pl - old
+            P[-1] = pl
+            self._Pl = pl + buf[start + p1]
+            if end == 2 * self.window:  # shift the window down (once every W values)
+                buf[: n - 1] = buf[start + 1 : end]
+                end = n - 1
+        else:
+            n += 1
+            self.n = n
+        buf[end] = z
+        end += 1
+        self._end = end
+        if n > p1:
+            np.multiply(buf[end - 1 : end - p1 - 1 : -1], z, out=tmp)
+            S += tmp
+        else:
+            np.multiply(buf[end - n : end][::-1], z, out=tmp[:n])
+            S[:n] += tmp[:n]
+            if n < p1:  # the head of the window is still growing
+                self._P[n] = self._P[n - 1] + z
+            else:
+                self._Pl = self._P[-1] + z
+        Q = self._Q
+        np.add(Q[:-1], z, out=Q[1:])  # the last k values: the newest one plus the last k - 1
+        self._T += z
+        self._mag += z * z
+        self._since += 1
+        if self._since >= self.window:
+            self.recompute()
+
+    def revise_last(self, y: float) -> None:
+        """Replace the newest value by ``y`` (O(N))."""
+        n = self.n
+        if n == 0:
+            raise ValueError("no value to revise")
+        end = self._end
+        old = self._buf[end - 1]
+        z = y - self._c
+        dz = z - old
+        p1 = self.order + 1
+        m = min(p1, n)
+        S = self._S
+        S[0] += z * z - old * old
+        if m > 1:
+            np.multiply(self._buf[end - m : end - 1][::-1], dz, out=self._tmp[: m - 1])
+            S[1:m] += self._tmp[: m - 1]
+        self._buf[end - 1] = z
+        self._T += dz
+        self._mag += z * z + old * old
+        self._Q[1:] += dz  # every "last k" sum holds the newest value
+        if n < p1:  # ... and so do the "first k" sums that reach it
+            self._P[n:] += dz
+        if n <= p1:
+            self._Pl += dz
+
+    def recompute(self) -> None:
+        """Exact lag sums from the window, re-anchored at its mean (or 0 without demeaning)."""
+        n = self.n
+        self._since = 0
+        self._mag = 0.0
+        self.recomputes += 1
+        if n == 0:
+            return
+        w = self._buf[self._end - n : self._end]
+        if self.demean:
+            shift = float(w.sum()) / n
+            w -= shift
+            self._c += shift
+        p1 = self.order + 1
+        m = min(p1, n)
+        S = self._S
+        S[:] = 0.0
+        S[:m] = [float(w[k:] @ w[: n - k]) for k in range(m)]
+        P, Q = self._P, self._Q
+        # P[k] / Q[k]: the sums of the first / last min(k, n) values, k = 0..N (P[N + 1] in _Pl)
+        head = np.concatenate(([0.0], np.add.accumulate(w[: min(p1, n)])))
+        P[:] = head[np.minimum(np.arange(p1), head.size - 1)]
+        self._Pl = float(head[-1])
+        tail = np.concatenate(([0.0], np.add.accumulate(w[::-1][: min(p1 - 1, n)])))
+        Q[:] = tail[np.minimum(np.arange(p1), tail.size - 1)]
+        self._T = float(w.sum())
+
+    def _lagsums(self) -> tuple[np.ndarray, float]:
+        """``n r[0..N]`` (unscaled: the coefficients do not need the 1/n) and the mean removed."""
+        n = self.n
+        p = self.order
+        if n <= p:
+            raise ValueError(f"need more than {p} values, have {n}")
+        m = self._T / n if self.demean else -self._c
+        T = self._T
+        r0n = self._S[0] - m * (2 * T) + n * m * m
+        if self._mag > 1e4 * r0n or n * m * m > 1e3 * r0n:
+            self.recompute()
+            T = self._T
+            m = T / n if self.demean else -self._c
+        M = self._M
+        c = self._coef
+        c[0] = 1.0
+        c[1] = c[2] = m
+        c[3] = n * m * m - 2.0 * T * m
+        c[4] = -m * m
+        return c @ M, (m + self._c if self.demean else 0.0)
+
+    def autocovariance(self) -> tuple[np.ndarray, float]:
+        """Biased autocovariance r[0..N] of the (demeaned if ``demean``) window, and the mean removed."""
+        rn, mean = self._lagsums()
+        return rn / self.n, mean
+
+    def fit(self, sigma2: bool = True) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """``(coef, reflection, sigma2, mean)`` of the window's Yule-Walker AR(N) fit (as
+        :meth:`YuleWalkerKernel.fit`); all-zero coefficients for a constant window. ``sigma2=False``
+        skips the noise variance (returned as NaN) for callers that do not use it."""
+        r, mean = self._lagsums()
+        p = self.order
+        n = self.n
+        # A constant window (r0 at rounding level): no correlation to model, the forecast is the mean.
+        if not r[0] > 1e-300 or not r[0] > 1e-12 * abs(self._S[0]):
+            z = np.zeros(p)
+            return z, z.copy(), 0.0, mean
+        rhs = r[1:]
+        if _levinson64 is not None:
+            try:
+                a, k = _levinson64(r.take(self._lev_idx), rhs)
+                return a, k[1:], max(float(r[0] - rhs @ a) / n, 0.0) if sigma2 else math.nan, mean
+            except np.linalg.LinAlgError:
+                pass
+        a, k = _solve(r / n, p)
+        return a, k, max(float(r[0] - rhs @ a) / n, 0.0), mean
