@@ -15,21 +15,18 @@ from __future__ import annotations
 
 import heapq
 import math
-import re
 import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
-_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
-
 
 def parse_duration(text: str) -> float:
-    """'50ms' -> 0.05, '1.5s' -> 1.5, '200us' -> 2e-4; a bare number is seconds."""
-    m = re.fullmatch(r"\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(s|ms|us|ns)?\s*", text)
-    if not m:
-        raise ValueError(f"not a duration: {text!r} (examples: 50ms, 0.1s, 200us)")
-    return float(m.group(1)) * _UNITS[m.group(2) or "s"]
+    """'50ms' -> 0.05, '1.5s' -> 1.5, '200us' -> 2e-4; a bare number is seconds; negatives refused
+    (the one grammar: ``common.units.parse_duration``)."""
+    from common.units import parse_duration as _parse
+
+    return _parse(text)
 
 
 @dataclass(frozen=True)

@@ -15,15 +15,19 @@ import time
 from pathlib import Path
 
 from common.cli import UserError
+from common.units import duration_arg
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=10.0, help="seconds of teleoperation (default 10)")
+    p.add_argument("--duration", type=duration_arg(allow_zero=False), default=10.0,
+                   help="teleoperation time, e.g. 10s (default 10s)")
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/demo-<time>)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
                    help="netns (root: real link + injected delay) or local (loopback + emulated delay)")
-    p.add_argument("--delay", type=float, default=20.0, help="one-way delay before the step [ms]")
-    p.add_argument("--step-to", type=float, default=150.0, help="one-way delay after the step [ms]")
+    p.add_argument("--delay", type=duration_arg("ms", unit="ms"), default=20.0,
+                   help="one-way delay before the step, e.g. 20ms (default 20ms; a bare number is ms)")
+    p.add_argument("--step-to", type=duration_arg("ms", unit="ms"), default=150.0,
+                   help="one-way delay after the step, e.g. 150ms (default 150ms)")
     p.add_argument("--table", help="use this sigma table instead of building one")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 

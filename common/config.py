@@ -7,7 +7,9 @@ out-of-range values raise ``common.cli.UserError`` naming the dotted key, e.g. `
 Supported field types: bool, int, float (ints accepted), str, pathlib.Path, ``X | None``, ``Literal[...]``,
 ``list[X]``/``tuple[X, ...]``, ``dict[str, X]`` and nested dataclasses (TOML tables). Per-field checks via
 ``field(metadata={"min": 0, "max": 10, "choices": (...)})``; a dataclass's ``__post_init__`` may raise
-``ValueError`` for cross-field rules (reported with the table's dotted name).
+``ValueError`` for cross-field rules (reported with the table's dotted name). Units (``common.units``): a
+numeric key whose name ends in ``_s``/``_ms``/``_us``/``_ns`` also takes a duration string (``timeout_ms =
+"0.1s"`` is 100), a key named ``*loss*`` a loss string (``"2%"``).
 """
 
 from __future__ import annotations
@@ -78,6 +80,8 @@ def _convert(tp: Any, v: Any, key: str) -> Any:
         if not isinstance(v, bool):
             raise ConfigError(f"{key}: expected true/false, got {_fmt(v)}")
         return v
+    if tp in (int, float) and isinstance(v, str):
+        v = _unit_string(v, key)  # "100ms" for timeout_ms, "2%" for a loss: the grammar of common.units
     if tp is int:
         if isinstance(v, bool) or not isinstance(v, int):
             raise ConfigError(f"{key}: expected an integer, got {_fmt(v)}")
@@ -95,6 +99,24 @@ def _convert(tp: Any, v: Any, key: str) -> Any:
             raise ConfigError(f"{key}: expected a path string, got {_fmt(v)}")
         return Path(v)
     raise ConfigError(f"{key}: unsupported field type {tp!r}")  # a bug in the dataclass, named anyway
+
+
+def _unit_string(v: str, key: str) -> Any:
+    """A string for a numeric key: a duration if the key's name ends in a time unit (``timeout_ms``,
+    ``holdoff_s``; converted to that unit), a loss if the name says loss; else left for the type check."""
+    from common.units import DURATION_UNITS, UnitError, key_unit, parse_duration, parse_loss
+
+    name = key.rsplit(".", 1)[-1]
+    unit = key_unit(name)
+    try:
+        if unit is not None:
+            x = parse_duration(v, default_unit=unit) / DURATION_UNITS[unit]
+            return int(round(x)) if abs(x - round(x)) < 1e-9 else x
+        if "loss" in name:
+            return parse_loss(v)
+    except UnitError as e:
+        raise ConfigError(f"{key}: {e}") from None
+    return v
 
 
 def _check(f: dataclasses.Field, v: Any, key: str) -> None:

@@ -18,6 +18,7 @@ from common.channel import ChannelSpec, DelayLine, DelayModel
 from common.cli import UserError
 from common.mcaplog import McapLog
 from common.rtloop import Ticker, try_realtime
+from common.units import duration_arg
 
 
 @dataclass(frozen=True)
@@ -237,11 +238,13 @@ def add_common_arguments(p, role: str) -> None:
     p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
     p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
     p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")
-    p.add_argument("--timeout-ms", type=float, help="watchdog: safe state after this long without a valid packet")
+    p.add_argument("--timeout-ms", "--timeout", dest="timeout_ms", type=duration_arg("ms", unit="ms", allow_zero=False),
+                   help="watchdog: safe state after this long without a valid packet, e.g. 100ms")
     p.add_argument("--log", help="MCAP log path")
-    p.add_argument("--duration", type=float, help="stop after S seconds")
+    p.add_argument("--duration", type=duration_arg(allow_zero=False), help="stop after this long, e.g. 60s or 10min")
     p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
-    p.add_argument("--spin-us", type=int, help="busy-wait this long before each tick (default 250)")
+    p.add_argument("--spin-us", type=lambda t: int(round(duration_arg("us", unit="us")(t))),
+                   help="busy-wait this long before each tick, e.g. 250us (default 250us)")
     p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
 
 

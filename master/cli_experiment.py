@@ -22,6 +22,7 @@ import numpy as np
 
 from common.cli import UserError
 from common.progress import Progress
+from common.units import duration_arg, loss_arg, nonneg
 from master.experiment import (
     CONDITIONS,
     ExperimentParams,
@@ -62,8 +63,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trace", nargs="+", metavar="FILE",
                    help="RTT traces (canonical CSV or ping output; default: 2 RIPE + 1 5G trace from "
                         "../shared/data/rtt)")
-    p.add_argument("--loss", type=float, default=0.02, help="Bernoulli loss per direction (default 0.02)")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds per run (default 20)")
+    p.add_argument("--loss", type=loss_arg(), default=0.02,
+                   help="Bernoulli loss per direction: 0.02 or 2%% (default 2%%)")
+    p.add_argument("--duration", type=duration_arg(allow_zero=False), default=20.0,
+                   help="per run, e.g. 20s (default 20s)")
     p.add_argument("--offline", action="store_true", help="the simulator only (no daemons)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--out", default="experiment-out", help="directory for results.md/json, the PNG and logs")
@@ -71,11 +74,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", default="auto",
                    help="replay step per trace sample, e.g. 250ms (default auto: the trace's interval "
                         "up to 1.5 s, else 250 ms, i.e. RIPE compressed 960x)")
-    p.add_argument("--time-scale", type=float, help="alternative to --step: trace seconds per replay second")
-    p.add_argument("--offset", type=int, default=0, help="first trace sample to replay (default 0)")
-    p.add_argument("--rtt-scale", type=float, default=1.0,
+    p.add_argument("--time-scale", type=nonneg(positive=True),
+                   help="alternative to --step: trace seconds per replay second")
+    p.add_argument("--offset", type=nonneg(int), default=0, help="first trace sample to replay (default 0)")
+    p.add_argument("--rtt-scale", type=nonneg(positive=True), default=1.0,
                    help="multiply every RTT by this (a synthetic longer path; default 1 = as measured)")
-    p.add_argument("--seed", type=int, default=0, help="loss/probe randomness (default 0)")
+    p.add_argument("--seed", type=nonneg(int), default=0, help="loss/probe randomness (default 0)")
     p.add_argument("--repeat", type=int, default=1,
                    help="online: run every condition this many times (means reported, spread in cost_runs)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",

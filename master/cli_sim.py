@@ -11,6 +11,7 @@ from common.cli import UserError
 from common.config import load_config
 from common.sim import Scenario, default_scenario, simulate
 from common.trace import TraceError
+from common.units import duration_arg, loss_arg, nonneg
 
 
 def add_scenario_args(p: argparse.ArgumentParser, *, sweep: bool = False) -> None:
@@ -22,18 +23,18 @@ def add_scenario_args(p: argparse.ArgumentParser, *, sweep: bool = False) -> Non
         g.add_argument("--delay", help="one-way delay model: const:50ms, normal:100ms,20ms, exp:30ms, "
                        "exp:BASE,MEAN, trace:FILE.csv[,step=100ms] (T = RTT/2), steps:20ms@0s,150ms@5s")
         g.add_argument("--delay-s2m", help="delay model slave->master if different (default: same model)")
-        g.add_argument("--sigma", type=float, help="energy-balance gain sigma, eq. (5) [1/s]")
-    g.add_argument("--loss", type=float, help="Bernoulli packet loss probability (0..1)")
+        g.add_argument("--sigma", type=nonneg(), help="energy-balance gain sigma, eq. (5) [1/s]")
+    g.add_argument("--loss", type=loss_arg(), help="Bernoulli packet loss: 0.02 or 2%%")
     if not sweep or sweep == "table":
-        g.add_argument("--b", type=float, help="wave impedance b [N s/m]")
+        g.add_argument("--b", type=nonneg(positive=True), help="wave impedance b [N s/m]")
     g.add_argument("--force", type=float, help="operator force step height F_h [N]")
     g.add_argument("--operator", choices=("step", "ramp", "sine"), help="operator force profile")
-    g.add_argument("--period", type=float, help="ramp rise time / sine period [s]")
-    g.add_argument("--wall-stiffness", type=float, help="wall stiffness K_e [N/m] (0 = free space)")
+    g.add_argument("--period", type=duration_arg(allow_zero=False), help="ramp rise time / sine period (e.g. 2s)")
+    g.add_argument("--wall-stiffness", type=nonneg(), help="wall stiffness K_e [N/m] (0 = free space)")
     g.add_argument("--wall-position", type=float, help="wall position [m]")
-    g.add_argument("--duration", type=float, help="simulated time [s]")
-    g.add_argument("--dt", type=float, help="time step [s]")
-    g.add_argument("--seed", type=int, help="channel random seed")
+    g.add_argument("--duration", type=duration_arg(allow_zero=False), help="simulated time (e.g. 10s)")
+    g.add_argument("--dt", type=duration_arg(allow_zero=False), help="time step (e.g. 1ms)")
+    g.add_argument("--seed", type=nonneg(int), help="channel random seed")
     g.add_argument("--reconstruction", choices=("hold", "integral"),
                    help="hold newest packet + eq. (5) (default) or eq. (4) integral reconstruction")
     g.add_argument("--no-sigma-master", action="store_true", default=None,

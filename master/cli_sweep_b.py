@@ -12,6 +12,7 @@ import numpy as np
 from common.channel import ChannelSpec, DelayModel
 from common.progress import Progress
 from common.sim import simulate_many
+from common.units import duration_list_arg, nonneg
 from master.cli_sim import add_scenario_args, scenario_from_args
 from master.cli_table import _floats
 
@@ -20,11 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_args(p, sweep=True)
     p.add_argument("--bs", type=_floats, default=tuple(float(x) for x in np.round(np.geomspace(1, 100, 12), 3)),
                    help="b values [N s/m] (default 12 values, 1..100 log-spaced)")
-    p.add_argument("--delays", type=_floats, default=(0.05, 0.1, 0.2, 0.4), help="mean one-way delays [s]")
-    p.add_argument("--jitter", type=float, default=0.2, help="normal jitter std / mean")
-    p.add_argument("--sigma", type=float, default=0.0, help="sigma during the sweep [1/s]")
-    p.add_argument("--seeds", type=int, default=3, help="channel realisations per cell")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
+    p.add_argument("--delays", type=duration_list_arg(), default=(0.05, 0.1, 0.2, 0.4),
+                   help="mean one-way delays, e.g. 50ms,0.1s or lin:50ms:400ms:4")
+    p.add_argument("--jitter", type=nonneg(), default=0.2, help="normal jitter std / mean")
+    p.add_argument("--sigma", type=nonneg(), default=0.0, help="sigma during the sweep [1/s]")
+    p.add_argument("--seeds", type=nonneg(int, positive=True), default=3, help="channel realisations per cell")
+    p.add_argument("--workers", type=nonneg(int, positive=True), default=None, help="processes (default: CPU count)")
     p.add_argument("--out", metavar="JSON", default="sweep_b.json")
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 4")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

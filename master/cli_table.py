@@ -12,6 +12,7 @@ import numpy as np
 
 from common.cli import UserError
 from common.progress import Progress
+from common.units import duration_list_arg, nonneg
 from master.cli_sim import add_scenario_args, scenario_from_args
 from master.table import OBJECTIVES, TableSpec, build_table, default_delays, default_sigmas
 
@@ -32,16 +33,17 @@ def _floats(text: str) -> tuple[float, ...]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_args(p, sweep="table")
     g = p.add_argument_group("sweep")
-    g.add_argument("--delays", type=_floats, help="mean one-way delays [s]: list or lin:A:B:N "
-                   f"(default lin:{default_delays()[0]}:{default_delays()[-1]}:{len(default_delays())})")
+    g.add_argument("--delays", type=duration_list_arg(), help="mean one-way delays: list (20ms,50ms,0.1s) or "
+                   f"lin:A:B:N (default lin:{default_delays()[0]:g}s:{default_delays()[-1]:g}s:"
+                   f"{len(default_delays())})")
     g.add_argument("--sigmas", type=_floats, help=f"sigma values [1/s]: list or geom:A:B:N (default 0 + "
                    f"geom:0.25:64:19, {len(default_sigmas())} values)")
-    g.add_argument("--jitter", type=float, help="normal jitter std as a fraction of the mean (default 0.2)")
-    g.add_argument("--seeds", type=int, help="channel realisations per cell (default 3)")
+    g.add_argument("--jitter", type=nonneg(), help="normal jitter std as a fraction of the mean (default 0.2)")
+    g.add_argument("--seeds", type=nonneg(int, positive=True), help="channel realisations per cell (default 3)")
     g.add_argument("--objective", choices=OBJECTIVES, help="sigma-path objective (default weighted-rms)")
     g.add_argument("--weight", type=float, help="force weight of the weighted objectives (default 0.5)")
     g.add_argument("--tie", type=float, help="cost tolerance under which the smallest sigma wins (default 0.01)")
-    g.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
+    g.add_argument("--workers", type=nonneg(int, positive=True), default=None, help="processes (default: CPU count)")
     p.add_argument("--out", metavar="JSON", default="table.json", help="where to write the table (default table.json)")
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 5")
     p.add_argument("--json", action="store_true", help="print a JSON summary (sigma-path, timing)")

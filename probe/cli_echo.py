@@ -10,6 +10,7 @@ import threading
 from pathlib import Path
 
 from common.cli import UserError
+from common.units import duration_arg, nonneg
 from probe.cli_probe import read_key
 from probe.prober import ProberError
 from probe.udpecho import DEFAULT_PORT, EchoServer, parse_hostport
@@ -19,9 +20,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bind", default=f"0.0.0.0:{DEFAULT_PORT}", metavar="HOST:PORT",
                    help=f"address to listen on (default 0.0.0.0:{DEFAULT_PORT})")
     p.add_argument("--key-file", type=Path, default=None, metavar="F", help="HMAC key file (clients need it)")
-    p.add_argument("--rate-limit", type=float, default=2000.0, metavar="PPS",
+    p.add_argument("--rate-limit", type=nonneg(positive=True), default=2000.0, metavar="PPS",
                    help="requests per second per source (0 = unlimited; default 2000)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=duration_arg(allow_zero=False), default=None, metavar="T",
+                   help="stop after this long, e.g. 30s")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
 
 

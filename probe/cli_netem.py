@@ -10,7 +10,8 @@ import threading
 import time
 
 from common.cli import UserError
-from probe.netem import Injector, InjectorError, NetemSpec, clear, parse_fraction, parse_ms
+from common.units import duration_arg, loss_arg, nonneg
+from probe.netem import Injector, InjectorError, NetemSpec, clear
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,16 +20,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--netns", default=None, metavar="NS", help="network namespace (default: current)")
     p.add_argument("--dev", required=True, metavar="DEV", help="interface inside the namespace")
     p.add_argument("--direction", choices=["egress", "ingress"], default="egress")
-    p.add_argument("--delay", default="0ms", help="mean one-way delay, e.g. 50ms")
-    p.add_argument("--jitter", default="0ms", help="normal jitter std dev (truncated at 0 delay)")
-    p.add_argument("--loss", default="0%", help="Bernoulli loss, e.g. 1%%")
-    p.add_argument("--duplicate", default="0%", help="duplication probability, e.g. 1%%")
+    p.add_argument("--delay", type=duration_arg("ms", unit="ms"), default=0.0, help="mean one-way delay, e.g. 50ms")
+    p.add_argument("--jitter", type=duration_arg("ms", unit="ms"), default=0.0,
+                   help="normal jitter std dev (truncated at 0 delay)")
+    p.add_argument("--loss", type=loss_arg(), default=0.0, help="Bernoulli loss, e.g. 1%% or 0.01")
+    p.add_argument("--duplicate", type=loss_arg(), default=0.0, help="duplication probability, e.g. 1%% or 0.01")
     p.add_argument("--trace", default=None, metavar="FILE.csv",
                    help="replay an RTT trace: one-way delay = RTT/2, advancing with wall time")
     p.add_argument("--backend", choices=["auto", "netem", "nfqueue"], default="auto")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="remove after S seconds")
-    p.add_argument("--seed", type=int, default=None, help="random seed of the delay law")
+    p.add_argument("--duration", type=duration_arg(allow_zero=False), default=None, metavar="T",
+                   help="remove after this long, e.g. 30s")
+    p.add_argument("--seed", type=nonneg(int), default=None, help="random seed of the delay law")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")
+
+
+def _check_device(netns: str | None, dev: str) -> None:
+    """A missing namespace or device is a one-line error (it used to install nothing and exit 0)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("ip") is None:
+        raise UserError("netem needs the `ip` command (Debian package iproute2)")
+    cmd = ["ip", *(["-n", netns] if netns else []), "link", "show", "dev", dev]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        where = f"network namespace {netns!r}" if netns else "this network namespace"
+        msg = (r.stderr.strip().splitlines() or ["not found"])[-1]
+        raise UserError(f"no device {dev!r} in {where} ({msg})")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,9 +55,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"removed": removed}) if args.json else
               ("removed: " + ", ".join(removed) if removed else "nothing to remove"))
         return 0
+    _check_device(args.netns, args.dev)
     try:
-        spec = NetemSpec(parse_ms(args.delay), parse_ms(args.jitter), parse_fraction(args.loss),
-                         parse_fraction(args.duplicate), args.trace)
+        spec = NetemSpec(args.delay, args.jitter, args.loss, args.duplicate, args.trace)
         if args.trace:
             from common.trace import TraceError, load_trace
 

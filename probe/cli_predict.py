@@ -13,6 +13,7 @@ import numpy as np
 from common.cli import UserError
 from common.progress import Progress
 from common.trace import Trace, TraceError, load_trace
+from common.units import duration_arg, nonneg
 from probe.evaluate import evaluate, score
 from probe.predictors import DEFAULT_PREDICTOR, PREDICTOR_NAMES, Predictor, default_spec, make_predictor
 
@@ -24,14 +25,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="canonical trace CSV (t_s,rtt_ms) or raw iputils ping output")
     parser.add_argument("--model", choices=("ar",), default="ar",
                         help="model family tuned by --order/--window/--refit (only 'ar' so far)")
-    parser.add_argument("--order", type=int, default=24,
+    parser.add_argument("--order", type=nonneg(int, positive=True), default=24,
                         help="AR order; other than 24 adds a predictor 'arN' beside the seed's ar24")
-    parser.add_argument("--window", type=int, default=None,
+    parser.add_argument("--window", type=nonneg(int, positive=True), default=None,
                         help="AR fitting window W in samples for every AR predictor (default 256)")
-    parser.add_argument("--refit", type=int, default=None, help="refit every K samples (default 1)")
-    parser.add_argument("--horizon", type=int, default=1, help="forecast H samples ahead (default 1)")
-    parser.add_argument("--interval", type=float, default=None,
-                        help="probe interval in s for ping output without -D (default: inferred)")
+    parser.add_argument("--refit", type=nonneg(int, positive=True), default=None,
+                        help="refit every K samples (default 1)")
+    parser.add_argument("--horizon", type=nonneg(int, positive=True), default=1,
+                        help="forecast H samples ahead (default 1)")
+    parser.add_argument("--interval", type=duration_arg(allow_zero=False), default=None,
+                        help="probe interval of ping output without -D, e.g. 1s or 200ms (default: inferred)")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
     parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                         help="Fig. 3 (measured vs forecast, error) and Fig. 2 (AR coefficients), first trace")

@@ -11,6 +11,7 @@ import numpy as np
 
 from common.cli import UserError
 from common.progress import Progress
+from common.units import duration_arg, nonneg, port_arg
 from probe.prober import ProberError, Sample
 
 
@@ -19,10 +20,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--icmp", action="store_true", help="ICMP echo (raw socket as root, else ping socket)")
     g.add_argument("--udp", action="store_true", help="our UDP echo protocol (needs `teleop echo-server`)")
-    p.add_argument("--port", type=int, default=None, help="UDP echo port (default 8447)")
-    p.add_argument("--rate", type=float, default=10.0, metavar="HZ", help="probes per second (1..1000)")
-    p.add_argument("--count", type=int, default=100, metavar="N", help="number of probes (default 100)")
-    p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="seconds before a probe is lost")
+    p.add_argument("--port", type=port_arg, default=None, help="UDP echo port (default 7450, the slave's echo.bind)")
+    p.add_argument("--rate", type=nonneg(positive=True), default=10.0, metavar="HZ", help="probes per second (1..1000)")
+    p.add_argument("--count", type=nonneg(int, positive=True), default=100, metavar="N",
+                   help="number of probes (default 100)")
+    p.add_argument("--timeout", type=duration_arg(allow_zero=False), default=1.0, metavar="T",
+                   help="when a probe counts as lost, e.g. 500ms (default 1s)")
     p.add_argument("--out", type=Path, default=None, metavar="trace.csv", help="write a trace CSV")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--key-file", type=Path, default=None, metavar="F", help="HMAC key file for --udp")

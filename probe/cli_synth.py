@@ -8,24 +8,26 @@ from pathlib import Path
 
 import numpy as np
 
-from common.channel import parse_duration
 from common.cli import UserError
 from common.trace import TraceError, write_trace
+from common.units import duration_arg, nonneg
 from probe.synthetic import KINDS, synthetic_trace
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("kind", choices=KINDS, help="path model (see probe/synthetic.py)")
-    parser.add_argument("--duration", default="300s", help="trace length (default 300s)")
-    parser.add_argument("--interval", default="200ms", help="probe interval (default 200ms)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--duration", type=duration_arg(allow_zero=False), default=300.0,
+                        help="trace length (default 300s)")
+    parser.add_argument("--interval", type=duration_arg(allow_zero=False), default=0.2,
+                        help="probe interval (default 200ms)")
+    parser.add_argument("--seed", type=nonneg(int), default=0)
     parser.add_argument("--out", type=Path, required=True, metavar="FILE.csv")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        tr = synthetic_trace(args.kind, parse_duration(args.duration), parse_duration(args.interval), args.seed)
+        tr = synthetic_trace(args.kind, args.duration, args.interval, args.seed)
         write_trace(args.out, tr)
     except (ValueError, TraceError) as e:
         raise UserError(str(e)) from None

@@ -67,23 +67,17 @@ class InjectorError(RuntimeError):
 
 
 def parse_ms(text: str) -> float:
-    """'50ms', '0.05s', '500us', '50' (ms) -> milliseconds."""
-    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(us|ms|s)?\s*", str(text))
-    if not m:
-        raise ValueError(f"not a duration: {text!r} (use e.g. 50ms, 0.05s, 500us)")
-    v = float(m.group(1))
-    return v * {"us": 1e-3, "ms": 1.0, "s": 1e3, None: 1.0}[m.group(2)]
+    """'50ms', '0.05s', '500us', '50' (ms) -> milliseconds (``common.units``: one grammar for every command)."""
+    from common.units import parse_duration
+
+    return parse_duration(text, default_unit="ms") * 1e3
 
 
 def parse_fraction(text: str) -> float:
-    """'1%' or '1' (percent, like tc) -> 0.01."""
-    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*%?\s*", str(text))
-    if not m:
-        raise ValueError(f"not a percentage: {text!r} (use e.g. 1%)")
-    v = float(m.group(1)) / 100
-    if v > 1:
-        raise ValueError(f"percentage over 100: {text!r}")
-    return v
+    """'1%' or '0.01' -> 0.01 (``common.units.parse_loss``: a bare number is a fraction, as everywhere)."""
+    from common.units import parse_loss
+
+    return parse_loss(text)
 
 
 @dataclass(frozen=True)

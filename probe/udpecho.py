@@ -51,7 +51,7 @@ FLAG_TAG = 1
 TAG_LEN = 16
 BODY = struct.Struct("!4sBBBBQQQQ")
 BODY_LEN = BODY.size  # 40
-DEFAULT_PORT = 7447 + 1000  # 8447: next to Zenoh's 7447 without colliding with it
+DEFAULT_PORT = 7450  # where the slave's embedded responder listens (echo.bind); next to Zenoh's 7447
 
 
 def _tag(key: bytes, body: bytes) -> bytes:

@@ -104,7 +104,7 @@ def test_errors_name_the_key(tmp_path, text, needle):
 
 
 def test_bad_override_and_missing_file(tmp_path):
-    with pytest.raises(UserError, match="net.lease_ms: expected an integer"):
+    with pytest.raises(UserError, match="net.lease_ms: not a duration"):
         load_config(Cfg, None, {"net.lease_ms": "fast"})
     with pytest.raises(UserError, match="session: expected an integer"):
         load_config(Cfg, None, {"session.x": 1})

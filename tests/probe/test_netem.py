@@ -37,7 +37,9 @@ TELEOP = str(Path(sys.executable).parent / "teleop")
 def test_parse_units():
     assert parse_ms("50ms") == 50 and parse_ms("0.05s") == 50 and parse_ms("500us") == 0.5
     assert parse_ms("7") == 7
-    assert parse_fraction("1%") == 0.01 and parse_fraction("2.5") == 0.025
+    assert parse_fraction("1%") == 0.01 and parse_fraction("0.025") == 0.025
+    with pytest.raises(ValueError, match="did you mean 2.5%"):  # one grammar: a bare loss is a fraction
+        parse_fraction("2.5")
     for bad in ("fast", "-5ms", "5 m"):
         with pytest.raises(ValueError):
             parse_ms(bad)
