@@ -16,7 +16,9 @@ from pathlib import Path
 from common import logschema
 from common.channel import ChannelSpec, DelayLine, DelayModel
 from common.cli import UserError
+from common.clocksync import ClockSync
 from common.mcaplog import McapLog
+from common.packet import FLAG_ECHO
 from common.rtloop import Ticker, try_realtime
 from common.units import duration_arg
 
@@ -42,7 +44,7 @@ class RunConfig:
     deadlines run back to back (up to this many) so the simulated plants keep wall-clock time."""
 
     log: Path | None = None
-    duration_s: float | None = None
+    duration_s: float | None = field(default=None, metadata={"min": 0.001})
     realtime: bool = False
     rt_priority: int = 50
     cpu: int | None = None
@@ -87,6 +89,24 @@ def packet_key(link: LinkConfig) -> bytes | None:
     from common.packet import load_key
 
     return load_key(link.key_file)
+
+
+def attach_run_files(log: McapLog, role: str, cfg, table: Path | None = None) -> None:
+    """Store what the run used inside its log: the effective config (JSON) and the σ table file as MCAP
+    attachments, and a ``run`` metadata record (role, version, session, table digest)."""
+    from common.cli import version
+    from common.config import to_dict
+
+    log.attach("config.json", json.dumps(to_dict(cfg), indent=1, default=str).encode(), "application/json")
+    meta = {"role": role, "version": version(), "session": getattr(cfg, "session", "")}
+    if table is not None:
+        try:
+            blob = Path(table).read_bytes()
+        except OSError as e:
+            raise UserError(f"table {table}: {e.strerror}") from None
+        log.attach("sigma_table.json", blob, "application/json")
+        meta.update(table=str(table), table_sha256=hashlib.sha256(blob).hexdigest())
+    log.metadata("run", meta)
 
 
 def default_log_path(role: str) -> Path:
@@ -134,7 +154,9 @@ class Loop:
         self.emu = emu
         self.before_tick = before_tick
         self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000, max_catch_up=run.max_catch_up)
-        self.ch = logschema.open_channels(log, [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS])
+        self.ch = logschema.open_channels(log, [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS,
+                                                logschema.NET_CLOCK])
+        self.clock = ClockSync()  # the peer's monotonic clock, from the echoed stamps (logged on /net/clock)
         self.state_ch = self.ch[f"/{role}/state"]
         self.peer_seen_gone = False
         self.announced = False
@@ -181,12 +203,12 @@ class Loop:
                         self.peer_seen_gone = False
                 for d in tr.poll():
                     if emu is None:
-                        core.receive(d, now)
+                        self._clock(core.receive(d, now), now)
                     else:
                         emu.push(d, now)
                 if emu is not None:
                     for d in emu.pop(now):
-                        core.receive(d, now)
+                        self._clock(core.receive(d, now), now)
                 if self.before_tick is not None:
                     self.before_tick(now)
                 out = core.tick(k, now)
@@ -222,7 +244,13 @@ class Loop:
         return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": core.link.counters.as_dict(),
                 "realtime": rt, "cpu": self.cpu}
 
+    def _clock(self, pkt, now: int) -> None:
+        if pkt is not None and pkt.flags & FLAG_ECHO:
+            self.clock.update(pkt.echo_send_ns, pkt.send_ns, pkt.echo_dwell_ns, now)
+
     def _stats(self, now: int) -> None:
+        self.log.write(self.ch[logschema.NET_CLOCK], now,
+                       logschema.clock_row(now, now + self.log.wall_offset_ns, self.clock))
         self.log.write(self.ch[logschema.LOOP_TIMING], now, logschema.timing_row(now, self.ticker.stats()))
         self.log.write(self.ch[logschema.NET_COUNTERS], now,
                        logschema.counters_row(now, self.core.link.counters.as_dict(), self.log.dropped))

@@ -10,6 +10,15 @@ Encodings Foxglove decodes: numeric channels are ``cdr`` with a ``ros2msg`` sche
 ``00 01 00 00`` + fields at their natural CDR alignment; the padding is computed here, so any field order
 works); events are ``json`` on ``/events`` with a ``jsonschema`` schema.
 
+Time: ``write(ch, t_ns, ...)``/``event(t_ns, ...)`` take the writer's **monotonic** ns (the loop's clock, kept
+in each message's ``t_ns`` field); the MCAP ``log_time``/``publish_time`` is the **wall clock** (UTC ns since the
+epoch): ``t_ns + wall_offset_ns``, the offset between the two clocks measured once when the log opens and
+stored in the ``clock`` metadata record, so Foxglove shows dates and two hosts' logs share an axis as far as
+their wall clocks agree (``/net/clock`` and ``teleop log metrics`` estimate the monotonic offset from packets).
+
+Attachments and metadata: ``log.attach(name, bytes, media_type)`` (the σ table a run used, its config) and
+``log.metadata(name, {...})``.
+
 Crash safety: the writer calls ``flush()`` every ``flush_s`` (default 0.1 s), which closes the current
 chunk and writes it out, so a SIGKILLed process leaves a file readable up to the last flush (no fsync:
 a *power* loss can still lose what the page cache held). ``read_log`` streams records and stops at the
@@ -19,6 +28,8 @@ first broken one, reporting ``truncated``; ``recover`` rewrites such a file into
 from __future__ import annotations
 
 import json
+import os
+import socket
 import struct
 import threading
 import time
@@ -34,6 +45,12 @@ EVENTS_TOPIC = "/events"
 EVENT_SCHEMA = json.dumps({"type": "object", "properties": {"t_ns": {"type": "integer"},
                                                             "kind": {"type": "string"}},
                            "required": ["t_ns", "kind"]}).encode()
+
+# Field names older files used -> today's ROS 2-valid names (common.logschema declares the fields). The
+# reader renames them and keeps the old name as a numpy field title, so ``arr["F"]`` and ``arr["f"]`` both work
+# on old and new files alike.
+LEGACY_NAMES: dict[str, str] = {"F": "f", "F_h": "f_h", "F_env": "f_env"}
+_ALIAS_OF = {new: old for old, new in LEGACY_NAMES.items()}
 
 # ros2msg primitive -> (struct code, size == CDR alignment, numpy dtype)
 TYPES: dict[str, tuple[str, int, str]] = {
@@ -82,6 +99,7 @@ class Channel:
     schema_name: str
     fields: tuple[tuple[str, str], ...]
     struct: struct.Struct = field(repr=False, compare=False)
+    text: str = field(default="", repr=False, compare=False)  # ros2msg schema text (default: from fields)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -110,6 +128,12 @@ class McapLog:
         self._fh = open(self.path, "wb")  # noqa: SIM115 -- owned until close()
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp[compression])
         self._w.start(profile=profile, library=library)
+        # log_time = t_ns (monotonic) + this: the wall clock, measured once so log_time keeps t_ns's order
+        self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
+        self._w.add_metadata("clock", {"log_time": "wall clock, UTC ns since the epoch",
+                                       "t_ns": "monotonic clock of this host, ns",
+                                       "wall_minus_monotonic_ns": str(self.wall_offset_ns),
+                                       "host": socket.gethostname(), "pid": str(os.getpid())})
         self._w.flush()  # the header is on disk even if we die before the first tick
         self._q: deque = deque()
         self._qmax = int(queue_max)
@@ -127,21 +151,26 @@ class McapLog:
         self._events = self._register(EVENTS_TOPIC, "waveteleop.Event", (), json_channel=True)
 
     # -- producer side (control loop) -------------------------------------------------------------------
-    def channel(self, topic: str, schema_name: str, fields: list[tuple[str, str]] | tuple) -> Channel:
-        """Register a CDR channel of numeric ``fields`` [(name, ros2 type)]; same topic -> same channel."""
+    def channel(self, topic: str, schema_name: str, fields: list[tuple[str, str]] | tuple,
+                text: str | None = None) -> Channel:
+        """Register a CDR channel of numeric ``fields`` [(name, ros2 type)]; same topic -> same channel.
+        ``text``: the ros2msg schema text to store (e.g. with unit comments); default built from ``fields``."""
         fields = tuple((str(n), str(t)) for n, t in fields)
         old = self._channels.get(topic)
         if old is not None:
             if old.fields != fields:
                 raise ValueError(f"{topic}: already registered with other fields")
             return old
-        return self._register(topic, schema_name, fields)
+        return self._register(topic, schema_name, fields, text=text or "")
 
-    def _register(self, topic: str, schema_name: str, fields: tuple, json_channel: bool = False) -> Channel:
+    def _register(self, topic: str, schema_name: str, fields: tuple, json_channel: bool = False,
+                  text: str = "") -> Channel:
         if self._closed:
             raise RuntimeError("log is closed")
         fmt, _, _ = cdr_layout(list(fields)) if fields else ("<", [], 0)
-        ch = Channel(self._next_id, topic, schema_name, fields, struct.Struct(fmt))
+        if text and parse_ros2msg(text) != list(fields):
+            raise ValueError(f"{topic}: schema text does not match the fields")
+        ch = Channel(self._next_id, topic, schema_name, fields, struct.Struct(fmt), text)
         self._next_id += 1
         self._channels[topic] = ch
         self._q.append(("reg", ch, json_channel))  # never dropped
@@ -166,6 +195,10 @@ class McapLog:
     def metadata(self, name: str, data: dict[str, Any]) -> None:
         """Queue an MCAP metadata record (values stringified; e.g. the run's config)."""
         self._q.append(("meta", name, {str(k): str(v) for k, v in data.items()}))
+
+    def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
+        """Queue an MCAP attachment (e.g. the σ table JSON the run used, the effective config)."""
+        self._q.append(("att", name, media_type, bytes(data), time.time_ns()))
 
     @property
     def queued(self) -> int:
@@ -211,12 +244,16 @@ class McapLog:
                         sid = w.register_schema(ch.schema_name, "jsonschema", EVENT_SCHEMA)
                         ids[ch.id] = w.register_channel(ch.topic, "json", sid)
                     else:
-                        text = ros2msg_text(list(ch.fields)).encode()
+                        text = (ch.text or ros2msg_text(list(ch.fields))).encode()
                         sid = w.register_schema(ch.schema_name, "ros2msg", text)
                         ids[ch.id] = w.register_channel(ch.topic, "cdr", sid)
                     continue
                 if head == "meta":
                     w.add_metadata(item[1], item[2])
+                    continue
+                if head == "att":
+                    _, name, media, blob, t_wall = item
+                    w.add_attachment(create_time=t_wall, log_time=t_wall, name=name, media_type=media, data=blob)
                     continue
                 ch, t_ns, values = item
                 try:
@@ -225,7 +262,8 @@ class McapLog:
                         data = json.dumps({"t_ns": t_ns, "kind": kind, **extra}, default=str).encode()
                     else:
                         data = CDR_HEADER + ch.struct.pack(*values)
-                    w.add_message(ids[ch.id], log_time=int(t_ns), publish_time=int(t_ns), data=data)
+                    lt = int(t_ns) + self.wall_offset_ns
+                    w.add_message(ids[ch.id], log_time=lt, publish_time=lt, data=data)
                     self.written += 1
                 except Exception as e:  # noqa: BLE001 -- a bad record must not kill the logger
                     self.errors += 1
@@ -263,17 +301,37 @@ class LogData:
     truncated: bool
     error: str | None
     metadata: dict[str, dict[str, str]]
-    log_times: dict[str, np.ndarray]
+    log_times: dict[str, np.ndarray]  # wall clock ns (monotonic in files older than the wall-clock change)
     other: dict[str, int]  # topic -> count of messages in encodings we do not decode
+    attachments: list[dict] = field(default_factory=list)  # name, media_type, log_time, data (bytes)
+    encodings: dict[str, tuple[str, str]] = field(default_factory=dict)  # topic -> (message, schema encoding)
+    schema_texts: dict[str, str] = field(default_factory=dict)  # topic -> schema text
+    header: dict[str, str] = field(default_factory=dict)  # profile, library
+
+    @property
+    def wall_offset_ns(self) -> int | None:
+        """Wall minus monotonic clock of the writer (None: a file from before log_time was the wall clock)."""
+        v = self.metadata.get("clock", {}).get("wall_minus_monotonic_ns")
+        try:
+            return int(v) if v is not None else None
+        except ValueError:
+            return None
 
     def __getitem__(self, topic: str) -> np.ndarray:
         return self.channels[topic]
 
 
 def _dtype(fields: list[tuple[str, str]], size: int) -> np.dtype:
+    """Structured dtype over the CDR payload; legacy names renamed, the other spelling kept as a title."""
     _, offs, _ = cdr_layout(fields)
-    return np.dtype({"names": [n for n, _ in fields], "formats": [TYPES[t][2] for _, t in fields],
-                     "offsets": offs, "itemsize": size})
+    names = [LEGACY_NAMES.get(n, n) for n, _ in fields]
+    if len(set(names)) != len(names):  # a file with both spellings: keep it as written
+        names = [n for n, _ in fields]
+    titles = [_ALIAS_OF.get(n) for n in names]
+    if any(t in names for t in titles if t):
+        titles = [None] * len(names)
+    return np.dtype({"names": names, "formats": [TYPES[t][2] for _, t in fields],
+                     "offsets": offs, "itemsize": size, "titles": titles})
 
 
 def iter_records(path: str | Path):
@@ -292,8 +350,8 @@ def read_log(path: str | Path) -> LogData:
 
     Raises ``common.cli.UserError`` only if the file is missing or not MCAP at all.
     """
+    from mcap.records import Attachment, DataEnd, Footer, Header, Message, Metadata, Schema
     from mcap.records import Channel as RChannel
-    from mcap.records import DataEnd, Footer, Message, Metadata, Schema
 
     from common.cli import UserError
 
@@ -311,6 +369,8 @@ def read_log(path: str | Path) -> LogData:
     events: list[dict] = []
     meta: dict[str, dict[str, str]] = {}
     other: dict[str, int] = {}
+    attachments: list[dict] = []
+    header: dict[str, str] = {}
     error = None
     finished = False
     for rec in iter_records(p):
@@ -328,6 +388,7 @@ def read_log(path: str | Path) -> LogData:
             if ch.message_encoding == "json":
                 try:
                     events.append(json.loads(rec.data))
+                    times.setdefault(rec.channel_id, []).append(rec.log_time)
                 except ValueError:
                     other[ch.topic] = other.get(ch.topic, 0) + 1
             elif ch.message_encoding == "cdr" and rec.data[:4] == CDR_HEADER:
@@ -337,14 +398,25 @@ def read_log(path: str | Path) -> LogData:
                 other[ch.topic] = other.get(ch.topic, 0) + 1
         elif isinstance(rec, Metadata):
             meta[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, Attachment):
+            attachments.append({"name": rec.name, "media_type": rec.media_type, "log_time": rec.log_time,
+                                "data": bytes(rec.data)})
+        elif isinstance(rec, Header):
+            header = {"profile": rec.profile, "library": rec.library}
         elif isinstance(rec, (DataEnd, Footer)):
             finished = True
     out: dict[str, np.ndarray] = {}
     ltimes: dict[str, np.ndarray] = {}
     names: dict[str, str] = {}
+    encs: dict[str, tuple[str, str]] = {}
+    texts: dict[str, str] = {}
     for cid, ch in chans.items():
         sch = schemas.get(ch.schema_id)
         names[ch.topic] = sch.name if sch else ""
+        encs[ch.topic] = (ch.message_encoding, sch.encoding if sch else "")
+        texts[ch.topic] = sch.data.decode(errors="replace") if sch else ""
+        if ch.message_encoding == "json":
+            ltimes[ch.topic] = np.asarray(times.get(cid, []), dtype=np.int64)
         if ch.message_encoding != "cdr" or sch is None or sch.encoding != "ros2msg":
             continue
         fields = parse_ros2msg(sch.data.decode())
@@ -361,7 +433,7 @@ def read_log(path: str | Path) -> LogData:
     truncated = error is not None or not finished
     if truncated and error is None:
         error = "file ends before the MCAP footer (writer did not finish)"
-    return LogData(p, out, events, names, truncated, error, meta, ltimes, other)
+    return LogData(p, out, events, names, truncated, error, meta, ltimes, other, attachments, encs, texts, header)
 
 
 def recover(src: str | Path, dst: str | Path) -> tuple[int, str | None]:
@@ -369,8 +441,8 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, str | None]:
 
     Returns (messages copied, error that ended the source or None).
     """
+    from mcap.records import Attachment, Message, Metadata, Schema
     from mcap.records import Channel as RChannel
-    from mcap.records import Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
 
     n, err = 0, None
@@ -394,5 +466,8 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, str | None]:
                 n += 1
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, Attachment):
+                w.add_attachment(create_time=rec.create_time, log_time=rec.log_time, name=rec.name,
+                                 media_type=rec.media_type, data=rec.data)
         w.finish()
     return n, err

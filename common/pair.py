@@ -102,9 +102,8 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
     base = teleop_cmd()
     # the daemons' own limit is only a backstop: the run is ended by SIGTERM below
     limit = f"{duration + startup_timeout + 30:g}"
-    m_args = ["master", "--table", str(table), "--key-file", str(key), "--log", str(mlog), "--duration", limit,
-              *(extra_master or [])]
-    s_args = ["slave", "--key-file", str(key), "--log", str(slog), "--duration", limit, *(extra_slave or [])]
+    m_args = ["master", "--table", str(table), "--key-file", str(key), "--log", str(mlog), "--duration", limit]
+    s_args = ["slave", "--key-file", str(key), "--log", str(slog), "--duration", limit]
     res = PairResult(mode, out, mlog, slog)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
@@ -135,8 +134,8 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
                 em, es = before_start(lab)
                 m_args += list(em)
                 s_args += list(es)
-            s_cmd = ["ip", "netns", "exec", lab.b.ns, *base, *s_args]
-            m_cmd = ["ip", "netns", "exec", lab.a.ns, *base, *m_args]
+            s_cmd = ["ip", "netns", "exec", lab.b.ns, *base, *s_args, *(extra_slave or [])]
+            m_cmd = ["ip", "netns", "exec", lab.a.ns, *base, *m_args, *(extra_master or [])]
         else:
             port = 17000 + secrets.randbelow(20000)
             if emulate is not None:
@@ -148,7 +147,8 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
             s_args += ["--listen", f"udp/127.0.0.1:{port}", "--echo-bind", "", "--emulate-delay", emu]
             m_args += ["--connect", f"udp/127.0.0.1:{port}", "--listen", f"udp/127.0.0.1:{port + 1}",
                        "--probe", "inband", "--emulate-delay", emu]
-            s_cmd, m_cmd = [*base, *s_args], [*base, *m_args]
+            # the caller's arguments come last, so they override the mode's defaults (e.g. --probe udp)
+            s_cmd, m_cmd = [*base, *s_args, *(extra_slave or [])], [*base, *m_args, *(extra_master or [])]
         slave = subprocess.Popen(s_cmd, env=env, stderr=subprocess.PIPE, text=True)
         master = subprocess.Popen(m_cmd, env=env, stderr=subprocess.PIPE, text=True)
         ctx.master, ctx.slave = master, slave

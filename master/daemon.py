@@ -27,6 +27,7 @@ from common.daemon import (
     Loop,
     RunConfig,
     add_common_arguments,
+    attach_run_files,
     default_log_path,
     emulator,
     load_daemon_config,
@@ -174,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
 
     log = McapLog(log_path, profile="waveteleop-master")
     log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
+    attach_run_files(log, "master", cfg, table=cfg.table)
     delay_ch = logschema.open_channels(log, ["/master/delay", "/probe/rtt"])
     last_inband = [None]
     inband_every = max(1, int(cfg.control.rate_hz / cfg.probe.rate_hz))

@@ -363,7 +363,7 @@ def log_energy(master_state: np.ndarray, slave_state: np.ndarray, dt: float = 0.
     es_on_m = np.interp(tm, ts, es, left=0.0)
     E = em - es_on_m
     thru = float(np.sum(np.abs(pm)) * dt + np.sum(np.abs(ps)) * dt)
-    f_h = float(np.max(np.abs(m["F_h"]))) if "F_h" in (m.dtype.names or ()) else 0.0
+    f_h = float(np.max(np.abs(m["F_h"]))) if "F_h" in (m.dtype.fields or ()) else 0.0  # fields: also f_h logs
     fmax = float(max(np.max(np.abs(m["F"])), np.max(np.abs(s["F"]))))
     finite = bool(np.all(np.isfinite(m["F"])) and np.all(np.isfinite(s["F"])))
     return {"energy_generated": float(max(0.0, -E.min())), "energy_min": float(E.min()), "energy_through": thru,

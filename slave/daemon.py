@@ -23,6 +23,7 @@ from common.daemon import (
     Loop,
     RunConfig,
     add_common_arguments,
+    attach_run_files,
     default_log_path,
     emulator,
     load_daemon_config,
@@ -93,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
     log = McapLog(log_path, profile="waveteleop-slave")
     log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
+    attach_run_files(log, "slave", cfg, table=None)
     try:
         with ZenohTransport(cfg.transport, "slave") as tr:
             res = Loop("slave", core, tr, log, cfg.run, cfg.control.rate_hz, emu).run()

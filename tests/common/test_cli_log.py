@@ -39,13 +39,13 @@ def make_logs(tmp_path):
             F_m = f_slave(k) + (0.25 if i % 100 == 0 else 0.0) if k >= 0 else 0.0
             ml.write(mch["/master/state"], tm, logschema.row(
                 "/master/state", t_ns=tm, seq=i, peer_seq=max(k, 0),
-                peer_send_ns=(77 * MS + k * MS) if k >= 0 else 0, x=0.001 * i, xdot=xd_master(i), F=F_m,
+                peer_send_ns=(77 * MS + k * MS) if k >= 0 else 0, x=0.001 * i, xdot=xd_master(i), f=F_m,
                 sigma=1.0 if i > N // 2 else 0.5, has_peer=int(k >= 0)))
             j = i - D_M2S
             xd_s = xd_master(j) - (0.5 if i == 1500 else 0.0) if j >= 0 else 0.0
             sl.write(sch["/slave/state"], ts, logschema.row(
                 "/slave/state", t_ns=ts, seq=i, peer_seq=max(j, 0),
-                peer_send_ns=(5_000 * MS + j * MS) if j >= 0 else 0, xdot=xd_s, F=f_slave(i),
+                peer_send_ns=(5_000 * MS + j * MS) if j >= 0 else 0, xdot=xd_s, f=f_slave(i),
                 has_peer=int(j >= 0)))
             if i % 100 == 99:
                 ml.write(mch["/loop/timing"], tm, (tm, i + 1, 2, 12.0, 80.0, 300.0, 15.0, 0))
@@ -77,7 +77,7 @@ def test_metrics_wrong_alignment_would_be_caught(tmp_path):
     """Aligning by tick index (ignoring the seqs) gives a much larger error: the metric really uses them."""
     mp, sp = make_logs(tmp_path)
     m, s = read_log(mp)["/master/state"], read_log(sp)["/slave/state"]
-    naive = np.max(np.abs(m["F"][D_S2M:] - s["F"][D_S2M:]))
+    naive = np.max(np.abs(m["f"][D_S2M:] - s["F"][D_S2M:]))  # "F": the legacy spelling still reads
     assert naive > 0.3  # sin drifts over 12 ticks; the seq-aligned error is 0.25
 
 
@@ -92,9 +92,29 @@ def test_summary_json_and_text(tmp_path, capsys):
     assert s["loop"]["ticks"] == 2000 and s["loop"]["overruns"] == 2 and s["loop"]["worst_p99_us"] == 80.0
     assert s["drops"]["bad_tag"] == 3 and s["drops"]["stale"] == 1 and s["net"]["rx_ok"] == 1989
     assert s["channels"]["/events"]["kinds"] == {"start": 1, "sigma_change": 1}
-    assert main(["log", "summary", str(mp)]) == 0
+    assert s["start"].endswith("Z") and s["start"][:2] == "20" and s["messages"] == N + 3 * (N // 100) + 2
+    assert s["compression"] == {"zstd": s["chunks"]} and s["size_bytes"] == mp.stat().st_size
+    assert s["channels"]["/master/state"]["serialization"] == "cdr"
+    assert main(["log", "info", str(mp)]) == 0
     out = capsys.readouterr().out
-    assert "/master/state" in out and "bad_tag=3" in out and "TRUNCATED" not in out
+    for want in ("/master/state", "bad_tag=3", "Bag size:", "Storage id:", "mcap", "Start:", "Messages:",
+                 "Compression:", "zstd", "Type: waveteleop/msg/MasterState", "1000.0 Hz"):
+        assert want in out, want
+    assert "TRUNCATED" not in out
+
+
+def test_info_of_a_directory(tmp_path, capsys):
+    mp, sp = make_logs(tmp_path)
+    assert main(["log", "info", str(tmp_path), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert [f["file"] for f in s["files"]] == [str(mp), str(sp)]
+    assert s["total"]["files"] == 2 and s["total"]["messages"] == sum(f["messages"] for f in s["files"])
+    assert main(["log", "info", str(tmp_path)]) == 0
+    assert "2 files" in capsys.readouterr().out
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["log", "info", str(empty)]) == 2
+    assert "no .mcap files" in capsys.readouterr().err
 
 
 def test_summary_of_a_cut_file_reports_truncation(tmp_path, capsys):
@@ -130,6 +150,13 @@ def test_export_and_plot(tmp_path, capsys):
     png = tmp_path / "p.png"
     assert main(["log", "plot", str(mp), "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    both = tmp_path / "both.png"
+    assert main(["log", "plot", str(mp), str(sp), "--out", str(both)]) == 0
+    assert both.stat().st_size > 10_000
+    # bad outputs are one-line errors
+    assert main(["log", "plot", str(mp), "--out", str(tmp_path / "x.txt")]) == 2
+    assert main(["log", "export", str(mp), "--csv", str(png)]) == 2  # an existing file, not a directory
+    assert "not a directory" in capsys.readouterr().err
 
 
 def test_metrics_cli_and_errors(tmp_path, capsys):
@@ -137,8 +164,18 @@ def test_metrics_cli_and_errors(tmp_path, capsys):
     assert main(["log", "metrics", str(mp), str(sp), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["F_err"] == pytest.approx(0.25)
+    # clocks: slave - master = 77 ms - 5000 ms; the stamps give it to within half the 7 vs 12 ms asymmetry
+    c = r["clock"]
+    assert c["valid"] and c["slave_minus_master_ms"] == pytest.approx(-4923 - (D_S2M - D_M2S) / 2)
+    assert c["uncertainty_ms"] == pytest.approx((D_S2M + D_M2S) / 2)
+    assert abs(c["slave_minus_master_ms"] - (-4923)) <= c["uncertainty_ms"]
+    ow = c["one_way_ms"]
+    assert ow["master_to_slave"]["p50"] + ow["slave_to_master"]["p50"] == pytest.approx(D_S2M + D_M2S)
+    # both logs were opened on this machine, so the wall clocks agree and differ only by the fake offset
+    assert c["wall_clock_difference_ms"] == pytest.approx(c["slave_minus_master_ms"], abs=50)
     assert main(["log", "metrics", str(mp), str(sp)]) == 0
-    assert "eq. 6" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "eq. 6" in out and "slave monotonic - master monotonic = -4925.500 ms" in out
     assert main(["log", "metrics", str(sp), str(mp)]) == 2  # swapped: no /master/state in the first
     assert "no /master/state" in capsys.readouterr().err
     assert main(["log", "summary", str(tmp_path / "nope.mcap")]) == 2

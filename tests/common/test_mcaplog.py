@@ -58,7 +58,9 @@ def test_round_trip_bytes_events_metadata(tmp_path):
         assert chan.message_encoding == "cdr"
         # CDR_LE header, then u64 at 0, u8 at 8, 7 pad bytes, f64 at 16
         assert m.data == b"\x00\x01\x00\x00" + struct.pack("<QB7xd", 10_003, 1, 0.75)
-        assert m.log_time == 10_003
+        # log_time is the wall clock: the monotonic t_ns plus the offset measured when the log opened
+        assert m.log_time == 10_003 + log.wall_offset_ns and m.log_time > 1_600_000_000 * 10**9
+        assert abs((time.time_ns() - time.monotonic_ns()) - log.wall_offset_ns) < 10**9
     d = read_log(p)
     assert not d.truncated and d.error is None
     t = d["/t"]
@@ -66,6 +68,27 @@ def test_round_trip_bytes_events_metadata(tmp_path):
     assert d.events == [{"t_ns": 10_500, "kind": "sigma_change", "old": 0.0, "new": 1.5,
                          "reason": "forecast"}]
     assert d.metadata["config"] == {"rate_hz": "1000"}
+    assert d.wall_offset_ns == log.wall_offset_ns and d.metadata["clock"]["t_ns"].startswith("monotonic")
+    assert d.log_times["/t"][3] - d["/t"]["t_ns"][3] == log.wall_offset_ns
+
+
+def test_attachments_and_legacy_field_names(tmp_path):
+    p = tmp_path / "b.mcap"
+    with McapLog(p) as log:
+        log.attach("sigma_table.json", b'{"x": 1}', "application/json")
+        old = log.channel("/old", "t/msg/Old", [("t_ns", "uint64"), ("F", "float64"), ("F_h", "float64")])
+        log.write(old, 1, (1, 2.5, -1.0))
+    with open(p, "rb") as f:  # the mcap library sees the attachment too
+        atts = list(make_reader(f).iter_attachments())
+    assert [(a.name, a.media_type, a.data) for a in atts] == [("sigma_table.json", "application/json", b'{"x": 1}')]
+    d = read_log(p)
+    assert d.attachments[0]["data"] == b'{"x": 1}'
+    arr = d["/old"]
+    assert arr.dtype.names == ("t_ns", "f", "f_h")  # an old file reads with today's names ...
+    assert arr["f"][0] == arr["F"][0] == 2.5 and arr["F_h"][0] == -1.0  # ... and the old ones still work
+    out = tmp_path / "r.mcap"
+    recover(p, out)
+    assert read_log(out).attachments[0]["name"] == "sigma_table.json"
 
 
 def test_full_queue_drops_are_counted_and_bad_rows_counted(tmp_path):

@@ -1,0 +1,75 @@
+"""The peer's monotonic clock relative to ours, from the stamps the packets already carry (pure, sans-I/O).
+
+Every packet echoes the newest packet its sender had accepted: ``echo_send_ns`` (t1, our stamp, sent back
+unchanged), ``echo_dwell_ns`` (how long it sat at the peer) and the packet's own ``send_ns`` (t3, the peer's
+clock). With t4 our receive time, the NTP on-wire estimate (RFC 5905 section 8) is
+
+    rtt    = (t4 - t1) - dwell
+    offset = ((t3 - dwell - t1) + (t3 - t4)) / 2      # peer clock minus ours
+
+exact when both directions take equally long; otherwise wrong by half the asymmetry, which is at most half
+the RTT. Queueing only lengthens a sample's RTT, so the sample with the smallest RTT in a sliding window of
+``window`` samples is the one trusted (as NTP's clock filter does); ``uncertainty_ns`` is half its RTT.
+
+    cs = ClockSync(); cs.update(p.echo_send_ns, p.send_ns, p.echo_dwell_ns, now_ns)
+    if cs.valid: peer_time_in_our_clock = cs.to_local(p.send_ns)
+
+No clock is read here: the caller passes every time.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+
+class ClockSync:
+    """Sliding-window minimum-RTT estimate of ``offset_ns`` = peer monotonic clock minus ours."""
+
+    def __init__(self, window: int = 64):
+        if window < 1:
+            raise ValueError("window must be >= 1")
+        self.window = int(window)
+        self._samples: deque[tuple[int, int]] = deque()  # (rtt_ns, offset_ns) in arrival order
+        self._best: tuple[int, int] | None = None
+        self.samples = 0  # accepted samples, total
+        self.rejected = 0  # samples with a negative RTT (impossible stamps)
+
+    def update(self, t1_ns: int, t3_peer_ns: int, dwell_ns: int, t4_ns: int) -> bool:
+        """Add one echo sample; False (and nothing changes) if its stamps are impossible."""
+        rtt = (t4_ns - t1_ns) - dwell_ns
+        if t1_ns <= 0 or dwell_ns < 0 or rtt < 0:
+            self.rejected += 1
+            return False
+        offset = ((t3_peer_ns - dwell_ns - t1_ns) + (t3_peer_ns - t4_ns)) // 2
+        self._samples.append((rtt, offset))
+        if len(self._samples) > self.window:
+            old = self._samples.popleft()
+            if old == self._best:
+                self._best = min(self._samples, key=lambda s: s[0])
+        if self._best is None or rtt <= self._best[0]:
+            self._best = (rtt, offset)
+        self.samples += 1
+        return True
+
+    @property
+    def valid(self) -> bool:
+        return self._best is not None
+
+    @property
+    def offset_ns(self) -> int:
+        """Peer monotonic clock minus ours (0 until ``valid``)."""
+        return self._best[1] if self._best is not None else 0
+
+    @property
+    def rtt_ns(self) -> int:
+        """RTT of the sample the offset comes from (0 until ``valid``)."""
+        return self._best[0] if self._best is not None else 0
+
+    @property
+    def uncertainty_ns(self) -> int:
+        """Half that RTT: the offset is within this of the truth whatever the path asymmetry."""
+        return self.rtt_ns // 2
+
+    def to_local(self, peer_ns: int) -> int:
+        """A stamp of the peer's clock expressed on ours."""
+        return peer_ns - self.offset_ns
