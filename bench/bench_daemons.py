@@ -25,7 +25,7 @@ def main() -> int:
     floor = bare_spin()
     root = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory() as d:
-        res = run_pair(Path(d) / "run", root / "docs" / "table-default.json", DURATION, delay_ms=20,
+        res = run_pair(Path(d) / "run", root / "master" / "table_default.json", DURATION, delay_ms=20,
                        step_to_ms=None, jitter_frac=0.1)
         if res.returncodes != {"master": 0, "slave": 0}:
             print(f"daemon pair failed: {res.returncodes}")

@@ -158,6 +158,23 @@ def _bug(prefix: str, e: BaseException) -> int:
     return 70
 
 
+def check_output(path, what: str = "output") -> None:
+    """Refuse, before any long work, an output path that cannot be written: its directory missing or not
+    writable, or the path a directory. (Why: `teleop table` used to sweep for minutes, then die.)"""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_dir():
+        raise UserError(f"{what} {p}: is a directory")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise UserError(f"{what} {p}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise UserError(f"{what} {p}: not writable")
+    if str(parent.resolve()).startswith(("/proc", "/sys")):
+        raise UserError(f"{what} {p}: not a place for files")
+
+
 class UserError(Exception):
     """Bad input a user can fix (config, file, flag). Printed without a traceback; exit code 2."""
 

@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.cli import UserError
+from common.cli import UserError, check_output
 from common.progress import Progress
 from common.units import duration_arg, loss_arg, nonneg
+from master import DEFAULT_TABLE
 from master.experiment import (
     CONDITIONS,
     ExperimentParams,
@@ -70,7 +71,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--offline", action="store_true", help="the simulator only (no daemons)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--out", default="experiment-out", help="directory for results.md/json, the PNG and logs")
-    p.add_argument("--table", default=str(ROOT / "docs" / "table-default.json"), help="sigma table JSON")
+    p.add_argument("--table", default=str(DEFAULT_TABLE),
+                   help="sigma table JSON (default: the table shipped with the package, master/table_default.json)")
     p.add_argument("--step", default="auto",
                    help="replay step per trace sample, e.g. 250ms (default auto: the trace's interval "
                         "up to 1.5 s, else 250 ms, i.e. RIPE compressed 960x)")
@@ -104,6 +106,8 @@ def _step(args) -> float | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot and not args.no_plot:
+        check_output(args.plot, "--plot")
     if not (0 <= args.loss < 1):
         raise UserError("--loss must be in [0, 1)")
     if not (1 <= args.repeat <= 20):

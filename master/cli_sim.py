@@ -7,7 +7,7 @@ import json
 from dataclasses import replace
 
 from common.channel import ChannelSpec, DelayModel
-from common.cli import UserError
+from common.cli import UserError, check_output
 from common.config import load_config
 from common.sim import Scenario, default_scenario, simulate
 from common.trace import TraceError
@@ -86,6 +86,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot:
+        check_output(args.plot, "--plot")
     sc = scenario_from_args(args)
     res, batch = simulate(sc, record=bool(args.plot))
     out = res.as_dict()

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 
 from common.channel import ChannelSpec, DelayModel
+from common.cli import check_output
 from common.progress import Progress
 from common.sim import simulate_many
 from common.units import duration_list_arg, nonneg
@@ -33,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.out, "--out")
+    if args.plot:
+        check_output(args.plot, "--plot")
     base = scenario_from_args(args)
     loss = base.m2s.loss
     scs = [replace(base, b=b, sigma=args.sigma, seed=base.seed + k, s2m=None,

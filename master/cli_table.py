@@ -10,7 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from common.cli import UserError
+from common.cli import UserError, check_output
 from common.progress import Progress
 from common.units import duration_list_arg, nonneg
 from master.cli_sim import add_scenario_args, scenario_from_args
@@ -51,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.out, "--out")
+    if args.plot:
+        check_output(args.plot, "--plot")
     base = scenario_from_args(args)
     kw = {}
     for name in ("jitter", "seeds", "objective", "weight", "tie"):

@@ -16,7 +16,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from common import logschema
@@ -121,7 +121,8 @@ class ProbeThread:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, "master")
-    p.add_argument("--table", help="sigma table JSON from `teleop table`")
+    p.add_argument("--table", help="sigma table JSON from `teleop table`, or `default`: the table shipped with the "
+                   "package (built for the default scenario)")
     p.add_argument("--sigma-fixed", type=float, help="use this sigma instead of the table")
     p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
     p.add_argument("--probe-target", help="slave host for udp/icmp probes")
@@ -129,9 +130,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> MasterConfig:
-    return load_daemon_config(MasterConfig, args, {
+    cfg = load_daemon_config(MasterConfig, args, {
         "table": args.table, "scheduler.fixed": args.sigma_fixed, "probe.kind": args.probe,
         "probe.target": args.probe_target, "probe.predictor": args.predictor})
+    if cfg.table is not None and str(cfg.table) == "default":  # the table shipped with the package
+        from master import DEFAULT_TABLE
+
+        cfg = replace(cfg, table=DEFAULT_TABLE)
+    return cfg
 
 
 def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:

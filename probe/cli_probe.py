@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from common.cli import UserError
+from common.cli import UserError, check_output
 from common.progress import Progress
 from common.units import duration_arg, nonneg, port_arg
 from probe.prober import ProberError, Sample
@@ -72,6 +73,8 @@ def write_canonical(path: Path, samples: list[Sample]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out:
+        check_output(args.out, "--out")
     if not 1 <= args.rate <= 1000:
         raise UserError("--rate must be between 1 and 1000 Hz")
     if args.count < 1:
@@ -114,4 +117,20 @@ def run(args: argparse.Namespace) -> int:
               f"{f(summary['max'])} ms")
         if "offset_ms" in summary:
             print(f"clock offset (server - client) {summary['offset_ms']:.3f} ms")
+    if summary["received"] == 0:  # like ping: no answer at all is a failure (exit 1), with what to check
+        print(f"teleop probe: error: {no_answer_hint(args, prober)}", file=sys.stderr)
+        return 1
     return 0
+
+
+def no_answer_hint(args: argparse.Namespace, prober) -> str:
+    if args.icmp:
+        return (f"no ICMP echo reply from {args.target}: the host is down, unreachable or filters ICMP "
+                "(try --udp against the slave's echo responder)")
+    addr = getattr(prober, "target", None)
+    where = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else args.target
+    stats = prober.stats.as_dict()
+    extra = f"; {stats['malformed']} malformed replies (a key mismatch?)" if stats.get("malformed") else ""
+    return (f"no UDP echo reply from {where}: check that the slave (echo.bind, default 0.0.0.0:7450) or "
+            f"`teleop echo-server` runs there, that UDP port {where.rsplit(':', 1)[-1]} is open on its host, and "
+            f"that --key-file matches the responder's key (a keyed responder drops untagged probes){extra}")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.cli import UserError
+from common.cli import UserError, check_output
 from common.trace import TraceError, write_trace
 from common.units import duration_arg, nonneg
 from probe.synthetic import KINDS, synthetic_trace
@@ -26,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.out, "--out")
     try:
         tr = synthetic_trace(args.kind, args.duration, args.interval, args.seed)
         write_trace(args.out, tr)

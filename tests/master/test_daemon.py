@@ -53,7 +53,7 @@ def test_missing_key_is_refused(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_loopback_pair_runs_and_logs(tmp_path):
-    table = ROOT / "docs/table-default.json"
+    table = ROOT / "master/table_default.json"
     res = run_pair(tmp_path / "run", table, 4.0, delay_ms=30, step_to_ms=None, mode="local")
     assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
     m, s = read_log(res.master_log), read_log(res.slave_log)

@@ -29,7 +29,7 @@ from master.table import SigmaTable
 from tests.shared_data import rtt_data as rtt_dir
 
 ROOT = Path(__file__).resolve().parents[2]
-TABLE = ROOT / "docs" / "table-default.json"
+TABLE = ROOT / "master" / "table_default.json"
 M_KEYS = {"F_err", "xdot_err", "F_rms", "xdot_rms", "unstable", "energy_generated"}
 
 
