@@ -34,7 +34,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "netem": ("probe.cli_netem", "inject delay/jitter/loss on an interface (netem or NFQUEUE)"),
     "master": ("master.daemon", "run the master (operator side) daemon"),
     "slave": ("slave.daemon", "run the slave (robot side) daemon"),
-    "log": ("common.cli_log", "inspect MCAP logs: summary, export, plot, metrics"),
+    "log": ("common.cli_log", "inspect MCAP logs: info, export, plot, metrics"),
+    "certs": ("common.cli_certs", "make a CA and per-host TLS certificates (v3, subjectAltName) for mutual TLS"),
     "demo": ("common.cli_demo", "run master + slave locally with a changing delay"),
     "experiment": ("master.cli_experiment", "compare sigma policies on real delay traces"),
 }

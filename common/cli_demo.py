@@ -32,13 +32,50 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
+def injector_possible() -> tuple[bool, str]:
+    """Can this machine inject delay on a veth (netem in the kernel, or NFQUEUE + the netfilterqueue package)?"""
+    import importlib.util
+    import os
+    import platform
+
+    if importlib.util.find_spec("netfilterqueue") is not None:
+        return True, ""
+    rel = platform.release()
+    if os.path.isdir("/sys/module/sch_netem") or any(
+            os.path.exists(f"/lib/modules/{rel}/kernel/net/sched/sch_netem.ko{ext}") for ext in ("", ".xz", ".zst")):
+        return True, ""
+    return False, ("this kernel has no sch_netem and the netfilterqueue package is missing (as root, `make demo` "
+                   "installs it: deploy/apt-packages.sh install, then pip install '.[netem]')")
+
+
+def choose_mode(requested: str) -> tuple[str, str]:
+    """(mode, why local) for --mode auto|netns|local."""
+    from common.pair import netns_possible
+
+    if requested == "local":
+        return "local", "asked for"
+    ok, why = netns_possible()
+    if ok:
+        ok, why = injector_possible()
+    if requested == "netns":
+        if not ok:
+            raise UserError(f"--mode netns: {why}")
+        return "netns", ""
+    return ("netns", "") if ok else ("local", why)
+
+
 def run(args: argparse.Namespace) -> int:
+    import sys
+
     from common.cli_log import format_metrics, format_summary, metrics, plot, summarize
     from common.mcaplog import read_log
     from common.pair import run_pair
 
     out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
+    mode, why = choose_mode(args.mode)
+    if mode == "local" and args.mode == "auto":
+        print(f"demo: local mode (loopback, delay emulated in-process): {why}", file=sys.stderr, flush=True)
     if args.table:
         table = Path(args.table)
     else:
@@ -54,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"sigma table ({len(spec.delays_s)} delays x {len(spec.sigmas)} sigmas x {spec.seeds} seeds) "
                   f"built in {time.monotonic() - t0:.1f} s: sigma-path {list(tab.sigma_path)}")
-    res = run_pair(out, table, args.duration, delay_ms=args.delay, step_to_ms=args.step_to, mode=args.mode)
+    res = run_pair(out, table, args.duration, delay_ms=args.delay, step_to_ms=args.step_to, mode=mode)
     if res.returncodes.get("master") or res.returncodes.get("slave"):
         raise UserError(f"a daemon failed: {res.returncodes}\n{res.stderr.get('master', '')[-2000:]}\n"
                         f"{res.stderr.get('slave', '')[-2000:]}")
