@@ -140,6 +140,29 @@ def _realtime_thread(thread, priority: int) -> str:
     return f"SCHED_FIFO {priority}"
 
 
+class Reporter:
+    """What a daemon tells its supervisor on stderr: one human-readable line per happening (journald shows
+    them; under systemd with the syslog priority prefix ``<N>``), or with ``--json`` one JSON object per line
+    (``{"event": "link_up", ...}``, and the final ``{"role": ...}`` summary) for programs such as common.pair.
+    Also the sd_notify(3) readiness and status (``Type=notify`` units)."""
+
+    def __init__(self, role: str, as_json: bool = False):
+        self.role, self.as_json = role, as_json
+        self.journal = bool(os.environ.get("JOURNAL_STREAM"))
+
+    def say(self, event: str, text: str, level: int = 6, **data) -> None:
+        if self.as_json:
+            line = json.dumps({"event": event, "role": self.role, **data}, default=str)
+        else:
+            line = (f"<{level}>" if self.journal else "") + f"{self.role}: {text}"
+        print(line, file=sys.stderr, flush=True)
+
+    def status(self, text: str, ready: bool = False) -> None:
+        from common.sdnotify import notify
+
+        notify(("READY=1\n" if ready else "") + f"STATUS={text}")
+
+
 class Loop:
     """Run ``core`` at ``rate_hz`` until the duration, a signal, or ``stop()``.
 
@@ -149,8 +172,9 @@ class Loop:
     """
 
     def __init__(self, role: str, core, transport, log: McapLog, run: RunConfig, rate_hz: float,
-                 emu: DelayLine | None = None, before_tick=None):
+                 emu: DelayLine | None = None, before_tick=None, reporter: Reporter | None = None):
         self.role, self.core, self.transport, self.log, self.run_cfg = role, core, transport, log, run
+        self.say = reporter or Reporter(role)
         self.emu = emu
         self.before_tick = before_tick
         self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000, max_catch_up=run.max_catch_up)
@@ -176,6 +200,9 @@ class Loop:
                               {self.run_cfg.cpu} if self.run_cfg.cpu is not None else None)
         if rt.get("policy") == "SCHED_FIFO":
             rt["logger"] = _realtime_thread(getattr(self.log, "_thread", None), max(1, rt["priority"] - 10))
+        elif self.run_cfg.realtime:  # asked for and not granted: say so now, not only in the final summary
+            self.say.say("realtime_refused", f"SCHED_FIFO refused ({rt.get('error', 'no permission')}): running "
+                         "SCHED_OTHER; give the process CAP_SYS_NICE or run it as root", level=4, realtime=rt)
         # The logger and prober threads share the GIL with this loop. With the default 5 ms switch interval
         # a woken loop can wait up to 5 ms for a thread that holds the GIL: measured 600+ missed ticks in
         # 6 s with SCHED_FIFO. 100 us bounds that wait below the spin margin.
@@ -187,6 +214,9 @@ class Loop:
         # stop on the clock, not on a tick count, so missed deadlines show up as missing ticks
         end_ns = None if self.run_cfg.duration_s is None else time.monotonic_ns() + int(self.run_cfg.duration_s * 1e9)
         log.event(time.monotonic_ns(), "start", role=self.role, realtime=rt, pid=os.getpid())
+        self.say.say("start", f"running at {1e9 / self.ticker.period_ns:g} Hz, logging to {getattr(log, 'path', '?')}"
+                     + (f", {rt['policy']}" if rt else ""), log=str(getattr(log, "path", "")))
+        self.say.status(f"{self.role}: waiting for the peer", ready=True)
         now = time.monotonic_ns()
         try:
             for k, now in self.ticker.ticks():
@@ -196,6 +226,9 @@ class Loop:
                 # tick are taken, else the reset throws them away (and the resume goes unlogged)
                 for ev in tr.poll_liveliness(now):
                     log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
+                    self.say.say("peer_alive" if ev.alive else "peer_gone",
+                                 "peer session appeared" if ev.alive else "peer session gone", key=ev.key,
+                                 level=6 if ev.alive else 4)
                     if not ev.alive:
                         self.peer_seen_gone = True
                     elif self.peer_seen_gone:
@@ -217,10 +250,18 @@ class Loop:
                 for kind, fields in out.events:
                     log.event(now, kind, **fields)
                     if kind == "resume" and not self.announced:
-                        # one machine-readable line for supervisors (and common.pair) that teleoperation is up
-                        print(json.dumps({"event": "link_up", "role": self.role, "t_ns": now}), file=sys.stderr,
-                              flush=True)
+                        # one line for supervisors (and common.pair, with --json) that teleoperation is up
+                        self.say.say("link_up", "link up: teleoperating", t_ns=now)
+                        self.say.status(f"{self.role}: teleoperating")
                         self.announced = True
+                    elif kind == "resume":
+                        self.say.say("resume", "peer packets again: resumed", t_ns=now)
+                        self.say.status(f"{self.role}: teleoperating")
+                    elif kind == "safe":
+                        self.say.say("safe", f"safe state: no valid packet for {self.core.rx.timeout_ns / 1e6:g} ms"
+                                     if hasattr(self.core, "rx") and hasattr(self.core.rx, "timeout_ns")
+                                     else "safe state: no valid packet", level=4, t_ns=now)
+                        self.say.status(f"{self.role}: safe state (no valid packet)")
                 if k % every == every - 1:
                     self._stats(now)
             if self.reason == "running":
@@ -238,6 +279,13 @@ class Loop:
                         "cpu_fraction": (cpu.user + cpu.system) / max(st["elapsed_s"], 1e-9)}
             log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=core.link.counters.as_dict(),
                       cpu=self.cpu)
+            from common.sdnotify import notify
+
+            notify("STOPPING=1")
+            if not self.say.as_json:
+                late = 100 * st.get("late", 0) / max(st.get("ticks", 0), 1)
+                self.say.say("stop", f"stopped ({self.reason}): {st.get('ticks', 0)} ticks, {late:.2f} % a period "
+                             f"late, p99 {st.get('p99_us', 0):.0f} us, {self.cpu['cpu_fraction']:.0%} of a core")
             for s, h in old.items():
                 signal.signal(s, h)
             sys.setswitchinterval(old_switch)
@@ -274,6 +322,8 @@ def add_common_arguments(p, role: str) -> None:
     p.add_argument("--spin-us", type=lambda t: int(round(duration_arg("us", unit="us")(t))),
                    help="busy-wait this long before each tick, e.g. 250us (default 250us)")
     p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
+    p.add_argument("--json", action="store_true",
+                   help="status lines on stderr as JSON objects (link_up, safe, ..., the final summary)")
 
 
 def load_daemon_config(cls, args, overrides: dict):

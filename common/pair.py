@@ -102,8 +102,10 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
     base = teleop_cmd()
     # the daemons' own limit is only a backstop: the run is ended by SIGTERM below
     limit = f"{duration + startup_timeout + 30:g}"
-    m_args = ["master", "--table", str(table), "--key-file", str(key), "--log", str(mlog), "--duration", limit]
-    s_args = ["slave", "--key-file", str(key), "--log", str(slog), "--duration", limit]
+    # --json: the status lines are JSON objects (link_up is read below; tests read the final summary)
+    m_args = ["master", "--json", "--table", str(table), "--key-file", str(key), "--log", str(mlog),
+              "--duration", limit]
+    s_args = ["slave", "--json", "--key-file", str(key), "--log", str(slog), "--duration", limit]
     res = PairResult(mode, out, mlog, slog)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")

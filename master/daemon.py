@@ -25,6 +25,7 @@ from common.config import to_dict
 from common.daemon import (
     LinkConfig,
     Loop,
+    Reporter,
     RunConfig,
     add_common_arguments,
     attach_run_files,
@@ -210,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
         with ZenohTransport(cfg.transport, "master") as tr:
             if prober is not None:
                 prober.start()
-            loop = Loop("master", core, tr, log, cfg.run, cfg.control.rate_hz, emu, before_tick)
+            loop = Loop("master", core, tr, log, cfg.run, cfg.control.rate_hz, emu, before_tick,
+                        Reporter("master", args.json))
             res = loop.run()
     except UserError:
         raise
@@ -218,5 +220,6 @@ def run(args: argparse.Namespace) -> int:
         if prober is not None:
             prober.close()
         log.close()
-    print(json.dumps({"role": "master", "log": str(log_path), **res}), file=sys.stderr)
+    if args.json:
+        print(json.dumps({"role": "master", "log": str(log_path), **res}), file=sys.stderr)
     return 0

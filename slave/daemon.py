@@ -21,6 +21,7 @@ from common.config import to_dict
 from common.daemon import (
     LinkConfig,
     Loop,
+    Reporter,
     RunConfig,
     add_common_arguments,
     attach_run_files,
@@ -97,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
     attach_run_files(log, "slave", cfg, table=None)
     try:
         with ZenohTransport(cfg.transport, "slave") as tr:
-            res = Loop("slave", core, tr, log, cfg.run, cfg.control.rate_hz, emu).run()
+            res = Loop("slave", core, tr, log, cfg.run, cfg.control.rate_hz, emu,
+                       reporter=Reporter("slave", args.json)).run()
     finally:
         stop.set()
         if echo is not None:
@@ -105,5 +107,6 @@ def run(args: argparse.Namespace) -> int:
         log.close()
     if echo is not None:
         res["echo"] = echo.stats.as_dict() if hasattr(echo.stats, "as_dict") else str(echo.stats)
-    print(json.dumps({"role": "slave", "log": str(log_path), **res}, default=str), file=sys.stderr)
+    if args.json:
+        print(json.dumps({"role": "slave", "log": str(log_path), **res}, default=str), file=sys.stderr)
     return 0

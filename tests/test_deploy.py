@@ -1,0 +1,74 @@
+"""deploy/: the Foxglove layout plots fields the daemons really log; the systemd units are valid and hardened."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from common import logschema
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+
+
+def _paths(layout: dict) -> list[str]:
+    out = []
+    for cfg in layout["configById"].values():
+        out += [p["value"] for p in cfg.get("paths", [])]
+        if "topicPath" in cfg:
+            out.append(cfg["topicPath"])
+    return out
+
+
+def _panel_ids(node) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    return _panel_ids(node["first"]) + _panel_ids(node["second"])
+
+
+def test_foxglove_layout_references_logged_fields():
+    layout = json.loads((DEPLOY / "foxglove" / "waveteleop-layout.json").read_text())
+    assert sorted(_panel_ids(layout["layout"])) == sorted(layout["configById"])
+    paths = _paths(layout)
+    assert len(paths) > 10
+    for p in paths:
+        topic, _, field = p.partition(".")
+        if topic == "/events":
+            continue
+        assert topic in logschema.TOPICS, p
+        assert field in {f.name for f in logschema.TOPICS[topic].fields}, p
+    for pid, cfg in layout["configById"].items():
+        if pid.startswith("Plot!"):  # every plot says its unit
+            assert re.search(r"\[.+\]|\(0/1\)", cfg["title"]), cfg["title"]
+
+
+UNITS = sorted(DEPLOY.glob("systemd/*.service"))
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=[u.name for u in UNITS])
+def test_systemd_units_are_hardened_and_notify(unit):
+    text = unit.read_text()
+    keys = dict(re.findall(r"^(\w+)=(.*)$", text, re.M))
+    assert keys["Type"] == "notify" and keys["User"] == "waveteleop"
+    for k, v in (("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
+                 ("PrivateTmp", "yes")):
+        assert keys[k] == v, k
+    caps = keys["AmbientCapabilities"]
+    assert "CAP_SYS_NICE" in caps and keys["CapabilityBoundingSet"] == caps
+    assert "RestrictRealtime" not in keys  # it would forbid SCHED_FIFO
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze not installed")
+    r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True)
+    problems = [ln for ln in r.stderr.splitlines() if ln.strip() and "ExecStart" not in ln
+                and "/opt/waveteleop" not in ln]
+    assert not problems, problems
+    r = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(unit)], capture_output=True, text=True)
+    m = re.search(r"Overall exposure level for \S+: ([0-9.]+)", r.stdout + r.stderr)
+    if m is None:
+        pytest.skip("this systemd-analyze has no offline security report")
+    assert float(m.group(1)) < 5.0, r.stdout[-500:]
