@@ -29,6 +29,7 @@ import numpy as np
 from common import logschema
 from common.cli import UserError
 from common.mcaplog import LogData, read_log
+from common.plotting import robust_ylim
 
 NON_DROP = ("t_ns", "rx_ok", "tx", "log_dropped")
 _WALL_MIN_NS = 946_684_800 * 10**9  # 2000-01-01: log_times below this are a monotonic clock (older files)
@@ -372,19 +373,6 @@ def _finish(fig, axes, out: Path, title: str) -> None:
         plt.close(fig)
 
 
-def _robust_ylim(ax, *ys) -> None:
-    """Clip the y range to the 0.5-99.5 percentiles (+ margin) when a few spikes would squash the rest."""
-    v = np.concatenate([np.asarray(y, float)[np.isfinite(np.asarray(y, float))] for y in ys if len(y)] or [[]])
-    if v.size < 20:
-        return
-    lo, hi = np.percentile(v, [0.5, 99.5])
-    if v.max() - v.min() > 4 * (hi - lo) and hi > lo:
-        pad = 0.15 * (hi - lo)
-        ax.set_ylim(lo - pad, hi + pad)
-        ax.text(0.99, 0.02, f"y clipped: {int(((v < lo - pad) | (v > hi + pad)).sum())} points outside",
-                transform=ax.transAxes, ha="right", va="bottom", fontsize=6, color="gray")
-
-
 def _state_panels(s: np.ndarray, topic: str, t: np.ndarray, tag: str = "") -> list:
     f_names = ("f", "f_h") if topic == "/master/state" else ("f", "f_env")
     out = [("position [m]", [(t, _field(s, "x"), f"x{tag}")]),
@@ -426,7 +414,7 @@ def plot(d: LogData, out: Path) -> None:
             ax.plot(t, y, lw=0.8, label=label)
         ax.set_ylabel(ylabel, fontsize=8)
         if ylabel.startswith(("delay", "probe")):
-            _robust_ylim(ax, *[y for _, y, _ in series])
+            robust_ylim(ax, *[y for _, y, _ in series])
     _markers(axes, d.events, t_ref)
     _finish(fig, axes, out, d.path.name + ("  [TRUNCATED]" if d.truncated else ""))
 
@@ -458,7 +446,7 @@ def plot_pair(master: LogData, slave: LogData, out: Path) -> None:
             ax.plot(t, y, lw=0.8, label=label)
         ax.set_ylabel(ylabel, fontsize=8)
         if ylabel.startswith("one-way"):
-            _robust_ylim(ax, *[y for _, y, _ in series])
+            robust_ylim(ax, *[y for _, y, _ in series])
     _markers(axes, master.events, t_ref)
     if off["valid"]:
         _markers(axes, slave.events, t_ref, int(off["offset_ns"]), label=False)

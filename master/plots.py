@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.cli import UserError
+from common.plotting import tick_stride
 
 
 def _plt():
@@ -35,7 +36,7 @@ def plot_run(batch, path: str, title: str = "") -> None:
     ax[2].set_ylabel("position [m]")
     ax[3].plot(t, s["delta_u"][:, 0], label="Delta u (slave)")
     ax[3].plot(t, s["delta_v"][:, 0], label="Delta v (master)")
-    ax[3].set_ylabel("Delta, eq. (5)")
+    ax[3].set_ylabel("Delta, eq. (5) [sqrt(W) s]")
     ax[4].plot(t, s["energy"][:, 0], label="channel energy E(t)")
     ax[4].axhline(0, color="k", lw=0.5)
     ax[4].set_ylabel("energy [J]")
@@ -78,13 +79,16 @@ def plot_table(table, path: str) -> None:
         ax.scatter(ui, uj, marker="x", color="red", s=14, lw=0.8, label="unstable")
         path_j = [int(np.argmin(np.abs(s - p))) for p in table.sigma_path]
         ax.plot(range(len(d)), path_j, "w-o", ms=4, lw=1.5, label="sigma-path")
-        ax.set_xticks(range(len(d))[::2], [f"{x:.0f}" for x in d[::2]], rotation=45, fontsize=7)
-        ax.set_yticks(range(len(s))[::2], [f"{x:.2g}" for x in s[::2]], fontsize=7)
+        kx, ky = tick_stride(len(d)), tick_stride(len(s))
+        ax.set_xticks(range(len(d))[::kx], [f"{x:.0f}" for x in d[::kx]], rotation=45, fontsize=7)
+        ax.set_yticks(range(len(s))[::ky], [f"{x:.2g}" for x in s[::ky]], fontsize=7)
         ax.set_xlabel("mean one-way delay T [ms]")
         ax.set_ylabel("sigma [1/s]")
         ax.set_title(label, fontsize=9)
-        ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
+    # one legend for the three panels, below them: inside a panel it covered the unstable markers
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     fig.savefig(path, dpi=90)
     plt.close(fig)
 

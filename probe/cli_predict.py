@@ -160,14 +160,19 @@ def _plot(out: Path, path: str, tr: Trace, fc: np.ndarray, names: list[str], coe
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise UserError("--plot needs matplotlib (pip install waveteleop[plot])") from None
-    x = np.arange(len(tr))
+        raise UserError("--plot needs matplotlib: pip install 'waveteleop[plot]'") from None
+    from common.plotting import robust_ylim
+
+    t = np.asarray(tr.t_s, float)
+    x = t - t[0] if len(t) else np.arange(len(tr))
     fig, ax = plt.subplots(3, 1, figsize=(11, 10), constrained_layout=True)
     ax[0].plot(x, tr.rtt_ms, "-", lw=0.8, color="k", label="measured")
     for n, style in ((DEFAULT_PREDICTOR, "--"), ("ar24", ":")):
         if n in names:
             ax[0].plot(x, fc[names.index(n)], style, lw=0.8, label=f"forecast {n}")
-    ax[0].set(xlabel="sample", ylabel="RTT [ms]", title=f"(Fig. 3a) measured vs forecast: {path}")
+    ax[0].set(xlabel="time since the trace start [s]", ylabel="RTT [ms]",
+              title=f"(Fig. 3a) measured vs forecast: {path}")
+    robust_ylim(ax[0], tr.rtt_ms, *[fc[names.index(n)] for n in (DEFAULT_PREDICTOR, "ar24") if n in names])
     ax[0].legend(loc="upper right")
     for n in (DEFAULT_PREDICTOR, "ar24"):
         if n in names:
@@ -175,7 +180,11 @@ def _plot(out: Path, path: str, tr: Trace, fc: np.ndarray, names: list[str], coe
                 ax[1].plot(x, 100 * (fc[names.index(n)] - tr.rtt_ms) / tr.rtt_ms, lw=0.6, label=n)
     ax[1].axhline(20, color="r", lw=0.8)
     ax[1].axhline(-20, color="r", lw=0.8)
-    ax[1].set(xlabel="sample", ylabel="error [% of measured]", title="(Fig. 3b) forecast error, +-20 % band")
+    ax[1].set(xlabel="time since the trace start [s]", ylabel="error [% of measured]",
+              title="(Fig. 3b) forecast error, +-20 % band")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        robust_ylim(ax[1], *[100 * (fc[names.index(n)] - tr.rtt_ms) / tr.rtt_ms
+                             for n in (DEFAULT_PREDICTOR, "ar24") if n in names])
     ax[1].legend(loc="upper right")
     if coefs:
         c = np.array(coefs)
