@@ -500,9 +500,17 @@ def clock_offset(m: np.ndarray, s: np.ndarray, windows: int = 8) -> dict:
     if not thetas:
         return out
     mids_a, th = np.asarray(mids, float), np.asarray(thetas, float)
-    drift = float(np.polyfit(mids_a - mids_a[0], th, 1)[0]) if len(th) >= 3 else 0.0
-    if abs(drift) > 1e-3:  # > 1000 ppm is no crystal: noise in short windows
-        drift = 0.0
+    drift = 0.0
+    if len(th) >= 4:
+        # a drift is kept only if the line explains the windows' offsets beyond their scatter (3 standard
+        # errors) and is a crystal's (< 200 ppm): over a 10 s run a few ms of queueing asymmetry between
+        # windows would otherwise read as hundreds of ppm
+        x = mids_a - mids_a[0]
+        slope, icpt = np.polyfit(x, th, 1)
+        resid = th - (slope * x + icpt)
+        se = math.sqrt(float(np.sum(resid ** 2)) / (len(th) - 2) / max(float(np.sum((x - x.mean()) ** 2)), 1e-30))
+        if abs(slope) > 3 * se and abs(slope) < 200e-6:
+            drift = float(slope)
     t0 = float(mids_a[0])
     base = float(np.median(th - drift * (mids_a - t0)))
     best_rtt = float(min(rtts))

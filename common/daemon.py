@@ -309,8 +309,10 @@ def add_common_arguments(p, role: str) -> None:
     peer = "slave" if role == "master" else "master"
     p.add_argument("--config", metavar="TOML", help=f"{role} config (see deploy/{role}.toml)")
     p.add_argument("--session", help=f"session name (must match the {peer}'s)")
-    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. udp/0.0.0.0:7447")
-    p.add_argument("--connect", action="append", help=f"Zenoh endpoint of the {peer}, e.g. udp/10.0.0.2:7447")
+    p.add_argument("--listen", action="append",
+                   help="Zenoh endpoint to listen on (the slave's role), e.g. udp/0.0.0.0:7447")
+    p.add_argument("--connect", action="append",
+                   help=f"Zenoh endpoint of the {peer} (the master's role), e.g. udp/10.0.0.2:7447")
     p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
     p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
     p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")

@@ -64,7 +64,8 @@ class MasterConfig:
     control: MasterParams = field(default_factory=MasterParams)
     scheduler: SchedulerParams = field(default_factory=SchedulerParams)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
-    transport: TransportConfig = field(default_factory=lambda: TransportConfig(listen=("udp/127.0.0.1:7447",)))
+    # roles everywhere: the slave (robot host) listens, the master (operator) connects
+    transport: TransportConfig = field(default_factory=lambda: TransportConfig(connect=("udp/127.0.0.1:7447",)))
     link: LinkConfig = field(default_factory=LinkConfig)
     run: RunConfig = field(default_factory=RunConfig)
 

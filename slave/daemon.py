@@ -51,7 +51,8 @@ class SlaveConfig:
     session: str = "default"
     control: SlaveParams = field(default_factory=SlaveParams)
     echo: EchoConfig = field(default_factory=EchoConfig)
-    transport: TransportConfig = field(default_factory=lambda: TransportConfig(connect=("udp/127.0.0.1:7447",)))
+    # roles everywhere: the slave (robot host) listens, the master (operator) connects
+    transport: TransportConfig = field(default_factory=lambda: TransportConfig(listen=("udp/127.0.0.1:7447",)))
     link: LinkConfig = field(default_factory=LinkConfig)
     run: RunConfig = field(default_factory=RunConfig)
 

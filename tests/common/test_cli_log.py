@@ -181,3 +181,38 @@ def test_metrics_cli_and_errors(tmp_path, capsys):
     assert main(["log", "summary", str(tmp_path / "nope.mcap")]) == 2
     (tmp_path / "junk.mcap").write_bytes(b"hello world")
     assert main(["log", "summary", str(tmp_path / "junk.mcap")]) == 2
+
+
+def test_clock_offset_with_drift_and_hours_apart():
+    """Two hosts' monotonic clocks 3 h apart (different boot times), the slave's running 50 ppm fast, 5 ms
+    + exponential queueing each way, 120 s: offset to a few us, drift to ~1 ppm, bound = half the min RTT."""
+    from common.cli_log import clock_offset
+
+    rng = np.random.default_rng(1)
+    n = 12000
+    dt = [("t_ns", "<u8"), ("seq", "<u8"), ("peer_seq", "<u8"), ("peer_send_ns", "<u8"), ("has_peer", "u1")]
+    T = np.arange(n) * 10_000_000 + 10**12  # master clock = true time
+
+    def slave(t):
+        return (t * (1 + 50e-6) + 3 * 3600e9).astype(np.int64)
+
+    m, s = np.zeros(n, dt), np.zeros(n, dt)
+    d_s2m, d_m2s = 5e6 + rng.exponential(1e6, n), 5e6 + rng.exponential(1e6, n)
+    m["seq"] = s["seq"] = np.arange(n)
+    m["t_ns"][0], s["t_ns"][0] = T[0], slave(T[:1])[0]
+    m["peer_seq"][1:] = s["peer_seq"][1:] = np.arange(n - 1)
+    m["peer_send_ns"][1:], s["peer_send_ns"][1:] = slave(T[:-1]), T[:-1]
+    m["has_peer"][1:] = s["has_peer"][1:] = 1
+    m["t_ns"][1:] = (T[:-1] + d_s2m[1:]).astype(np.int64)  # arrival, receiver's clock
+    s["t_ns"][1:] = slave(T[:-1] + d_m2s[1:])
+    o = clock_offset(m, s)
+    true_mid = 3 * 3600e9 + 50e-6 * float(np.median(T))
+    assert o["valid"] and abs(o["offset_ns"] - true_mid) < 50_000  # 50 us of a 10 ms round trip
+    assert o["drift_ppm"] == pytest.approx(50, abs=2)
+    assert 4.5e6 < o["uncertainty_ns"] < 5.5e6 and abs(o["offset_ns"] - true_mid) < o["uncertainty_ns"]
+    # the same clocks without drift: no drift is invented from the queueing noise
+    s["peer_send_ns"][1:] = T[:-1]
+    s["t_ns"][1:] = (T[:-1] + d_m2s[1:] + 3 * 3600e9).astype(np.int64)
+    m["peer_send_ns"][1:] = (T[:-1] + 3 * 3600e9).astype(np.int64)
+    o = clock_offset(m, s)
+    assert o["drift_ppm"] == 0.0 and abs(o["offset_ns"] - 3 * 3600e9) < 50_000
