@@ -6,7 +6,7 @@
 #   sudo deploy/netns-pair.sh show [NAME]
 #
 # Then, for example:
-#   sudo ip netns exec NAME-b teleop echo-server --bind 10.77.3.2:8447 &
+#   sudo ip netns exec NAME-b teleop echo-server --bind 10.77.3.2:7450 &
 #   sudo teleop netem --netns NAME-a --dev veth-ab --delay 50ms --jitter 5ms &
 #   sudo ip netns exec NAME-a teleop probe 10.77.3.2 --udp --rate 100 --count 500
 # Deleting the namespaces removes their interfaces and firewall rules with them.
