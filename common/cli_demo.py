@@ -24,9 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default runs/demo-<time>)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
                    help="netns (root: real link + injected delay) or local (loopback + emulated delay)")
-    p.add_argument("--delay", type=duration_arg("ms", unit="ms"), default=20.0,
-                   help="one-way delay before the step, e.g. 20ms (default 20ms; a bare number is ms)")
-    p.add_argument("--step-to", type=duration_arg("ms", unit="ms"), default=150.0,
+    p.add_argument("--delay", type=duration_arg(unit="ms"), default=20.0,
+                   help="one-way delay before the step, e.g. 20ms (default 20ms)")
+    p.add_argument("--step-to", type=duration_arg(unit="ms"), default=150.0,
                    help="one-way delay after the step, e.g. 150ms (default 150ms)")
     p.add_argument("--table", help="use this sigma table instead of building one")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

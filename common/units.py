@@ -1,8 +1,9 @@
 """The one unit grammar of every ``teleop`` command and config key: durations and loss.
 
 Durations: a number with a unit, ``20ms``, ``0.02s``, ``1.5s``, ``200us``, ``500ns``, ``2min``; a bare
-number is in the unit of the flag or key it is given to (``--duration 10`` = 10 s, ``timeout_ms = 100``
-= 100 ms), so old configs keep their meaning. Loss: a fraction ``0.02`` or a percentage ``2%``.
+number is seconds, except for a flag or key whose name carries its unit (``--timeout-ms 100``,
+``--spin-us 250``, ``timeout_ms = 100``), where it is in that unit, so old configs keep their meaning.
+Loss: a fraction ``0.02`` or a percentage ``2%``.
 
     >>> parse_duration("20ms"), parse_duration("1.5s"), parse_duration("250", default_unit="ms")
     (0.02, 1.5, 0.25)

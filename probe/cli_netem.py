@@ -20,8 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--netns", default=None, metavar="NS", help="network namespace (default: current)")
     p.add_argument("--dev", required=True, metavar="DEV", help="interface inside the namespace")
     p.add_argument("--direction", choices=["egress", "ingress"], default="egress")
-    p.add_argument("--delay", type=duration_arg("ms", unit="ms"), default=0.0, help="mean one-way delay, e.g. 50ms")
-    p.add_argument("--jitter", type=duration_arg("ms", unit="ms"), default=0.0,
+    p.add_argument("--delay", type=duration_arg(unit="ms"), default=0.0, help="mean one-way delay, e.g. 50ms")
+    p.add_argument("--jitter", type=duration_arg(unit="ms"), default=0.0,
                    help="normal jitter std dev (truncated at 0 delay)")
     p.add_argument("--loss", type=loss_arg(), default=0.0, help="Bernoulli loss, e.g. 1%% or 0.01")
     p.add_argument("--duplicate", type=loss_arg(), default=0.0, help="duplication probability, e.g. 1%% or 0.01")

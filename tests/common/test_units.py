@@ -136,3 +136,15 @@ def test_version(capsys):
     assert main(["--version"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("teleop (waveteleop) ") and out.strip().split()[-1][0].isdigit()
+
+
+def test_a_bare_number_is_seconds_on_every_flag_without_a_unit_in_its_name():
+    from common.cli import build_parser
+
+    for argv, dest, want in ((["demo", "--delay", "0.02"], "delay", 20.0),  # the demo keeps ms internally
+                             (["netem", "--dev", "lo", "--delay", "0.05"], "delay", 50.0),
+                             (["sim", "--duration", "2"], "duration", 2.0),
+                             (["master", "--timeout-ms", "150"], "timeout_ms", 150.0),
+                             (["master", "--timeout", "0.15s"], "timeout_ms", 150.0)):
+        parser, _ = build_parser(argv)
+        assert getattr(parser.parse_args(argv), dest) == pytest.approx(want), argv
