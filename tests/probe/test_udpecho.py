@@ -148,7 +148,7 @@ def test_client_rejects_impossible_dwell():
 
 def test_parse_hostport():
     assert parse_hostport("1.2.3.4:99") == ("1.2.3.4", 99)
-    assert parse_hostport("host") == ("host", 8447)
+    assert parse_hostport("host") == ("host", 7450)  # the slave's echo.bind port
     assert parse_hostport(":7") == ("0.0.0.0", 7)
     assert parse_hostport("[::1]:5") == ("::1", 5)
     with pytest.raises(ValueError):
