@@ -70,6 +70,7 @@ def make_certs(out: Path, hosts: list[tuple[str, list[str]]], days: int = 825, c
     """Create (or reuse) the CA in ``out`` and sign one certificate per host; returns name -> path."""
     if shutil.which("openssl") is None:
         raise UserError("teleop certs needs the openssl command (Debian: apt-get install openssl)")
+    out = Path(out).resolve()  # openssl runs in a temporary directory: relative paths would land there
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -47,6 +47,14 @@ def test_certs_are_v3_with_san_and_both_key_usages(tmp_path, require, capsys):
     assert main(["certs", "--out", str(out), "--host", "nope"]) == 2
 
 
+def test_certs_with_a_relative_directory(tmp_path, require, monkeypatch):
+    """`teleop certs --out tls ...` as the README writes it (openssl runs elsewhere: paths must resolve)."""
+    require("openssl")
+    monkeypatch.chdir(tmp_path)
+    assert main(["certs", "--out", "tls", "--host", "slave=10.0.0.2"]) == 0
+    assert (tmp_path / "tls" / "slave.crt").is_file() and (tmp_path / "tls" / "ca.key").is_file()
+
+
 @pytest.mark.slow
 def test_daemons_link_up_over_mutual_tls_with_these_certs(tmp_path, require):
     """The README's TLS recipe, run: certificates from `teleop certs`, the slave listening on tls/, the master
