@@ -320,9 +320,9 @@ def test_two_process_loops_log_and_align(tmp_path):
 
 
 def test_a_connect_only_peer_gets_a_loopback_listener_only():
-    """The master (connect-only) listens on 127.0.0.1:0 of its connect scheme, nowhere else (see
+    """The master (connect-only) listens on tcp/127.0.0.1:0 (tls/ with its own certificate), nowhere else (see
     build_zenoh_config: a connect-only peer restarted after a SIGKILL did not link up)."""
     c = build_zenoh_config(TransportConfig(session="p", connect=("udp/10.0.0.2:7447",)))
-    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0?rel=1", "udp/127.0.0.1:0?rel=0"]
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     c = build_zenoh_config(TransportConfig(session="p", connect=("tls/10.0.0.2:7447",), tls_ca=Path(__file__)))
     assert json.loads(c.get_json("listen/endpoints")) == []  # no certificate of its own: no TLS listener
