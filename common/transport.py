@@ -133,21 +133,7 @@ def build_zenoh_config(cfg: TransportConfig):
     if cfg.listen:
         put("listen/endpoints", listen, force=True)
     elif c.get_json("listen/endpoints") == default.get_json("listen/endpoints"):
-        # A connect-only peer (the master: the slave listens) gets one loopback listener on an ephemeral
-        # port instead of Zenoh's default tcp/[::]:0 on every interface.
-        # Why: measured in network namespaces with a delayed link, a connect-only master restarted 2 s after
-        # a SIGKILL sat in zenoh.open for > 8 s and never linked up, while the same master with a listener
-        # linked up within ~1.5 s (as the one listening on 127.0.0.1:7447 always had, before the roles
-        # were made consistent). Loopback only: nothing beyond this host can reach it.
-        # One TCP (TLS when it has a certificate) listener, not a udp/tcp pair: a pair on port 0 binds two
-        # different ports, and with it the master kept receiving during an iptables partition (measured).
-        scheme = cfg.connect[0].split("/", 1)[0] if cfg.connect else ""
-        local = []
-        if scheme in ("udp", "tcp"):
-            local = ["tcp/127.0.0.1:0"]
-        elif scheme in ("tls", "quic") and cfg.tls_cert is not None:
-            local = [f"{scheme}/127.0.0.1:0"]
-        put("listen/endpoints", local, force=True)
+        put("listen/endpoints", [], force=True)  # do not open the default tcp/[::]:0 listener
     if cfg.connect:
         put("connect/endpoints", connect, force=True)
     # Zenoh's default reconnect back-off grows to many seconds: a daemon started before its peer (or a

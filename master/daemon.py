@@ -64,8 +64,11 @@ class MasterConfig:
     control: MasterParams = field(default_factory=MasterParams)
     scheduler: SchedulerParams = field(default_factory=SchedulerParams)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
-    # roles everywhere: the slave (robot host) listens, the master (operator) connects
-    transport: TransportConfig = field(default_factory=lambda: TransportConfig(connect=("udp/127.0.0.1:7447",)))
+    # roles everywhere: the slave (robot host) listens, the master (operator) connects. The master also
+    # listens on loopback only (as it always did, then on 7447): measured in network namespaces, a
+    # connect-only master sat in zenoh.open for > 8 s after a restart (and sometimes at start under load)
+    transport: TransportConfig = field(default_factory=lambda: TransportConfig(
+        connect=("udp/127.0.0.1:7447",), listen=("udp/127.0.0.1:7448",)))
     link: LinkConfig = field(default_factory=LinkConfig)
     run: RunConfig = field(default_factory=RunConfig)
 

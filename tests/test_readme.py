@@ -52,9 +52,11 @@ def test_roles_are_the_same_everywhere():
     assert "the slave (robot host) listens" in README and "the master (operator host) connects" in README
     s = tomllib.loads((ROOT / "deploy" / "slave.toml").read_text())["transport"]
     m = tomllib.loads((ROOT / "deploy" / "master.toml").read_text())["transport"]
-    assert s["listen"] and not s["connect"] and m["connect"] and not m["listen"]
+    assert s["listen"] and not s["connect"] and m["connect"]
+    assert all(ep.split("/")[1].startswith("127.0.0.1:") for ep in m["listen"])  # the master: loopback only
     assert SlaveConfig().transport.listen and not SlaveConfig().transport.connect
-    assert MasterConfig().transport.connect and not MasterConfig().transport.listen
+    assert MasterConfig().transport.connect
+    assert all("127.0.0.1:" in ep for ep in MasterConfig().transport.listen)
     port = lambda ep: ep.rsplit(":", 1)[1]  # noqa: E731
     assert port(s["listen"][0]) == port(m["connect"][0]) == "7447"
     assert tomllib.loads((ROOT / "deploy" / "slave.toml").read_text())["echo"]["bind"].endswith(":7450")

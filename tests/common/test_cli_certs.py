@@ -80,7 +80,8 @@ def test_daemons_link_up_over_mutual_tls_with_these_certs(tmp_path, require):
                               "--key-file", str(key), "--echo-bind", "", "--duration", "4s", "--log", str(slog)],
                              stderr=subprocess.PIPE, text=True, cwd=ROOT)
         m = subprocess.Popen([TELEOP, "master", "--config", toml("master", master_dir), "--connect",
-                              f"tls/127.0.0.1:{port}", "--key-file", str(key), "--table", "default", "--probe",
+                              f"tls/127.0.0.1:{port}", "--key-file", str(key), "--table", "default",
+                              "--listen", "tcp/127.0.0.1:0", "--probe",
                               "inband", "--duration", "3s", "--log", str(mlog)],
                              stderr=subprocess.PIPE, text=True, cwd=ROOT)
         errs = [p.communicate(timeout=60)[1] for p in (m, s)]

@@ -318,11 +318,3 @@ def test_two_process_loops_log_and_align(tmp_path):
     assert r["velocity"]["matched"] > 1000 and r["xdot_err"] == 0.0
     assert link.counters.drops() == 0 and len(link.rtt_samples) > 1000
 
-
-def test_a_connect_only_peer_gets_a_loopback_listener_only():
-    """The master (connect-only) listens on tcp/127.0.0.1:0 (tls/ with its own certificate), nowhere else (see
-    build_zenoh_config: a connect-only peer restarted after a SIGKILL did not link up)."""
-    c = build_zenoh_config(TransportConfig(session="p", connect=("udp/10.0.0.2:7447",)))
-    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
-    c = build_zenoh_config(TransportConfig(session="p", connect=("tls/10.0.0.2:7447",), tls_ca=Path(__file__)))
-    assert json.loads(c.get_json("listen/endpoints")) == []  # no certificate of its own: no TLS listener
