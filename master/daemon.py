@@ -16,7 +16,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from common import logschema
@@ -25,8 +25,10 @@ from common.config import to_dict
 from common.daemon import (
     LinkConfig,
     Loop,
+    Reporter,
     RunConfig,
     add_common_arguments,
+    attach_run_files,
     default_log_path,
     emulator,
     load_daemon_config,
@@ -62,7 +64,11 @@ class MasterConfig:
     control: MasterParams = field(default_factory=MasterParams)
     scheduler: SchedulerParams = field(default_factory=SchedulerParams)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
-    transport: TransportConfig = field(default_factory=lambda: TransportConfig(listen=("udp/127.0.0.1:7447",)))
+    # roles everywhere: the slave (robot host) listens, the master (operator) connects. The master also
+    # listens on loopback only (as it always did, then on 7447): measured in network namespaces, a
+    # connect-only master sat in zenoh.open for > 8 s after a restart (and sometimes at start under load)
+    transport: TransportConfig = field(default_factory=lambda: TransportConfig(
+        connect=("udp/127.0.0.1:7447",), listen=("udp/127.0.0.1:7448",)))
     link: LinkConfig = field(default_factory=LinkConfig)
     run: RunConfig = field(default_factory=RunConfig)
 
@@ -120,7 +126,8 @@ class ProbeThread:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, "master")
-    p.add_argument("--table", help="sigma table JSON from `teleop table`")
+    p.add_argument("--table", help="sigma table JSON from `teleop table`, or `default`: the table shipped with the "
+                   "package (built for the default scenario)")
     p.add_argument("--sigma-fixed", type=float, help="use this sigma instead of the table")
     p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
     p.add_argument("--probe-target", help="slave host for udp/icmp probes")
@@ -128,9 +135,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> MasterConfig:
-    return load_daemon_config(MasterConfig, args, {
+    cfg = load_daemon_config(MasterConfig, args, {
         "table": args.table, "scheduler.fixed": args.sigma_fixed, "probe.kind": args.probe,
         "probe.target": args.probe_target, "probe.predictor": args.predictor})
+    if cfg.table is not None and str(cfg.table) == "default":  # the table shipped with the package
+        from master import DEFAULT_TABLE
+
+        cfg = replace(cfg, table=DEFAULT_TABLE)
+    return cfg
 
 
 def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
@@ -174,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
 
     log = McapLog(log_path, profile="waveteleop-master")
     log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
+    attach_run_files(log, "master", cfg, table=cfg.table)
     delay_ch = logschema.open_channels(log, ["/master/delay", "/probe/rtt"])
     last_inband = [None]
     inband_every = max(1, int(cfg.control.rate_hz / cfg.probe.rate_hz))
@@ -202,7 +215,8 @@ def run(args: argparse.Namespace) -> int:
         with ZenohTransport(cfg.transport, "master") as tr:
             if prober is not None:
                 prober.start()
-            loop = Loop("master", core, tr, log, cfg.run, cfg.control.rate_hz, emu, before_tick)
+            loop = Loop("master", core, tr, log, cfg.run, cfg.control.rate_hz, emu, before_tick,
+                        Reporter("master", args.json))
             res = loop.run()
     except UserError:
         raise
@@ -210,5 +224,6 @@ def run(args: argparse.Namespace) -> int:
         if prober is not None:
             prober.close()
         log.close()
-    print(json.dumps({"role": "master", "log": str(log_path), **res}), file=sys.stderr)
+    if args.json:
+        print(json.dumps({"role": "master", "log": str(log_path), **res}), file=sys.stderr)
     return 0

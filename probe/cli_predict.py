@@ -13,6 +13,7 @@ import numpy as np
 from common.cli import UserError
 from common.progress import Progress
 from common.trace import Trace, TraceError, load_trace
+from common.units import duration_arg, nonneg
 from probe.evaluate import evaluate_upper, score
 from probe.predictors import DEFAULT_PREDICTOR, PREDICTOR_NAMES, Predictor, default_spec, make_predictor
 from probe.synthetic import KINDS, synthetic_trace
@@ -34,14 +35,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--synthetic-duration", default="300s", help="length of each synthetic trace (default 300s)")
     parser.add_argument("--model", choices=("ar",), default="ar",
                         help="model family tuned by --order/--window/--refit (only 'ar' so far)")
-    parser.add_argument("--order", type=int, default=24,
+    parser.add_argument("--order", type=nonneg(int, positive=True), default=24,
                         help="AR order; other than 24 adds a predictor 'arN' beside the seed's ar24")
-    parser.add_argument("--window", type=int, default=None,
+    parser.add_argument("--window", type=nonneg(int, positive=True), default=None,
                         help="AR fitting window W in samples for every AR predictor (default 256)")
-    parser.add_argument("--refit", type=int, default=None, help="refit every K samples (default 1)")
-    parser.add_argument("--horizon", type=int, default=1, help="forecast H samples ahead (default 1)")
-    parser.add_argument("--interval", type=float, default=None,
-                        help="probe interval in s for ping output without -D (default: inferred)")
+    parser.add_argument("--refit", type=nonneg(int, positive=True), default=None,
+                        help="refit every K samples (default 1)")
+    parser.add_argument("--horizon", type=nonneg(int, positive=True), default=1,
+                        help="forecast H samples ahead (default 1)")
+    parser.add_argument("--interval", type=duration_arg(allow_zero=False), default=None,
+                        help="probe interval of ping output without -D, e.g. 1s or 200ms (default: inferred)")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
     parser.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                         help="Fig. 3 (measured vs forecast, error) and Fig. 2 (AR coefficients), first trace")
@@ -89,7 +92,7 @@ def _clean(v: float) -> float | None:
 def _synthetic(args: argparse.Namespace) -> list[tuple[str, Trace]]:
     if not args.synthetic:
         return []
-    from common.channel import parse_duration
+    from common.units import parse_duration
 
     kinds = KINDS if args.synthetic == "all" else tuple(k.strip() for k in args.synthetic.split(","))
     bad = [k for k in kinds if k not in KINDS]
@@ -238,14 +241,19 @@ def _plot(out: Path, path: str, tr: Trace, fc: np.ndarray, names: list[str], coe
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise UserError("--plot needs matplotlib (pip install waveteleop[plot])") from None
-    x = np.arange(len(tr))
+        raise UserError("--plot needs matplotlib: pip install 'waveteleop[plot]'") from None
+    from common.plotting import robust_ylim
+
+    t = np.asarray(tr.t_s, float)
+    x = t - t[0] if len(t) else np.arange(len(tr))
     fig, ax = plt.subplots(3, 1, figsize=(11, 10), constrained_layout=True)
     ax[0].plot(x, tr.rtt_ms, "-", lw=0.8, color="k", label="measured")
     for n, style in ((DEFAULT_PREDICTOR, "--"), ("ar24", ":")):
         if n in names:
             ax[0].plot(x, fc[names.index(n)], style, lw=0.8, label=f"forecast {n}")
-    ax[0].set(xlabel="sample", ylabel="RTT [ms]", title=f"(Fig. 3a) measured vs forecast: {path}")
+    ax[0].set(xlabel="time since the trace start [s]", ylabel="RTT [ms]",
+              title=f"(Fig. 3a) measured vs forecast: {path}")
+    robust_ylim(ax[0], tr.rtt_ms, *[fc[names.index(n)] for n in (DEFAULT_PREDICTOR, "ar24") if n in names])
     ax[0].legend(loc="upper right")
     for n in (DEFAULT_PREDICTOR, "ar24"):
         if n in names:
@@ -253,7 +261,11 @@ def _plot(out: Path, path: str, tr: Trace, fc: np.ndarray, names: list[str], coe
                 ax[1].plot(x, 100 * (fc[names.index(n)] - tr.rtt_ms) / tr.rtt_ms, lw=0.6, label=n)
     ax[1].axhline(20, color="r", lw=0.8)
     ax[1].axhline(-20, color="r", lw=0.8)
-    ax[1].set(xlabel="sample", ylabel="error [% of measured]", title="(Fig. 3b) forecast error, +-20 % band")
+    ax[1].set(xlabel="time since the trace start [s]", ylabel="error [% of measured]",
+              title="(Fig. 3b) forecast error, +-20 % band")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        robust_ylim(ax[1], *[100 * (fc[names.index(n)] - tr.rtt_ms) / tr.rtt_ms
+                             for n in (DEFAULT_PREDICTOR, "ar24") if n in names])
     ax[1].legend(loc="upper right")
     if coefs:
         c = np.array(coefs)

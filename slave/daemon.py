@@ -21,8 +21,10 @@ from common.config import to_dict
 from common.daemon import (
     LinkConfig,
     Loop,
+    Reporter,
     RunConfig,
     add_common_arguments,
+    attach_run_files,
     default_log_path,
     emulator,
     load_daemon_config,
@@ -49,7 +51,8 @@ class SlaveConfig:
     session: str = "default"
     control: SlaveParams = field(default_factory=SlaveParams)
     echo: EchoConfig = field(default_factory=EchoConfig)
-    transport: TransportConfig = field(default_factory=lambda: TransportConfig(connect=("udp/127.0.0.1:7447",)))
+    # roles everywhere: the slave (robot host) listens, the master (operator) connects
+    transport: TransportConfig = field(default_factory=lambda: TransportConfig(listen=("udp/127.0.0.1:7447",)))
     link: LinkConfig = field(default_factory=LinkConfig)
     run: RunConfig = field(default_factory=RunConfig)
 
@@ -93,9 +96,11 @@ def run(args: argparse.Namespace) -> int:
 
     log = McapLog(log_path, profile="waveteleop-slave")
     log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
+    attach_run_files(log, "slave", cfg, table=None)
     try:
         with ZenohTransport(cfg.transport, "slave") as tr:
-            res = Loop("slave", core, tr, log, cfg.run, cfg.control.rate_hz, emu).run()
+            res = Loop("slave", core, tr, log, cfg.run, cfg.control.rate_hz, emu,
+                       reporter=Reporter("slave", args.json)).run()
     finally:
         stop.set()
         if echo is not None:
@@ -103,5 +108,6 @@ def run(args: argparse.Namespace) -> int:
         log.close()
     if echo is not None:
         res["echo"] = echo.stats.as_dict() if hasattr(echo.stats, "as_dict") else str(echo.stats)
-    print(json.dumps({"role": "slave", "log": str(log_path), **res}, default=str), file=sys.stderr)
+    if args.json:
+        print(json.dumps({"role": "slave", "log": str(log_path), **res}, default=str), file=sys.stderr)
     return 0

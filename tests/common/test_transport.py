@@ -317,3 +317,4 @@ def test_two_process_loops_log_and_align(tmp_path):
     assert r["force"]["matched"] > 1000 and r["force"]["unmatched"] == 0 and r["F_err"] == 0.0
     assert r["velocity"]["matched"] > 1000 and r["xdot_err"] == 0.0
     assert link.counters.drops() == 0 and len(link.rtt_samples) > 1000
+
