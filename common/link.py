@@ -48,8 +48,9 @@ class Link:
 
     # -- sending ---------------------------------------------------------------------------------------
     def encode(self, now_ns: int, wave: float, integral: float, sigma: float, flags: int = 0,
-               seq: int | None = None) -> bytes:
+               seq: int | None = None, *, b: float = 10.0, energy: float = 0.0) -> bytes:
         """The next datagram to send. ``seq`` defaults to the next number (the slave may pass its tick).
+        ``b``: the wave impedance ``wave`` was encoded with (N s/m); ``energy``: running wave energy sent (J).
 
         ``flags`` are the caller's (``FLAG_SAFE``, ``FLAG_BYE``); the link adds ``FLAG_ECHO``/``FLAG_S2M``.
         """
@@ -65,7 +66,7 @@ class Link:
             echo = (peer.seq, peer.send_ns, max(0, now_ns - self.last_rx_ns))
         else:
             echo = (0, 0, 0)
-        pkt = Packet(self.session_id, seq, now_ns, wave, integral, sigma, flags, *echo)
+        pkt = Packet(self.session_id, seq, now_ns, wave, integral, sigma, flags, *echo, b, energy)
         self.last_tx_ns = now_ns
         return self._codec.encode(pkt)
 

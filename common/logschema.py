@@ -103,7 +103,7 @@ TOPICS: dict[str, Topic] = {
         F("tx", "uint64", "", "packets sent"),
         *(F(r, "uint64", "", f"packets refused: {r}") for r in (
             "length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-            "duplicate", "too_old", "stale")),
+            "bad_gain", "duplicate", "too_old", "stale")),
         F("log_dropped", "uint64", "", "log records dropped (writer queue full)"),
     ), "every stats_every ticks; counters are totals since start"),
     "/net/clock": Topic("waveteleop/msg/ClockOffset", (

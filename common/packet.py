@@ -1,6 +1,6 @@
-"""The one wire packet between master and slave: fixed 96 bytes, little-endian, versioned, HMAC-tagged.
+"""The one wire packet between master and slave: fixed 128 bytes, little-endian, versioned, HMAC-tagged.
 
-Layout (version 1; every field naturally aligned; ``struct`` format ``<4sBBHQQQdddQQQ16s``):
+Layout (version 2; every field naturally aligned; ``struct`` format ``<4sBBHQQQdddQQQddQQ16s``):
 
 | off | size | type    | field         | meaning                                                           |
 |-----|------|---------|---------------|-------------------------------------------------------------------|
@@ -39,11 +39,11 @@ from pathlib import Path
 from typing import NamedTuple
 
 MAGIC = b"WTLP"
-VERSION = 1
-_BODY = struct.Struct("<4sBBHQQQdddQQQ")
+VERSION = 2
+_BODY = struct.Struct("<4sBBHQQQdddQQQddQQ")
 TAG_LEN = 16
 SIZE = _BODY.size + TAG_LEN
-assert _BODY.size == 80 and SIZE == 96
+assert _BODY.size == 112 and SIZE == 128
 
 FLAG_SAFE = 0x01
 FLAG_BYE = 0x02
@@ -55,7 +55,7 @@ U64_MAX = (1 << 64) - 1
 MIN_KEY_LEN = 16
 
 REASONS = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-           "duplicate", "too_old", "stale")
+           "bad_gain", "duplicate", "too_old", "stale")
 _ZERO_TAG = bytes(TAG_LEN)
 
 
@@ -75,6 +75,10 @@ class Packet(NamedTuple):
     echo_seq: int = 0
     echo_send_ns: int = 0
     echo_dwell_ns: int = 0
+    b: float = 10.0
+    energy: float = 0.0
+    epoch: int = 0
+    echo_epoch: int = 0
 
     @property
     def safe(self) -> bool:
@@ -155,7 +159,8 @@ def encode(pkt: Packet, key: bytes | None) -> bytes:
         raise ValueError(f"unknown flag bits in {pkt.flags:#x}")
     try:  # struct range-checks every u64 (negative or >= 2**64 raises)
         body = _BODY.pack(MAGIC, VERSION, pkt.flags, 0, pkt.session, pkt.seq, pkt.send_ns, pkt.wave,
-                          pkt.integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns)
+                          pkt.integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
+                          pkt.b, pkt.energy, pkt.epoch, pkt.echo_epoch)
     except struct.error as e:
         raise ValueError(f"packet field out of range: {e} ({pkt})") from None
     return body + _tag(key, body)
@@ -168,22 +173,25 @@ def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | Non
     data = bytes(data)
     if data[:4] != MAGIC:
         return "magic"
-    _, ver, flags, reserved, sess, seq, send_ns, wave, integ, sigma, eseq, esend, edwell = \
-        _BODY.unpack_from(data)
+    _, ver, flags, reserved, sess, seq, send_ns, wave, integ, sigma, eseq, esend, edwell, b, energy, \
+        epoch, eepoch = _BODY.unpack_from(data)
     if ver != VERSION:
         return "version"
     if reserved != 0 or flags & ~_KNOWN_FLAGS:
         return "reserved"
     # Authenticate before trusting any field for anything but framing.
-    if not hmac.compare_digest(_tag(key, data[:80]), data[80:]):
+    if not hmac.compare_digest(_tag(key, data[:_BODY.size]), data[_BODY.size:]):
         return "bad_tag"
     if session is not None and sess != session:
         return "session"
     if s2m is not None and bool(flags & FLAG_S2M) != s2m:
         return "direction"
-    if not (math.isfinite(wave) and math.isfinite(integ) and math.isfinite(sigma)):
+    if not (math.isfinite(wave) and math.isfinite(integ) and math.isfinite(sigma) and math.isfinite(energy)
+            and math.isfinite(b)):
         return "non_finite"
-    return Packet(sess, seq, send_ns, wave, integ, sigma, flags, eseq, esend, edwell)
+    if not (b > 0 and sigma >= 0):
+        return "bad_gain"  # a b <= 0 would make every decoded force 0/0; a negative sigma is not a gain
+    return Packet(sess, seq, send_ns, wave, integ, sigma, flags, eseq, esend, edwell, b, energy, epoch, eepoch)
 
 
 def classify(data: object, key: bytes | None, session: int | None = None,

@@ -56,10 +56,12 @@ def _mutants(rng: random.Random, valid: list[bytes], signed: set):
             # a well-formed header with hostile values (NaN/inf waves, huge seqs), correctly tagged or not
             vals = [rng.choice([float("nan"), float("inf"), -float("inf"), 1e308, -0.0, rng.uniform(-1e6, 1e6)])
                     for _ in range(3)]
+            gains = [rng.choice([float("nan"), -1.0, 0.0, 10.0, rng.uniform(-1e3, 1e3)]) for _ in range(2)]
             flags = rng.choice([0x08, 0x0C, 0x00, rng.randrange(256)])
-            body = struct.pack("<4sBBHQQQdddQQQ", b"WTLP", 1, flags, rng.choice([0, 0, 1]),
+            body = struct.pack("<4sBBHQQQdddQQQddQQ", b"WTLP", 2, flags, rng.choice([0, 0, 1]),
                                rng.choice([7, 8]), rng.randrange(1 << 64), rng.randrange(1 << 64), *vals,
-                               rng.randrange(1 << 64), rng.randrange(1 << 64), rng.randrange(1 << 64))
+                               rng.randrange(1 << 64), rng.randrange(1 << 64), rng.randrange(1 << 64), *gains,
+                               rng.randrange(1 << 64), rng.randrange(1 << 64))
             if rng.random() < 0.5:  # signed with the right key: the checks after the tag must hold too
                 d = body + hmac.digest(KEY, body, "sha256")[:16]
                 signed.add(d)
@@ -96,6 +98,7 @@ def test_packet_decoder_fuzz():
     assert 0 < accepted <= len(valid)
     for reason in ("length", "magic", "reserved", "bad_tag", "session", "direction", "non_finite"):
         assert c[reason] > 100, (reason, c)
+    assert c["bad_gain"] > 10, c  # rarer: a hostile gain must also pass the tag, session and direction checks
     # replays: duplicates while in the window; once a signed packet with a huge seq was accepted, too old
     assert c["duplicate"] + c["too_old"] + c["stale"] > 1000, c
     assert elapsed < 30, f"{N_DECODER} inputs took {elapsed:.1f} s"

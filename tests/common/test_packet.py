@@ -29,14 +29,15 @@ def pkt(**kw) -> P.Packet:
 
 def test_size_and_layout_offsets():
     b = P.encode(pkt(seq=0x0102030405060708, send_ns=77, wave=-3.0, echo_dwell_ns=5, flags=P.FLAG_ECHO), KEY)
-    assert len(b) == P.SIZE == 96
-    assert b[:4] == b"WTLP" and b[4] == 1 and b[5] == P.FLAG_ECHO and b[6:8] == b"\0\0"
+    assert len(b) == P.SIZE == 128
+    assert b[:4] == b"WTLP" and b[4] == 2 and b[5] == P.FLAG_ECHO and b[6:8] == b"\0\0"
     assert struct.unpack_from("<Q", b, 8)[0] == 99
     assert struct.unpack_from("<Q", b, 16)[0] == 0x0102030405060708
     assert struct.unpack_from("<Q", b, 24)[0] == 77
     assert struct.unpack_from("<d", b, 32)[0] == -3.0
     assert struct.unpack_from("<Q", b, 72)[0] == 5
-    assert b[80:] == hmac.new(KEY, b[:80], hashlib.sha256).digest()[:16]
+    assert struct.unpack_from("<d", b, 80)[0] == 10.0  # b (default)
+    assert b[112:] == hmac.new(KEY, b[:112], hashlib.sha256).digest()[:16]
 
 
 def test_round_trip_keyed_and_insecure():
@@ -80,7 +81,7 @@ def test_each_rejection_reason():
     assert reason(None) == "length"
     assert reason("a string") == "length"
     assert reason(b"XTLP" + good[4:]) == "magic"
-    assert reason(good[:4] + b"\x02" + good[5:]) == "version"
+    assert reason(good[:4] + b"\x01" + good[5:]) == "version"  # v1 (96 B) is refused by length first; v1 header here
     assert reason(good[:6] + b"\x01\x00" + good[8:]) == "reserved"
     assert reason(good[:5] + b"\x80" + good[6:]) == "reserved"
     assert reason(good[:-1] + bytes([good[-1] ^ 1])) == "bad_tag"
@@ -92,8 +93,10 @@ def test_each_rejection_reason():
     assert reason(good, s2m=True) == "direction"
     assert reason(P.encode(pkt(flags=P.FLAG_S2M), KEY), s2m=False) == "direction"
     for bad in (math.nan, math.inf, -math.inf):
-        for f in ("wave", "integral", "sigma"):
+        for f in ("wave", "integral", "sigma", "b", "energy"):
             assert reason(P.encode(pkt(**{f: bad}), KEY)) == "non_finite"
+    for f, bad in (("b", 0.0), ("b", -1.0), ("sigma", -0.5)):
+        assert reason(P.encode(pkt(**{f: bad}), KEY)) == "bad_gain"
 
 
 def test_replay_window_duplicates_too_old_and_out_of_order():
@@ -171,7 +174,7 @@ def test_fuzz_decode_never_raises_and_refuses_forgeries(data, raw, seed, nflips,
     # Mutations drawn from a seeded RNG: hypothesis explores seeds cheaply (drawing lists was much slower).
     rng = random.Random(seed)
     b = bytearray(raw)
-    for i in rng.sample(range(96), nflips):
+    for i in rng.sample(range(P.SIZE), nflips):
         b[i] ^= rng.randrange(1, 256)
     if resize > 0:
         b += bytes(resize)
@@ -184,7 +187,8 @@ def test_fuzz_decode_never_raises_and_refuses_forgeries(data, raw, seed, nflips,
 
 @settings(max_examples=300, deadline=None)
 @given(st.integers(0, P.U64_MAX), st.integers(0, P.U64_MAX), st.floats(allow_nan=False, allow_infinity=False),
-       st.floats(allow_nan=False, allow_infinity=False), st.integers(0, 15))
-def test_fuzz_round_trip(seq, t, wave, sigma, flags):
-    p = pkt(seq=seq, send_ns=t, wave=wave, sigma=sigma, flags=flags)
+       st.floats(min_value=0.0, allow_infinity=False), st.integers(0, 15),
+       st.floats(min_value=1e-300, allow_infinity=False), st.integers(0, P.U64_MAX))
+def test_fuzz_round_trip(seq, t, wave, sigma, flags, b, epoch):
+    p = pkt(seq=seq, send_ns=t, wave=wave, sigma=sigma, flags=flags, b=b, epoch=epoch, echo_epoch=epoch ^ 1)
     assert P.decode(P.encode(p, KEY), KEY) == p

@@ -91,7 +91,7 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     #    reaches our decoder, and the link is not disturbed
     c0, c1 = fl.counters_at(s, marks["raw0"]), fl.counters_at(s, marks["raw1"] + 150_000_000)
     refusals = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-                "duplicate", "too_old", "stale")
+                "bad_gain", "duplicate", "too_old", "stale")
     raw_reached = {k: c1[k] - c0[k] for k in refusals if c1[k] != c0[k]}
     assert raw_reached == {}, f"raw junk reached the decoder: {raw_reached}"
     sent_raw_zenoh = sum(v for k, v in raw["sent"].items() if k.startswith("zenoh/") and "error" not in k)
