@@ -1,8 +1,9 @@
-"""Sweep throughput: the default sigma table batched vs one configuration at a time, same code.
+"""Sweep throughput: the default gain table batched vs one configuration at a time, same code.
 
 Prints configuration-steps per second for (a) one vectorised batch in one process, (b) the same
 batch split over the CPU's processes (what ``teleop table`` does), (c) a loop over configurations
-one by one (a sample of the grid, spread across it), and the table's wall time against its 5 s target.
+one by one (a sample of the grid, spread across it), and the table's wall time against its 10 s target
+(issue 15: the default grid on this 2-core machine).
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from master.table import TableSpec, build_table
 
 def main() -> int:
     spec = TableSpec()
-    scs = spec.scenarios()
+    grid, plain = spec.scenarios()
+    scs = grid + plain
     steps = scs[0].steps
     total = len(scs) * steps
 
@@ -42,15 +44,15 @@ def main() -> int:
     r_batch = total / t_batch
     r_par = total / t_par
     r_single = len(sample) * steps / t_single
-    n_d, n_s = len(spec.delays_s), len(spec.sigmas)
+    dims = f"{len(spec.tasks)} tasks x {len(spec.delays_s)} delays x {len(spec.bs)} b x {len(spec.sigmas)} sigmas"
     print(f"per-config loop ({len(sample)} configs of the grid, 1 process): {r_single:,.0f} config-steps/s")
     print(f"batched ({len(scs)} configs x {steps} steps, 1 process): {r_batch:,.0f} config-steps/s "
           f"in {t_batch:.2f} s")
     print(f"sweep batched vs per-config: {r_batch:,.0f} vs {r_single:,.0f} config-steps/s, {r_batch / r_single:.1f}x")
     print(f"sweep batched x{workers} processes vs per-config: {r_par:,.0f} vs {r_single:,.0f} config-steps/s, "
           f"{r_par / r_single:.1f}x")
-    print(f"default table {n_d}x{n_s}x{spec.seeds} seeds, {scs[0].duration:g} s at {1 / scs[0].dt:g} Hz: "
-          f"{t_table:.2f} s wall (target <= 5 s), target/actual {5.0 / t_table:.1f}x")
+    print(f"default table {dims} x {spec.seeds} seeds (+ plain references), {scs[0].duration:g} s at "
+          f"{1 / scs[0].dt:g} Hz: {t_table:.2f} s wall (target <= 10 s), target/actual {10.0 / t_table:.1f}x")
     return 0
 
 

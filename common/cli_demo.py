@@ -2,9 +2,10 @@
 
 As root it makes two network namespaces joined by a veth pair and injects the delay on the link
 (netem, or the NFQUEUE fallback); otherwise both daemons run on loopback with the delay emulated
-in-process at each receiver. It builds a sigma table first (a coarse `teleop table`), then writes
-``DIR/master.mcap`` and ``DIR/slave.mcap``, prints the log summaries and the eq. (6)-(7) metrics and
-plots both logs.
+in-process at each receiver. Both daemons run the push/pull ``cycle`` task (common.tasks) and the master
+follows the shipped gain table's path tuned for it, so the delay step visibly switches the gains (b and
+sigma, ramped). It writes ``DIR/master.mcap`` and ``DIR/slave.mcap``, prints the log summaries, the
+gain switches and the eq. (6)-(7) metrics, and plots both logs.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import argparse
 import json
 import time
 from pathlib import Path
+
+import numpy as np
 
 from common.cli import UserError
 from common.units import duration_arg
@@ -28,7 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="one-way delay before the step, e.g. 20ms (default 20ms)")
     p.add_argument("--step-to", type=duration_arg(unit="ms"), default=150.0,
                    help="one-way delay after the step, e.g. 150ms (default 150ms)")
-    p.add_argument("--table", help="use this sigma table instead of building one")
+    p.add_argument("--table", help="gain table JSON (default: the shipped one, master/table_default.json)")
+    p.add_argument("--task", choices=("wall", "free", "cycle"), default="cycle",
+                   help="the task both daemons simulate, and the table path the master follows (default cycle)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -76,22 +81,20 @@ def run(args: argparse.Namespace) -> int:
     mode, why = choose_mode(args.mode)
     if mode == "local" and args.mode == "auto":
         print(f"demo: local mode (loopback, delay emulated in-process): {why}", file=sys.stderr, flush=True)
-    if args.table:
-        table = Path(args.table)
-    else:
-        from master.plots import plot_table
-        from master.table import TableSpec, build_table
+    from master import DEFAULT_TABLE
+    from master.table import GainTable, TableError
 
-        t0 = time.monotonic()
-        spec = TableSpec(delays_s=(0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4), seeds=2)
-        tab = build_table(spec, workers=2)
-        table = out / "table.json"
-        tab.save(table)
-        plot_table(tab, str(out / "table.png"))
-        if not args.json:
-            print(f"sigma table ({len(spec.delays_s)} delays x {len(spec.sigmas)} sigmas x {spec.seeds} seeds) "
-                  f"built in {time.monotonic() - t0:.1f} s: sigma-path {list(tab.sigma_path)}")
-    res = run_pair(out, table, args.duration, delay_ms=args.delay, step_to_ms=args.step_to, mode=mode)
+    table = Path(args.table) if args.table else DEFAULT_TABLE
+    try:
+        tab = GainTable.load(table).for_task(args.task)
+    except TableError as e:
+        raise UserError(f"gain table refused: {e}") from None
+    before, after = tab.lookup(args.delay / 1e3), tab.lookup(args.step_to / 1e3)
+    if not args.json:
+        print(f"gain table {table} (path tuned for {args.task}): {args.delay:g} ms -> b = {before[0]:.3g} N s/m, "
+              f"sigma = {before[1]:g} 1/s; {args.step_to:g} ms -> b = {after[0]:.3g}, sigma = {after[1]:g}")
+    res = run_pair(out, table, args.duration, delay_ms=args.delay, step_to_ms=args.step_to, mode=mode,
+                   extra_master=["--task", args.task], extra_slave=["--task", args.task])
     if res.returncodes.get("master") or res.returncodes.get("slave"):
         raise UserError(f"a daemon failed: {res.returncodes}\n{res.stderr.get('master', '')[-2000:]}\n"
                         f"{res.stderr.get('slave', '')[-2000:]}")
@@ -99,7 +102,21 @@ def run(args: argparse.Namespace) -> int:
     sm, ss, mt = summarize(dm), summarize(ds), metrics(dm, ds)
     plot(dm, out / "master.png")
     plot(ds, out / "slave.png")
-    summary = {"mode": res.mode, "out": str(out), "master": sm, "slave": ss, "metrics": mt, "injector": res.injector}
+    st = dm.channels["/master/state"]
+    gains = [{"t_s": round((int(e["t_ns"]) - int(st["t_ns"][0])) / 1e9, 3), **{k: e.get(k) for k in
+              ("b_target", "sigma_target", "reason")}} for e in dm.events if e.get("kind") == "gains"]
+    used = {}
+    for name, log, topic in (("master", dm, "/master/state"), ("slave", ds, "/slave/state")):
+        rows = log.channels[topic]
+        live = rows["has_peer"] > 0
+        # of the packets the peer sent while the link was live, the share this side held for >= 1 tick
+        seqs = rows["peer_seq"][live].astype(np.int64)
+        used[name] = float(np.unique(seqs).size / (seqs.max() - seqs.min() + 1)) if live.any() else 0.0
+    summary = {"mode": res.mode, "out": str(out), "master": sm, "slave": ss, "metrics": mt, "injector": res.injector,
+               "task": args.task, "gain_switches": gains,
+               "b_range": [float(st["b"].min()), float(st["b"].max())],
+               "sigma_range": [float(st["sigma"].min()), float(st["sigma"].max())],
+               "packets_used": used}
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     if args.json:
         print(json.dumps(summary, indent=1, default=str))
@@ -110,5 +127,10 @@ def run(args: argparse.Namespace) -> int:
         print(format_summary(sm))
         print(format_summary(ss))
         print(format_metrics(mt))
+        print(f"gains: b {summary['b_range'][0]:.3g}..{summary['b_range'][1]:.3g} N s/m, sigma "
+              f"{summary['sigma_range'][0]:g}..{summary['sigma_range'][1]:g} 1/s, {len(gains)} switches"
+              + "".join(f"\n  t = {g['t_s']:.2f} s: {g['reason']}" for g in gains[:6]))
+        print("packets used (share of the peer's packets held for at least one tick): "
+              + ", ".join(f"{k} {v:.1%}" for k, v in used.items()))
         print(f"logs, plots and summary.json in {out}/")
     return 0

@@ -458,7 +458,7 @@ def plot_pair(master: LogData, slave: LogData, out: Path) -> None:
 # -- clock alignment between the two hosts ----------------------------------------------------------------
 def _first_holds(rx: np.ndarray) -> np.ndarray:
     """Rows where a new peer packet was first held (its arrival tick)."""
-    held = _held(rx)
+    held = held_rows(rx)
     ps = rx["peer_seq"].astype(np.int64)
     new = np.ones(len(rx), bool)
     new[1:] = ps[1:] != ps[:-1]
@@ -547,42 +547,7 @@ def _stats_ms(x: np.ndarray) -> dict:
 
 
 # -- metrics (eqs. 6-7) -----------------------------------------------------------------------------------
-def _held(arr: np.ndarray) -> np.ndarray:
-    """Rows that held a peer packet this tick."""
-    names = arr.dtype.names
-    if "has_peer" in names:
-        return arr["has_peer"].astype(bool)
-    return arr["peer_send_ns"] > 0
-
-
-def causal_error(rx: np.ndarray, tx: np.ndarray, field: str) -> dict:
-    """For each ``rx`` tick holding a packet from ``tx``: rx[field] - tx[field] at the tick that sent it."""
-    both = set(rx.dtype.fields or ()) & set(tx.dtype.fields or ())
-    old = {new: o for o, new in logschema.LEGACY.items()}
-    field = next((c for c in (field, logschema.LEGACY.get(field), old.get(field)) if c in both), field)
-    for a, n in ((rx, "receiver"), (tx, "sender")):
-        missing = {"seq", "peer_seq", field} - set(a.dtype.fields or ())
-        if missing:
-            raise UserError(f"{n} state lacks fields {sorted(missing)}")
-    held = _held(rx)
-    seqs = tx["seq"].astype(np.uint64)
-    order = np.argsort(seqs, kind="stable")
-    sorted_seqs = seqs[order]
-    want = rx["peer_seq"][held].astype(np.uint64)
-    pos = np.searchsorted(sorted_seqs, want)
-    pos_c = np.minimum(pos, len(sorted_seqs) - 1) if len(sorted_seqs) else pos
-    found = (pos < len(sorted_seqs)) & (sorted_seqs[pos_c] == want) if len(sorted_seqs) else np.zeros(0, bool)
-    rx_vals = rx[field][held][found].astype(float)
-    tx_vals = tx[field][order[pos_c[found]]].astype(float) if len(sorted_seqs) else np.zeros(0)
-    err = rx_vals - tx_vals
-    out = {"ticks": int(len(rx)), "held": int(held.sum()), "matched": int(found.sum()),
-           "unmatched": int(held.sum() - found.sum())}
-    if len(err):
-        out.update(max_abs=float(np.max(np.abs(err))), rms=float(np.sqrt(np.mean(err ** 2))),
-                   mean=float(np.mean(err)))
-    else:
-        out.update(max_abs=None, rms=None, mean=None)
-    return out
+from common.metrics import causal_error, held_rows  # noqa: E402  (re-exported: `teleop log metrics` and tests)
 
 
 def _states(master: LogData, slave: LogData) -> tuple[np.ndarray, np.ndarray]:
@@ -596,8 +561,12 @@ def _states(master: LogData, slave: LogData) -> tuple[np.ndarray, np.ndarray]:
 
 def metrics(master: LogData, slave: LogData) -> dict:
     m, s = _states(master, slave)
-    f = causal_error(m, s, "f")
-    v = causal_error(s, m, "xdot")
+    try:
+        f = causal_error(m, s, "f")
+        v = causal_error(s, m, "xdot")
+        x = causal_error(s, m, "x")  # position tracking |x_s(t) - x_m(t - T(t))|
+    except ValueError as e:
+        raise UserError(str(e)) from None
     clock: dict = {"valid": False}
     off = clock_offset(m, s)
     if off["valid"]:
@@ -619,7 +588,8 @@ def metrics(master: LogData, slave: LogData) -> dict:
     return _clean({"master": str(master.path), "slave": str(slave.path),
                    "truncated": {"master": master.truncated, "slave": slave.truncated},
                    "F_err": f["max_abs"], "F_rms": f["rms"], "xdot_err": v["max_abs"], "xdot_rms": v["rms"],
-                   "force": f, "velocity": v, "clock": clock})
+                   "pos_err": x["max_abs"], "pos_rms": x["rms"],
+                   "force": f, "velocity": v, "position": x, "clock": clock})
 
 
 def format_metrics(r: dict) -> str:
@@ -633,7 +603,9 @@ def format_metrics(r: dict) -> str:
              f"velocity error (eq. 7): max |xd_s - xd_m| = {g(r['xdot_err'])} m/s, "
              f"rms = {g(r['xdot_rms'])} m/s "
              f"({v['matched']} slave ticks matched, {v['ticks'] - v['held']} before any packet, "
-             f"{v['unmatched']} unmatched)"]
+             f"{v['unmatched']} unmatched)",
+             f"position tracking: max |x_s - x_m| = {g(r.get('pos_err'))} m, rms = {g(r.get('pos_rms'))} m "
+             "(each slave tick against the master tick that sent the packet it held)"]
     c = r.get("clock", {})
     if c.get("valid"):
         lines.append(f"clocks: slave monotonic - master monotonic = {c['slave_minus_master_ms']:+.3f} ms "

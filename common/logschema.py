@@ -66,6 +66,8 @@ TOPICS: dict[str, Topic] = {
         F("f_h", "float64", "N", "operator force"),
         F("flags", "uint32", "", "packet flags sent (bit 0 SAFE)"),
         F("has_peer", "uint8", "", "1: a live peer packet was used this tick"),
+        F("b", "float64", "N s/m", "wave impedance in force (the gain schedule's, ramped)"),
+        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used"),
     ), "one row per master tick"),
     "/slave/state": Topic("waveteleop/msg/SlaveState", (
         *_STATE,
@@ -73,6 +75,8 @@ TOPICS: dict[str, Topic] = {
         F("flags", "uint32", "", "packet flags sent (bit 0 SAFE)"),
         F("has_peer", "uint8", "", "1: a live peer packet was used this tick"),
         F("safe", "uint8", "", "1: watchdog safe state"),
+        F("b", "float64", "N s/m", "wave impedance of the held packet (the slave decodes with it)"),
+        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used"),
     ), "one row per slave tick"),
     "/master/delay": Topic("waveteleop/msg/Delay", (
         F("t_ns", "uint64", "ns", "monotonic time of the sample"),
@@ -81,6 +85,9 @@ TOPICS: dict[str, Topic] = {
         F("forecast_oneway_ms", "float64", "ms", "forecast one-way delay the scheduler uses"),
         F("sigma_target", "float64", "1/s", "sigma the table gives for the forecast"),
         F("sigma", "float64", "1/s", "sigma in force (rate-limited towards the target)"),
+        F("b_target", "float64", "N s/m", "wave impedance the table gives for the forecast"),
+        F("b", "float64", "N s/m", "wave impedance in force (ramped in log b towards the target)"),
+        F("stale", "uint8", "", "1: no fresh forecast (the table's fallback gains are used)"),
     ), "one row per RTT sample"),
     "/probe/rtt": Topic("waveteleop/msg/ProbeRtt", (
         F("t_ns", "uint64", "ns", "monotonic time the result arrived"),

@@ -29,6 +29,8 @@ class PeerPort:
         self.link = link
         self.rx = WaveReceiver(self.dt, int(timeout_ms * 1e6))
         self.int_out = 0.0  # running integral of the wave we send
+        self.energy_out = 0.0  # running wave energy we send, 1/2 integral w^2 dt (J; in every packet)
+        self.b_out = 10.0  # the wave impedance of our last packet (N s/m; set by the core)
         self._events: list[tuple[str, dict]] = []
 
     def receive(self, datagram: bytes, now_ns: int) -> Packet | None:
@@ -41,7 +43,8 @@ class PeerPort:
             self.rx.last_rx_ns = None
             self.peer_restarted()
             return None
-        return pkt if self.rx.accept(pkt.seq, pkt.send_ns, pkt.wave, pkt.integral, now_ns) else None
+        return pkt if self.rx.accept(pkt.seq, pkt.send_ns, pkt.wave, pkt.integral, now_ns, pkt.b,
+                                     pkt.energy) else None
 
     def peer_restarted(self) -> None:
         """The peer vanished and came back (liveliness) or said BYE: accept its fresh sequence space."""
@@ -54,4 +57,5 @@ class PeerPort:
 
     def bye(self, now_ns: int) -> bytes:
         """The last packet: tells the peer to go safe now rather than after its watchdog."""
-        return self.link.encode(now_ns, 0.0, self.int_out, 0.0, FLAG_BYE | FLAG_SAFE)
+        return self.link.encode(now_ns, 0.0, self.int_out, 0.0, FLAG_BYE | FLAG_SAFE, b=self.b_out,
+                                energy=self.energy_out)

@@ -26,8 +26,12 @@ class OperatorProfile:
     """Operator force F_h(t) in N.
 
     ``kind``: "step" (``amplitude`` from ``start`` s on), "ramp" (slope ``amplitude``/``period`` N/s from
-    ``start`` up to ``amplitude``), "sine" (``amplitude``*sin(2 pi t/``period``) from ``start``), or
-    "script" (piecewise-linear through ``points`` = ((t_s, F_N), ...), held after the last point).
+    ``start`` up to ``amplitude``), "sine" (``amplitude``*sin(2 pi t/``period``) from ``start``),
+    "script" (piecewise-linear through ``points`` = ((t_s, F_N), ...), held after the last point), or
+    "track": a human hand, an impedance (stiffness ``kh`` N/m, damping ``bh`` N s/m) pulling the
+    master towards an intended position: ``points`` = ((t_s, x_m), ...) joined by minimum-jerk moves
+    (a reaching hand's profile). ``F_h = kh (r - x) + bh (r' - xdot)``: a sluggish channel (large b)
+    costs the operator force instead of hiding it, which a force source would not show.
     """
 
     kind: str = "step"
@@ -35,17 +39,45 @@ class OperatorProfile:
     start: float = 0.1
     period: float = 1.0
     points: tuple[tuple[float, float], ...] = field(default_factory=tuple)
+    kh: float = 200.0
+    bh: float = 10.0
+
+    @property
+    def is_track(self) -> bool:
+        return self.kind == "track"
 
     def __post_init__(self) -> None:
-        if self.kind not in ("step", "ramp", "sine", "script"):
-            raise ValueError(f"operator.kind must be step, ramp, sine or script, not {self.kind!r}")
-        if self.kind == "script" and not self.points:
-            raise ValueError("operator.points must list (t_s, F_N) pairs for kind 'script'")
+        if self.kind not in ("step", "ramp", "sine", "script", "track"):
+            raise ValueError(f"operator.kind must be step, ramp, sine, script or track, not {self.kind!r}")
+        if self.kind in ("script", "track") and not self.points:
+            raise ValueError(f"operator.points must list (t_s, value) pairs for kind {self.kind!r}")
+        if not (self.kh >= 0 and self.bh >= 0 and math.isfinite(self.kh + self.bh)):
+            raise ValueError("operator.kh and operator.bh must be finite and >= 0")
         if self.period <= 0:
             raise ValueError("operator.period must be > 0 s")
 
+    def reference(self, t):
+        """"track": the intended position r(t) (m) and velocity r'(t) (m/s), minimum-jerk between points."""
+        t = np.asarray(t, dtype=float)
+        ts = np.array([p[0] for p in self.points], dtype=float)
+        xs = np.array([p[1] for p in self.points], dtype=float)
+        i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 1)
+        i1 = np.minimum(i + 1, len(ts) - 1)
+        T = np.maximum(ts[i1] - ts[i], 1e-12)
+        tau = np.clip((t - ts[i]) / T, 0.0, 1.0)
+        tau = np.where(i1 == i, 1.0, tau)
+        s = tau ** 3 * (10 - 15 * tau + 6 * tau * tau)
+        ds = 30 * tau ** 2 * (1 - tau) ** 2 / T
+        r = xs[i] + (xs[i1] - xs[i]) * s
+        rd = np.where((i1 == i) | (t < ts[0]), 0.0, (xs[i1] - xs[i]) * ds)
+        return r, rd
+
     def force(self, t):
-        """F_h at time(s) ``t`` (s)."""
+        """F_h at time(s) ``t`` (s); for "track" the hand's force with the master at rest at 0 (use
+        :func:`hand_force` with the master's state)."""
+        if self.kind == "track":
+            r, rd = self.reference(t)
+            return self.kh * r + self.bh * rd
         t = np.asarray(t, dtype=float)
         on = t >= self.start
         if self.kind == "step":
@@ -60,6 +92,11 @@ class OperatorProfile:
             fs = np.array([p[1] for p in self.points], dtype=float)
             f = np.interp(t, ts, fs, left=0.0, right=fs[-1])
         return f
+
+
+def hand_force(r, rd, x, xdot, kh, bh):
+    """The "track" operator's force on the master (N): ``kh (r - x) + bh (r' - xdot)``."""
+    return kh * (r - x) + bh * (rd - xdot)
 
 
 @dataclass(frozen=True)

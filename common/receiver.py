@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from common.integral import balance_step
+from common.passivity import passivity_step
 
 
 @dataclass
@@ -29,6 +30,8 @@ class RxSample:
     send_ns: int  # its send stamp (peer clock)
     safe: bool
     event: str | None  # "safe" / "resume" / None
+    b: float = 10.0  # wave impedance the held packet was encoded with (N s/m)
+    balance: float = 0.0  # passivity observer of this direction: energy received - used (J)
 
 
 class WaveReceiver:
@@ -40,15 +43,20 @@ class WaveReceiver:
         self.wave = 0.0
         self.integral = 0.0
         self.used = 0.0
+        self.b = 10.0
+        self.energy = 0.0  # sender's running wave energy carried by the held packet (J)
+        self.energy_used = 0.0  # what this port has used (J)
         self.last_rx_ns: int | None = None
         self.safe = True  # until the first packet
         self._resync = True
 
-    def accept(self, seq: int, send_ns: int, wave: float, integral: float, now_ns: int) -> bool:
+    def accept(self, seq: int, send_ns: int, wave: float, integral: float, now_ns: int, b: float = 10.0,
+               energy: float = 0.0) -> bool:
         """Offer a decoded packet; returns False (ignored) if not newer than the held one."""
         if seq <= self.seq:
             return False
         self.seq, self.send_ns, self.wave, self.integral = seq, send_ns, wave, integral
+        self.b, self.energy = b, energy
         self.last_rx_ns = now_ns
         return True
 
@@ -59,7 +67,9 @@ class WaveReceiver:
         self.integral = 0.0
         self._resync = True
 
-    def step(self, now_ns: int, sigma: float) -> RxSample:
+    def step(self, now_ns: int, sigma: float, pc: bool = False) -> RxSample:
+        """This tick's wave: eq. (5) with ``sigma``, then the passivity observer (and controller when
+        ``pc``: the used wave is clipped so this direction never uses more energy than was sent)."""
         event = None
         alive = self.last_rx_ns is not None and now_ns - self.last_rx_ns <= self.timeout_ns
         if not alive:
@@ -67,14 +77,20 @@ class WaveReceiver:
                 event = "safe"
             self.safe = True
             self._resync = True
-            return RxSample(self.wave, 0.0, self.integral, self.used, 0.0, self.seq, self.send_ns, True, event)
+            return RxSample(self.wave, 0.0, self.integral, self.used, 0.0, self.seq, self.send_ns, True, event,
+                            self.b, self.energy - self.energy_used)
         if self.safe:
             event = "resume" if self.seq >= 0 else None
             self.safe = False
         if self._resync:
             # start the balance from here: Delta = 0 on the first tick after (re)connection
             self.used = self.integral - self.wave * self.dt
+            # and the energy account: what was sent before the outage is not credit to spend now
+            self.energy_used = self.energy - 0.5 * self.wave * self.wave * self.dt
             self._resync = False
         used, self.used, delta = balance_step(self.wave, self.integral, self.used, sigma, self.dt)
-        return RxSample(self.wave, float(used), self.integral, float(self.used), float(delta), self.seq,
-                        self.send_ns, False, event)
+        out, self.energy_used, balance = passivity_step(used, self.energy, self.energy_used, self.dt, pc)
+        if pc:
+            self.used += (out - used) * self.dt  # the integral account follows what was really applied
+        return RxSample(self.wave, float(out), self.integral, float(self.used), float(delta), self.seq,
+                        self.send_ns, False, event, self.b, float(balance))

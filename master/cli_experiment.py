@@ -1,12 +1,12 @@
 """``teleop experiment``: the headline experiment (see master.experiment).
 
-    teleop experiment [--trace FILE...] [--loss P] [--duration S] [--offline] [--json] [--out DIR]
-                      [--table T] [--step S|auto] [--offset N] [--mode auto|netns|local]
+    teleop experiment [--offline] [--trace FILE...] [--synthetic KIND...] [--task wall|free|cycle|all]
+                      [--json] [--out DIR] [--table T] [--duration 40s] [--loss P] [--rtt-scale F]
 
-Always runs the offline comparison first (it names the best fixed sigma, cheaply, from the whole
-grid); unless ``--offline`` it then runs the daemon pair once per trace and condition, in two network
-namespaces with the trace replayed on the veth by the NFQUEUE injector when root, else on loopback
-with the delay emulated in-process (no loss there), and compares the two rankings.
+Offline (the simulator): the five conditions plain, best_fixed, sigma_path, scheduled and oracle on
+every trace x task. Unless ``--offline`` it then runs the daemon pair once per trace and condition
+(all but the oracle, which needs the future), in two network namespaces with the trace replayed on the
+veth by the injector when root, else on loopback with the delay emulated in-process.
 """
 
 from __future__ import annotations
@@ -21,31 +21,28 @@ from pathlib import Path
 import numpy as np
 
 from common.cli import UserError, check_output
+from common.metrics import COST_KEYS, normalised_cost
 from common.progress import Progress
 from common.units import duration_arg, loss_arg, nonneg
 from master import DEFAULT_TABLE
 from master.experiment import (
     CONDITIONS,
-    PREDICTORS,
     ExperimentParams,
-    compare_rankings,
-    conditions_of,
-    cost,
+    is_volatile,
     load_replay,
-    log_energy,
-    ranking,
     replay_info,
     run_offline,
     summarise,
-    verdict,
+    targets,
 )
-from master.table import SigmaTable, TableError
+from master.table import GainTable, TableError
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_TRACES = ("ripe-atlas/ripe-13746.csv", "ripe-atlas/ripe-11815.csv",
                   "5g-mmwave/mmWave_delay__ping-cloud-cmWave.txt")
-LABELS = {"sigma0": "σ = 0", "best_fixed": "best fixed σ", "scheduled_ar24": "scheduled, AR(24)",
-          "scheduled_default": "scheduled, default predictor"}
+LABELS = {"plain": "plain (b_ref, σ = 0)", "best_fixed": "best fixed (b, σ)", "sigma_path": "σ path (seed)",
+          "scheduled": "scheduled (b, σ)", "oracle": "oracle (true future delay)"}
+ONLINE = ("plain", "best_fixed", "sigma_path", "scheduled")
 
 
 def rtt_dir() -> Path:
@@ -53,7 +50,8 @@ def rtt_dir() -> Path:
     for cand in (ROOT / ".." / "shared" / "data" / "rtt", ROOT / ".." / ".." / "shared" / "data" / "rtt"):
         if cand.is_dir():
             return cand.resolve()
-    raise UserError("no --trace given and the default traces (../shared/data/rtt) are not present")
+    raise UserError("no --trace given and the default traces (../shared/data/rtt) are not present "
+                    "(use --trace FILE or --synthetic cellular,handover,satellite,steady)")
 
 
 def default_traces() -> list[str]:
@@ -65,26 +63,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trace", nargs="+", metavar="FILE",
                    help="RTT traces (canonical CSV or ping output; default: 2 RIPE + 1 5G trace from "
                         "../shared/data/rtt)")
-    p.add_argument("--loss", type=loss_arg(), default=0.02,
-                   help="Bernoulli loss per direction: 0.02 or 2%% (default 2%%)")
-    p.add_argument("--duration", type=duration_arg(allow_zero=False), default=20.0,
-                   help="per run, e.g. 20s (default 20s)")
+    p.add_argument("--synthetic", metavar="KINDS",
+                   help="also (or instead) synthetic paths: comma list of cellular, handover, satellite, steady "
+                        "(probe.synthetic, seeded)")
+    p.add_argument("--task", default="all", help="wall, free, cycle or all (default all: the mean over the three)")
+    p.add_argument("--loss", type=loss_arg(), default=0.0, help="Bernoulli loss per direction: 0.02 or 2%% (default 0)")
+    p.add_argument("--loss-burst", type=nonneg(), default=1.0,
+                   help="mean loss burst in packets (> 1: Gilbert-Elliott; default 1 = Bernoulli)")
+    p.add_argument("--duration", type=duration_arg(allow_zero=False), default=40.0, help="per run (default 40s)")
     p.add_argument("--offline", action="store_true", help="the simulator only (no daemons)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--out", default="experiment-out", help="directory for results.md/json, the PNG and logs")
     p.add_argument("--table", default=str(DEFAULT_TABLE),
-                   help="sigma table JSON (default: the table shipped with the package, master/table_default.json)")
-    p.add_argument("--step", default="auto",
-                   help="replay step per trace sample, e.g. 250ms (default auto: the trace's interval "
-                        "up to 1.5 s, else 250 ms, i.e. RIPE compressed 960x)")
-    p.add_argument("--time-scale", type=nonneg(positive=True),
-                   help="alternative to --step: trace seconds per replay second")
+                   help="gain table JSON (default: the table shipped with the package, master/table_default.json)")
+    p.add_argument("--step", type=duration_arg(allow_zero=False), default=None,
+                   help="replay step per trace sample, e.g. 250ms (default: the trace's interval up to 1.5 s, "
+                        "else 250 ms, i.e. RIPE compressed 960x)")
     p.add_argument("--offset", type=nonneg(int), default=0, help="first trace sample to replay (default 0)")
     p.add_argument("--rtt-scale", type=nonneg(positive=True), default=1.0,
                    help="multiply every RTT by this (a synthetic longer path; default 1 = as measured)")
     p.add_argument("--seed", type=nonneg(int), default=0, help="loss/probe randomness (default 0)")
-    p.add_argument("--repeat", type=int, default=1,
-                   help="online: run every condition this many times (means reported, spread in cost_runs)")
+    p.add_argument("--workers", type=nonneg(int, positive=True), default=2, help="simulator processes (default 2)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
                    help="online: netns (root) or local (loopback, emulated delay); default auto")
     p.add_argument("--plot", metavar="PNG", help="where to draw the figure (default OUT/experiment.png)")
@@ -92,18 +91,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _step(args) -> float | None:
-    if args.step in (None, "auto"):
-        return None
-    from common.channel import parse_duration
+def _synthetic(kinds: str, duration: float, out: Path) -> list[str]:
+    from common.trace import write_trace
+    from probe.synthetic import KINDS, synthetic_trace
 
-    try:
-        s = parse_duration(args.step)
-    except ValueError as e:
-        raise UserError(f"--step: {e}") from None
-    if not s > 0:
-        raise UserError("--step must be > 0")
-    return s
+    files = []
+    for i, k in enumerate(x.strip() for x in kinds.split(",") if x.strip()):
+        if k not in KINDS:
+            raise UserError(f"--synthetic: {k!r} is not one of {', '.join(KINDS)}")
+        tr = synthetic_trace(k, duration_s=max(duration * 2, 60.0), seed=i + 1)
+        f = out / f"{k}{i + 1}.csv"
+        write_trace(f, tr)
+        files.append(str(f))
+    return files
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,60 +111,58 @@ def run(args: argparse.Namespace) -> int:
         check_output(args.plot, "--plot")
     if not (0 <= args.loss < 1):
         raise UserError("--loss must be in [0, 1)")
-    if not (1 <= args.repeat <= 20):
-        raise UserError("--repeat must be in 1..20")
     if not (0 < args.duration <= 3600):
         raise UserError("--duration must be in (0, 3600] s")
+    if args.task != "all":
+        from common.tasks import TASK_NAMES
+
+        if args.task not in TASK_NAMES:
+            raise UserError(f"--task must be all or one of {', '.join(TASK_NAMES)}, not {args.task!r}")
     try:
-        table = SigmaTable.load(args.table)
+        table = GainTable.load(args.table)
     except TableError as e:
-        raise UserError(f"sigma table refused: {e}") from None
-    traces = args.trace or default_traces()
-    step = _step(args)
+        raise UserError(f"gain table refused: {e}") from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    traces = list(args.trace or [])
+    if args.synthetic:
+        traces += _synthetic(args.synthetic, args.duration, out)
+    if not traces:
+        traces = default_traces()
     replays = []
     for t in traces:
         try:
-            s = step
-            if args.time_scale is not None:
-                if not args.time_scale > 0:
-                    raise UserError("--time-scale must be > 0")
-                probe = load_replay(t, 1.0, 1.0)
-                s = probe.interval_s / args.time_scale
-            replays.append(load_replay(t, args.duration, s, args.offset, args.rtt_scale))
-        except UserError:
-            raise
+            replays.append(load_replay(t, args.duration, args.step, args.offset, args.rtt_scale))
         except (ValueError, OSError) as e:
             raise UserError(f"trace {t}: {e}") from None
     names = [r.name for r in replays]
     if len(set(names)) != len(names):
         raise UserError(f"traces must have distinct file names, got {names}")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    params = ExperimentParams(duration_s=args.duration, loss=args.loss, seed=args.seed)
-    n_off = len(replays) * (len(table.sigmas) + 2) * int(round(args.duration / params.base.dt))
+    params = ExperimentParams(duration_s=args.duration, loss=args.loss, burst=max(args.loss_burst, 1.0),
+                              seed=args.seed, task=args.task)
+    ntask = 3 if args.task == "all" else 1
+    n_off = len(replays) * ntask * (len(table.bs) * len(table.sigmas) + 4) * int(round(args.duration / 1e-3))
     t0 = time.monotonic()
     with Progress(n_off, "offline", enabled=False if args.no_progress else None) as bar:
-        off = run_offline(table, replays, params, progress=bar.update)
-    off_pt = conditions_of(off["per_trace"])
-    result = {"command": " ".join(["teleop", "experiment", *sys.argv[2:]]) if sys.argv[1:2] == ["experiment"]
-              else None,
-              "table": str(args.table), "rtt_scale": args.rtt_scale, "loss": args.loss, "duration_s": args.duration,
-              "best_fixed_sigma": off["best_fixed_sigma"], "best_fixed_costs": off["best_fixed_costs"],
-              "replays": {r.name: replay_info(r) for r in replays},
-              "offline": {"conditions": summarise(table, off_pt), "per_trace": off_pt,
-                          "schedules": off["schedules"], "seconds": time.monotonic() - t0}}
+        off = run_offline(table, replays, params, progress=bar.update, workers=args.workers)
+    result = {"command": " ".join(["teleop", "experiment", *sys.argv[2:]]) if sys.argv[1:2] == ["experiment"] else None,
+              "table": str(args.table), "task": args.task, "rtt_scale": args.rtt_scale, "loss": args.loss,
+              "loss_burst": args.loss_burst, "duration_s": args.duration,
+              "objective": table.objective, "pc": table.pc,
+              "replays": {r.name: {**replay_info(r), "volatile": is_volatile(r)} for r in replays},
+              "offline": {**off, "seconds": time.monotonic() - t0}}
     if args.offline:
-        result["conditions"], result["per_trace"] = result["offline"]["conditions"], off_pt
         result["mode"] = "offline"
+        for k in ("conditions", "per_trace", "groups", "targets", "best_fixed"):
+            result[k] = off[k]
     else:
         t1 = time.monotonic()
-        on = run_online(args, table, replays, off["best_fixed_sigma"], out, off_pt)
-        result["online"] = {"conditions": summarise(table, on["per_trace"]), "per_trace": on["per_trace"],
-                            "mode": on["mode"], "note": on["note"], "seconds": time.monotonic() - t1}
-        result["conditions"], result["per_trace"] = result["online"]["conditions"], on["per_trace"]
+        on = run_online(args, table, replays, off, out)
+        result["online"] = {**on, "seconds": time.monotonic() - t1}
         result["mode"] = on["mode"]
-        result["repeat"] = on["repeat"]
-        result["rankings"] = compare_rankings(result["offline"]["conditions"], result["online"]["conditions"])
+        for k in ("conditions", "per_trace", "groups", "targets"):
+            result[k] = on[k]
+        result["best_fixed"] = off["best_fixed"]
     md = markdown(result)
     (out / "results.md").write_text(md)
     (out / "results.json").write_text(json.dumps(result, indent=1, default=_json_default))
@@ -187,17 +185,20 @@ def _json_default(x):
 
 # ------------------------------------------------------------------------------------- online
 
-def master_args(cond: str, best_fixed: float) -> list[str]:
-    if cond == "sigma0":
-        return ["--sigma-fixed", "0"]
+def master_args(cond: str, best: dict, task: str) -> list[str]:
+    tk = [] if task == "all" else ["--task", task]
+    if cond == "plain":
+        return ["--gains-fixed", "10,0", *tk]
     if cond == "best_fixed":
-        return ["--sigma-fixed", f"{best_fixed:g}"]
-    return ["--predictor", PREDICTORS[cond]]
+        return ["--gains-fixed", f"{best['b']:g},{best['sigma']:g}", *tk]
+    if cond == "sigma_path":
+        return ["--policy", "sigma_path", *tk]
+    return ["--policy", "schedule", *tk]
 
 
-def run_online(args, table: SigmaTable, replays, best_fixed: float, out: Path, off_pt: dict) -> dict:
-    """One daemon-pair run per trace and condition; metrics from the MCAP logs."""
-    from common.mcaplog import read_log
+def run_online(args, table: GainTable, replays, off: dict, out: Path) -> dict:
+    """One daemon-pair run per trace and condition (the task of --task, or the wall task for all);
+    metrics from the MCAP logs with the same definitions (common.metrics)."""
     from common.pair import netns_possible, run_pair
 
     ok, why = netns_possible()
@@ -206,62 +207,43 @@ def run_online(args, table: SigmaTable, replays, best_fixed: float, out: Path, o
         mode = "netns" if ok else "local"
     if mode == "netns" and not ok:
         raise UserError(f"--mode netns needs root and iproute2/iptables: {why}")
-    if mode == "netns":
-        note = ("netns: daemons in two network namespaces, trace replayed per direction on the veth by the "
-                f"NFQUEUE injector (T = RTT/2), loss {args.loss:g} per direction, UDP-echo probes at 20 Hz")
-    else:
-        note = (f"local ({why or 'requested'}): both daemons on loopback, trace delay emulated in-process at "
-                "each receiver, no loss injected, predictor fed by in-band RTT")
+    task = args.task if args.task != "all" else "wall"
+    note = (f"{mode}: daemons with the {task} task, trace replayed "
+            + ("per direction on the veth by the injector (T = RTT/2)" if mode == "netns"
+               else "by the in-process emulator at each receiver (no loss)"))
     print(f"online mode: {note}", file=sys.stderr)
     runs: dict = {}
-    k = args.repeat
-    # repeat-major order, so slow drifts of the machine's load spread over all conditions
-    jobs = [(i, rp, c) for i in range(k) for rp in replays for c in CONDITIONS]
+    jobs = [(rp, c) for rp in replays for c in ONLINE]
     with Progress(len(jobs), "online", enabled=False if args.no_progress else None) as bar:
-        for i, rp, cond in jobs:
-            d = out / "runs" / rp.name / cond / (f"rep{i}" if k > 1 else "")
+        for rp, cond in jobs:
+            d = out / "runs" / rp.name / cond
             d.mkdir(parents=True, exist_ok=True)
             csv = rp.write_csv(d / "replay.csv")
-            m = _one_online(d, csv, rp, cond, best_fixed, mode, args, read_log, run_pair)
-            runs.setdefault(rp.name, {}).setdefault(cond, []).append(m)
+            runs.setdefault(rp.name, {})[cond] = _one_online(d, csv, rp, cond, off["best_fixed"], task, mode,
+                                                             args, run_pair)
             bar.update(1)
-    per_trace = {name: {c: merge_runs(rs) for c, rs in conds.items()} for name, conds in runs.items()}
-    for name, conds in per_trace.items():
-        ref = conds["sigma0"]
-        for c, m in conds.items():
-            ok = m.get("ok") and ref.get("ok")
-            m["cost"] = cost(table, m["F_rms"], m["xdot_rms"], m["F_err"], m["xdot_err"], ref) if ok else math.nan
-            # each run against the mean sigma0 run: the run-to-run spread of the cost
-            m["cost_runs"] = [cost(table, r["F_rms"], r["xdot_rms"], r["F_err"], r["xdot_err"], ref)
-                              for r in runs[name][c] if r.get("ok")] if ref.get("ok") else []
-    return {"mode": mode, "note": note, "per_trace": per_trace, "repeat": k}
+    per_trace = {}
+    for name, conds in runs.items():
+        ref = conds["plain"]
+        for m in conds.values():
+            good = m.get("ok") and ref.get("ok")
+            m["cost"] = float(normalised_cost(m, ref, COST_KEYS)) if good else math.nan
+        # the oracle needs the future: offline only
+        conds["oracle"] = dict(off["per_trace"][name]["oracle"], note="offline (needs the future delay)")
+        per_trace[name] = conds
+    vol = [rp.name for rp in replays if is_volatile(rp)]
+    st = [rp.name for rp in replays if not is_volatile(rp)]
+    groups = {"volatile": summarise(per_trace, vol), "steady": summarise(per_trace, st)}
+    return {"mode": mode, "note": note, "per_trace": per_trace, "conditions": summarise(per_trace),
+            "groups": groups, "targets": targets(groups)}
 
 
-def merge_runs(rs: list[dict]) -> dict:
-    """Repeats of one condition: numbers averaged over the runs that worked, ``unstable`` counts
-    unstable runs (a run that failed counts as unstable), the single runs kept under ``runs``."""
-    good = [r for r in rs if r.get("ok")]
-    if len(rs) == 1:
-        m = dict(rs[0])
-        m["unstable"] = int(bool(m["unstable"]))
-        m["runs"] = 1
-        return m
-    m = {"ok": bool(good), "runs": len(rs), "unstable": sum(int(bool(r["unstable"])) for r in rs)}
-    for key in ("F_err", "xdot_err", "F_rms", "xdot_rms", "energy_generated", "sigma_mean", "sigma_max"):
-        m[key] = float(np.mean([r[key] for r in good])) if good else math.nan
-    m["sigma_series"] = good[0].get("sigma_series", []) if good else []
-    m["single_runs"] = [{k: v for k, v in r.items() if k != "sigma_series"} for r in rs]
-    return m
-
-
-def _one_online(d: Path, csv: Path, rp, cond: str, best_fixed: float, mode: str, args, read_log, run_pair) -> dict:
-    from common.cli_log import causal_error
+def _one_online(d: Path, csv: Path, rp, cond: str, best: dict, task: str, mode: str, args, run_pair) -> dict:
+    from common.mcaplog import read_log
+    from common.metrics import causal_error
     from probe.netem import NetemSpec
 
     spec = NetemSpec(trace=str(csv), loss=args.loss)
-    # Until both daemons report the link up the link holds the replay's first sample; then the
-    # replay starts from its beginning, so it begins with teleoperation as it does offline at t = 0
-    # (the operator starts at the master's first packet, a few ms before that).
     lead_in = NetemSpec(delay_ms=float(rp.oneway_s[0] * 1e3), loss=args.loss)
 
     def start_replay(ctx) -> None:
@@ -269,43 +251,36 @@ def _one_online(d: Path, csv: Path, rp, cond: str, best_fixed: float, mode: str,
             inj.set(spec)
 
     res = run_pair(d, Path(args.table), args.duration, mode=mode, step_to_ms=None, spec=lead_in,
-                   emulate=f"trace:{csv},step={rp.step_s}s", extra_master=master_args(cond, best_fixed),
-                   during=start_replay if mode == "netns" else None)
-    m: dict = {"ok": False, "returncodes": res.returncodes, "injector": res.injector}
+                   emulate=f"trace:{csv},step={rp.step_s}s", extra_master=master_args(cond, best, task),
+                   extra_slave=["--task", task], during=start_replay if mode == "netns" else None)
+    m: dict = {"ok": False, "returncodes": res.returncodes}
+    nan = {k: math.nan for k in ("pos_rms", "F_rms", "xdot_rms", "F_err", "xdot_err", "drift", "generated")}
     if res.t_up_ns is None:
-        m["error"] = "link never came up: " + " | ".join(v[-300:] for v in res.stderr.values())
-        for k in ("F_err", "xdot_err", "F_rms", "xdot_rms", "energy_generated", "sigma_mean"):
-            m[k] = math.nan
-        m["unstable"] = True
+        m.update(nan, unstable=True, error="link never came up: " + " | ".join(v[-300:] for v in res.stderr.values()))
         return m
-    ml, sl = read_log(res.master_log), read_log(res.slave_log)
-    ms, ss = ml["/master/state"], sl["/slave/state"]
+    ms, ss = read_log(res.master_log).channels["/master/state"], read_log(res.slave_log).channels["/slave/state"]
     t_to = res.t_up_ns + int(args.duration * 1e9)
-    e = log_energy(ms, ss, t_from_ns=res.t_up_ns, t_to_ns=t_to)
-    bad, why = verdict(e)
 
-    def in_window(a):
+    def win(a):
         t = a["t_ns"].astype(np.int64)
-        return (t >= res.t_up_ns) & (t <= t_to)
+        return a[(t >= res.t_up_ns) & (t <= t_to)]
 
-    win = in_window(ms)
-    # eqs. (6)-(7) as `teleop log metrics` aligns them, over the same window as the energy (each
-    # receiver tick in the window against the peer's tick that sent the packet it held)
-    f = causal_error(ms[win], ss, "F")
-    v = causal_error(ss[in_window(ss)], ms, "xdot")
-    def num(x):
-        return math.nan if x is None else float(x)
+    mw, sw = win(ms), win(ss)
+    f, v, x = causal_error(mw, ss, "f"), causal_error(sw, ms, "xdot"), causal_error(sw, ms, "x")
+    # the passivity observers logged by both ports: generated = the largest deficit of the balance
+    gen = (float(max(0.0, -np.min(mw["balance"])) + max(0.0, -np.min(sw["balance"])))
+           if len(mw) and len(sw) else math.nan)
+    fmax = float(max(np.max(np.abs(mw["f"])), np.max(np.abs(sw["f"])))) if len(mw) else math.nan
+    unstable = not math.isfinite(fmax) or fmax > 20 * float(np.max(np.abs(mw["f_h"]))) + 1.0
 
-    m.update({"ok": True, "F_err": num(f["max_abs"]), "xdot_err": num(v["max_abs"]), "F_rms": num(f["rms"]),
-              "xdot_rms": num(v["rms"]), "energy_generated": e["energy_generated"],
-              "energy_through": e["energy_through"], "unstable": bad, "verdict": why,
-              "sigma_mean": float(np.mean(ms["sigma"][win])) if win.any() else math.nan,
-              "sigma_max": float(np.max(ms["sigma"][win])) if win.any() else math.nan,
-              "master_ticks": int(win.sum()), "logs": [str(res.master_log), str(res.slave_log)]})
-    # sigma in force at the master, every 50 ms of the window (for the figure)
-    tw = (ms["t_ns"][win].astype(np.int64) - res.t_up_ns) / 1e9
-    sw = ms["sigma"][win]
-    m["sigma_series"] = [[round(float(a), 3), float(b)] for a, b in zip(tw[::50], sw[::50])]
+    def num(y):
+        return math.nan if y is None else float(y)
+
+    m.update({"ok": True, "pos_rms": num(x["rms"]), "F_rms": num(f["rms"]), "xdot_rms": num(v["rms"]),
+              "F_err": num(f["max_abs"]), "xdot_err": num(v["max_abs"]),
+              "drift": float(abs(sw["x"][-1] - mw["x"][-1])) if len(mw) and len(sw) else math.nan,
+              "generated": gen, "unstable": bool(unstable), "b_range": [float(mw["b"].min()), float(mw["b"].max())],
+              "sigma_max": float(mw["sigma"].max()), "logs": [str(res.master_log), str(res.slave_log)]})
     return m
 
 
@@ -322,114 +297,86 @@ def _fmt(x, nd=4) -> str:
 
 
 def _table(conds: dict) -> list[str]:
-    lines = ["| condition | F_err N (mean of max) | F_rms N | ẋ_err m/s | ẋ_rms m/s | unstable | energy generated J "
-             "| mean σ | cost (vs σ=0) | traces won |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| condition | cost (plain = 1) | pos_rms mm | F_rms N | ẋ_rms m/s | F_err N | unstable | traces won |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    if not conds:
+        return lines + ["| (none) | | | | | | | |"]
     best = min(conds, key=lambda c: (conds[c]["unstable"], conds[c]["cost"]))
     for c in CONDITIONS:
         m = conds[c]
         name = f"**{c}**" if c == best else c
-        lines.append(f"| {name} | {_fmt(m['F_err'])} | {_fmt(m['F_rms'])} | {_fmt(m['xdot_err'])} | "
-                     f"{_fmt(m['xdot_rms'])} | {m['unstable']}/{m['runs']} | {_fmt(m['energy_generated'])} | "
-                     f"{_fmt(m['sigma_mean'], 3)} | {m['cost']:.4f} | {m['wins']} |")
-    return lines
-
-
-def _per_trace(pt: dict) -> list[str]:
-    lines = ["| trace | " + " | ".join(CONDITIONS) + " |", "|---|" + "---:|" * len(CONDITIONS)]
-    for t, conds in pt.items():
-        cells = []
-        for c in CONDITIONS:
-            m = conds[c]
-            flag = f" ({int(m['unstable'])} unstable)" if m.get("unstable") else ""
-            cr = m.get("cost_runs") or []
-            spread = f" [{min(cr):.3f}-{max(cr):.3f}]" if len(cr) > 1 else ""
-            cells.append(f"{_fmt(m['F_rms'])} / {_fmt(m['xdot_rms'])} / {m['cost']:.4f}{spread}{flag}")
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {m['cost']:.4f} | {_fmt(m['pos_rms'] * 1e3)} | {_fmt(m['F_rms'])} | "
+                     f"{_fmt(m['xdot_rms'])} | {_fmt(m['F_err'])} | {m['unstable']}/{m['runs']} | {m['wins']} |")
     return lines
 
 
 def markdown(r: dict) -> str:
-    out = [f"Table {r['table']}; loss {r['loss']:g} per direction; {r['duration_s']:g} s per run; "
-           f"best fixed σ = {r['best_fixed_sigma']:g} 1/s (picked offline over the table's grid).", ""]
+    bf = r["best_fixed"]
+    out = [f"Table {r['table']} (objective {r['objective']['name']} v{r['objective']['version']}); task {r['task']}; "
+           f"loss {r['loss']:g} per direction; {r['duration_s']:g} s per run; best fixed (b, σ) = "
+           f"({bf['b']:g} N s/m, {bf['sigma']:g} 1/s), picked on these traces over the table's grid.", ""]
     out.append("Replays: " + "; ".join(
-        f"{n}: {i['samples']} samples, one per {i['step_s'] * 1e3:.0f} ms ({i['compression']:.3g}x compressed), "
-        f"T {i['oneway_ms']['min']:.1f}-{i['oneway_ms']['max']:.1f} ms"
-        for n, i in r["replays"].items()))
+        f"{n}: {i['samples']} samples, one per {i['step_s'] * 1e3:.0f} ms, T {i['oneway_ms']['min']:.1f}-"
+        f"{i['oneway_ms']['max']:.1f} ms{' (volatile)' if i['volatile'] else ''}" for n, i in r["replays"].items()))
     out.append("")
-    spread_note = " [single runs' min-max]" if r.get("repeat", 1) > 1 else ""
+    sec = r.get("online") or r["offline"]
     for key in ("offline", "online"):
         if key not in r:
             continue
-        sec = r[key]
-        title = "Offline (simulator)" if key == "offline" else f"Online ({sec['note']})"
-        out += [f"**{title}**, overall over {len(sec['per_trace'])} traces:", "", *_table(sec["conditions"]), "",
-                f"Per trace, F_rms N / ẋ_rms m/s / cost{spread_note if key == 'online' else ''}:", "",
-                *_per_trace(sec["per_trace"]), ""]
-    if "rankings" in r:
-        rk = r["rankings"]
-        out.append(f"Ranking offline: {rk['ranking_a_text']}; online: {rk['ranking_b_text']}. "
-                   f"Pairwise (costs within {rk['tolerance'] * 100:g} % tie): "
-                   f"{'agree' if rk['agree'] else 'DISAGREE'}; "
-                   f"opposite: {rk['disagreeing_pairs'] or 'none'}; "
-                   f"tied in one mode only: {rk['tied_in_one'] or 'none'}; "
-                   f"ordered the same way in both: {rk['ordered_in_both'] or 'none'}"
-                   + (" (so the agreement is vacuous)." if not rk["ordered_in_both"] else "."))
+        s = r[key]
+        title = "Offline (simulator)" if key == "offline" else f"Online ({s['note']})"
+        out += [f"**{title}**, all {len(s['per_trace'])} traces:", "", *_table(s["conditions"]), ""]
+        for g in ("volatile", "steady"):
+            if s["groups"].get(g):
+                out += [f"{title}, {g} paths:", "", *_table(s["groups"][g]), ""]
+    out.append("Targets (issue 15): " + "; ".join(
+        f"{k}: {'met' if v['ok'] else 'NOT met'} ({', '.join(f'{a}={_fmt(b, 3)}' for a, b in v.items() if a != 'ok')})"
+        for k, v in sec["targets"].items()))
     return "\n".join(out) + "\n"
 
 
 def plot(r: dict, replays, path: Path) -> None:
-    """Errors and cost per condition (offline and online), and the first trace's delay and sigma(t)."""
+    """Cost per condition (offline, per group) and the first volatile trace's delay with its b and σ paths."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    modes = [k for k in ("offline", "online") if k in r]
-    fig, axes = plt.subplots(1, 4, figsize=(19, 4.4))
+    off = r["offline"]
+    fig, axes = plt.subplots(1, 3, figsize=(18, 4.6))
     x = np.arange(len(CONDITIONS))
-    w = 0.8 / len(modes)
-    for i, mkey in enumerate(modes):
-        conds = r[mkey]["conditions"]
-        for ax, k in ((axes[0], "F_rms"), (axes[1], "xdot_rms"), (axes[2], "cost")):
-            ax.bar(x + i * w, [conds[c][k] for c in CONDITIONS], w, label=mkey)
-    for ax, title in ((axes[0], "F_rms (N), mean over traces"), (axes[1], "ẋ_rms (m/s), mean over traces"),
-                      (axes[2], "cost vs σ = 0 (table objective), mean")):
-        ax.set_xticks(x + w * (len(modes) - 1) / 2, [LABELS[c] for c in CONDITIONS], rotation=15, fontsize=8)
-        ax.set_title(title, fontsize=10)
-        ax.legend(fontsize=8)
-    lo = min(r[k]["conditions"][c]["cost"] for k in modes for c in CONDITIONS)
-    hi = max(r[k]["conditions"][c]["cost"] for k in modes for c in CONDITIONS)
-    axes[2].set_ylim(max(0.0, lo - 0.1), hi + 0.05)
-    ax = axes[3]
-    rp = replays[0]
+    groups = [g for g in ("volatile", "steady") if off["groups"].get(g)] or []
+    w = 0.8 / max(len(groups), 1)
+    for i, g in enumerate(groups):
+        axes[0].bar(x + i * w, [off["groups"][g][c]["cost"] for c in CONDITIONS], w, label=f"{g} paths")
+    axes[0].axhline(1.0, color="k", lw=0.8)
+    axes[0].set_xticks(x + w * (len(groups) - 1) / 2, [LABELS[c] for c in CONDITIONS], rotation=15, fontsize=8)
+    axes[0].set_ylabel("cost (plain = 1)")
+    axes[0].set_title("cost per condition, offline", fontsize=10)
+    axes[0].legend(fontsize=8)
+    rp = next((q for q in replays if is_volatile(q)), replays[0])
     t = np.arange(rp.oneway_s.size) * rp.step_s
-    ax.step(t, rp.oneway_s * 1e3, where="post", color="k", label=f"T = RTT/2 ({rp.name})")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("one-way delay (ms)")
-    ax.set_xlim(0, r["duration_s"])
-    ax2 = ax.twinx()
-    top = r["best_fixed_sigma"]
-    for cond, style in (("scheduled_ar24", "--"), ("scheduled_default", ":")):
-        sch = r["offline"]["schedules"].get(f"{rp.name}/{cond}", [])
-        ts = [0.0] + [a for a, _ in sch] + [r["duration_s"]]
-        ss = [0.0] + [b for _, b in sch] + [sch[-1][1] if sch else 0.0]
-        ax2.step(ts, ss, where="post", ls=style, label=f"σ offline, {cond}")
-        top = max(top, max(ss))
-        if "online" in r:
-            ser = r["online"]["per_trace"][rp.name][cond].get("sigma_series") or []
-            if ser:
-                ax2.plot([a for a, _ in ser], [b for _, b in ser], lw=0.8, alpha=0.7, label=f"σ online, {cond}")
-                top = max(top, max(b for _, b in ser))
-    ax2.axhline(r["best_fixed_sigma"], color="g", lw=0.8, label="best fixed σ")
-    ax2.set_ylabel("σ (1/s)")
-    ax2.set_ylim(-0.05 * max(top, 1.0), 1.1 * max(top, 1.0))
-    ax.set_title("delay replay and scheduled σ", fontsize=10)
-    ax2.legend(fontsize=7, loc="upper right")
-    ax.legend(fontsize=7, loc="upper left")
+    for ax, k, lab in ((axes[1], 1, "b (N s/m)"), (axes[2], 2, "σ (1/s)")):
+        ax.plot(t, rp.oneway_s * 1e3, color="0.6", lw=1, label=f"T = RTT/2 ({rp.name})")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("one-way delay (ms)")
+        ax.set_xlim(0, r["duration_s"])
+        ax2 = ax.twinx()
+        for cond, style in (("scheduled", "-"), ("oracle", "--"), ("sigma_path", ":")):
+            sch = off["schedules"].get(f"{rp.name}/{cond}", [])
+            if sch:
+                ts = [a[0] for a in sch] + [r["duration_s"]]
+                vs = [a[k] for a in sch] + [sch[-1][k]]
+                ax2.step(ts, vs, where="post", ls=style, label=cond)
+        bf = r["best_fixed"]["b" if k == 1 else "sigma"]
+        ax2.axhline(bf, color="g", lw=0.8, label="best fixed")
+        ax2.set_ylabel(lab)
+        ax2.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="upper left")
+        ax.set_title(f"delay replay and scheduled {lab.split()[0]}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-__all__ = ["add_arguments", "run", "ranking"]
+__all__ = ["add_arguments", "run"]

@@ -20,11 +20,15 @@ def add_scenario_args(p: argparse.ArgumentParser, *, sweep: bool = False) -> Non
     g = p.add_argument_group("scenario")
     g.add_argument("--config", metavar="TOML", help="scenario TOML file (flags override it)")
     if not sweep:
-        g.add_argument("--delay", help="one-way delay model: const:50ms, normal:100ms,20ms, exp:30ms, "
-                       "exp:BASE,MEAN, trace:FILE.csv[,step=100ms] (T = RTT/2), steps:20ms@0s,150ms@5s")
+        g.add_argument("--delay", help="one-way delay model: const:50ms, normal:100ms,20ms[,tau=0.5s] (FIFO, "
+                       "correlated), iid:100ms,20ms (independent per packet, reorders), exp:30ms, "
+                       "trace:FILE.csv[,step=100ms][,hold] (T = RTT/2), steps:20ms@0s,150ms@5s[,std=2ms]")
         g.add_argument("--delay-s2m", help="delay model slave->master if different (default: same model)")
         g.add_argument("--sigma", type=nonneg(), help="energy-balance gain sigma, eq. (5) [1/s]")
     g.add_argument("--loss", type=loss_arg(), help="Bernoulli packet loss: 0.02 or 2%%")
+    g.add_argument("--loss-burst", type=nonneg(), help="mean loss burst length in packets (> 1: Gilbert-Elliott)")
+    g.add_argument("--task", choices=("wall", "free", "cycle"),
+                   help="operator and environment of a task of the suite (common.tasks)")
     if not sweep or sweep == "table":
         g.add_argument("--b", type=nonneg(positive=True), help="wave impedance b [N s/m]")
     g.add_argument("--force", type=float, help="operator force step height F_h [N]")
@@ -47,6 +51,10 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         if getattr(args, "config", None):
             sc = load_config(Scenario, args.config)
         op, wall, plant = sc.operator, sc.wall, sc.plant
+        if getattr(args, "task", None):
+            from common.tasks import task
+
+            op, wall = task(args.task).operator, task(args.task).wall
         if args.force is not None:
             op = replace(op, amplitude=args.force)
         if args.operator is not None:
@@ -72,6 +80,9 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         if args.loss is not None:
             m2s = replace(m2s, loss=args.loss)
             s2m = replace(s2m, loss=args.loss) if s2m is not None else None
+        if getattr(args, "loss_burst", None) is not None:
+            m2s = replace(m2s, burst=args.loss_burst)
+            s2m = replace(s2m, burst=args.loss_burst) if s2m is not None else None
         return replace(sc, m2s=m2s, s2m=s2m, **kw)
     except TraceError as e:
         raise UserError(str(e)) from None
@@ -81,6 +92,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_args(p)
+    p.add_argument("--pc", action="store_true", help="passivity controller on (common.passivity)")
     p.add_argument("--json", action="store_true", help="print metrics and verdict as JSON")
     p.add_argument("--plot", metavar="PNG", help="draw forces, velocities, positions, Delta, energy, delay")
 
@@ -89,8 +101,11 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         check_output(args.plot, "--plot")
     sc = scenario_from_args(args)
+    if args.pc:
+        sc = replace(sc, pc=True)
     res, batch = simulate(sc, record=bool(args.plot))
     out = res.as_dict()
+    out["energy_generated"] = res.energy_generated
     out["scenario"] = {"delay": sc.m2s.delay.label or sc.m2s.delay.kind, "loss": sc.m2s.loss, "sigma": sc.sigma,
                        "b": sc.b, "duration": sc.duration, "dt": sc.dt, "seed": sc.seed}
     if args.plot:
@@ -101,10 +116,11 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out, indent=1))
     else:
-        for k in ("F_err", "xdot_err", "F_rms", "xdot_rms", "x_m_final", "x_s_final", "F_m_final", "F_s_final",
-                  "energy_generated", "energy_through"):
+        for k in ("F_err", "xdot_err", "F_rms", "xdot_rms", "pos_rms", "drift", "x_m_final", "x_s_final",
+                  "F_m_final", "F_s_final", "energy_generated", "gen_power_mean", "energy_through"):
             print(f"{k:18s} {out[k]: .5g}")
         print(f"{'verdict':18s} {res.verdict}")
         if args.plot:
             print(f"plot written to {args.plot}")
-    return 0 if res.stable else 1
+    # exit 1 only for a judged instability; an inconclusive verdict (too short a run for the delay) is 0
+    return 1 if res.verdict.startswith("unstable") else 0

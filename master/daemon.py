@@ -39,7 +39,7 @@ from common.link import Link
 from common.mcaplog import McapLog
 from common.transport import TransportConfig
 from master.core import MasterCore, MasterParams
-from master.scheduler import SchedulerParams, SigmaScheduler
+from master.policy import GainPolicy, PolicyParams
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ class MasterConfig:
     session: str = "default"
     table: Path | None = None
     control: MasterParams = field(default_factory=MasterParams)
-    scheduler: SchedulerParams = field(default_factory=SchedulerParams)
+    policy: PolicyParams = field(default_factory=PolicyParams)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     # roles everywhere: the slave (robot host) listens, the master (operator) connects. The master also
     # listens on loopback only (as it always did, then on 7447): measured in network namespaces, a
@@ -126,18 +126,38 @@ class ProbeThread:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, "master")
-    p.add_argument("--table", help="sigma table JSON from `teleop table`, or `default`: the table shipped with the "
-                   "package (built for the default scenario)")
-    p.add_argument("--sigma-fixed", type=float, help="use this sigma instead of the table")
+    p.add_argument("--table", help="gain table JSON from `teleop table`, or `default`: the table shipped with the "
+                   "package (built for the default task suite)")
+    p.add_argument("--policy", choices=("schedule", "sigma_path", "fixed"),
+                   help="gain policy: schedule (b, sigma) from the table (default), sigma_path (the seed's "
+                        "sigma-only schedule, b fixed), fixed (policy.b and policy.sigma)")
+    p.add_argument("--gains-fixed", metavar="B,SIGMA", help="fixed gains, e.g. 14,1 (b N s/m, sigma 1/s); "
+                   "implies --policy fixed")
+    p.add_argument("--sigma-fixed", type=float, help="fixed sigma (1/s) at policy.b; implies --policy fixed")
+    p.add_argument("--task", choices=("wall", "free", "cycle"),
+                   help="the simulated operator of this task (common.tasks) and the table's path tuned for it")
     p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
     p.add_argument("--probe-target", help="slave host for udp/icmp probes")
     p.add_argument("--predictor", help="predictor name (default jump-ar; ar24 = the seed's)")
 
 
 def config_from_args(args: argparse.Namespace) -> MasterConfig:
-    cfg = load_daemon_config(MasterConfig, args, {
-        "table": args.table, "scheduler.fixed": args.sigma_fixed, "probe.kind": args.probe,
-        "probe.target": args.probe_target, "probe.predictor": args.predictor})
+    over = {"table": args.table, "policy.mode": args.policy, "probe.kind": args.probe,
+            "probe.target": args.probe_target, "probe.predictor": args.predictor}
+    if args.sigma_fixed is not None:
+        over.update({"policy.mode": "fixed", "policy.sigma": args.sigma_fixed})
+    if args.gains_fixed is not None:
+        try:
+            b, sg = (float(x) for x in args.gains_fixed.split(","))
+        except ValueError:
+            raise UserError(f"--gains-fixed: expected B,SIGMA (e.g. 14,1), got {args.gains_fixed!r}") from None
+        over.update({"policy.mode": "fixed", "policy.b": b, "policy.sigma": sg})
+    cfg = load_daemon_config(MasterConfig, args, over)
+    if getattr(args, "task", None):
+        from common.tasks import task
+
+        cfg = replace(cfg, control=replace(cfg.control, operator=task(args.task).operator),
+                      policy=replace(cfg.policy, task=args.task))
     if cfg.table is not None and str(cfg.table) == "default":  # the table shipped with the package
         from master import DEFAULT_TABLE
 
@@ -148,14 +168,15 @@ def config_from_args(args: argparse.Namespace) -> MasterConfig:
 def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
     table = None
     if cfg.table is not None:
-        from master.table import SigmaTable, TableError
+        from master.table import GainTable, TableError
 
         try:
-            table = SigmaTable.load(cfg.table)
+            table = GainTable.load(cfg.table)
         except TableError as e:
-            raise UserError(f"sigma table refused: {e}") from None
-    if table is None and cfg.scheduler.fixed is None:
-        raise UserError("give a sigma table (--table, `teleop table` makes one) or --sigma-fixed")
+            raise UserError(f"gain table refused: {e}") from None
+    if table is None and cfg.policy.mode != "fixed":
+        raise UserError("give a gain table (--table, `teleop table` makes one; `default` is shipped) or "
+                        "--gains-fixed B,SIGMA")
     predictor = None
     if cfg.probe.kind != "none":
         from probe.predictors import make_predictor
@@ -168,7 +189,11 @@ def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
 
     link = Link(session_id(cfg.session), key, "master", insecure=key is None,
                 first_seq=_t.monotonic_ns() // 1000)
-    return MasterCore(cfg.control, link, SigmaScheduler(table, cfg.scheduler), predictor)
+    try:
+        policy = GainPolicy(table, cfg.policy)
+    except ValueError as e:
+        raise UserError(f"policy: {e}") from None
+    return MasterCore(cfg.control, link, policy, predictor)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -209,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
             ib = core.link.last_rtt_ns
             log.write(delay_ch["/master/delay"], now,
                       (now, core.last_rtt_ms, ib / 1e6 if ib is not None else math.nan, core.forecast_oneway_s * 1e3,
-                       core.sched.target, core.sigma))
+                       core.policy.sigma_target, core.sigma, core.b_target, core.b, int(core.policy.stale)))
 
     try:
         with ZenohTransport(cfg.transport, "master") as tr:

@@ -1,52 +1,55 @@
-"""The headline experiment (issue 5): does scheduling sigma from the forecast delay beat plain wave
-variables and the best fixed sigma, on real RTT traces?
+"""The headline experiment (issue 15): does scheduling the controller's gains (b, sigma) from the
+forecast delay beat plain wave variables and the best fixed setting, on volatile and steady paths?
 
-Four conditions run on identical delay sequences per trace:
+Five conditions run on identical delay sequences per trace and task (common.tasks):
 
-* ``sigma0``: plain wave variables (eq. 5 off);
-* ``best_fixed``: the one sigma of the table's grid that does best across the traces offline (see
-  :func:`pick_best_fixed`; picked on the same traces, so it is an in-sample oracle, the strongest
-  fixed competitor the table could name);
-* ``scheduled_ar24`` / ``scheduled_default``: sigma scheduled by the master's own pipeline, probe RTT
-  -> predictor (the seed's AR(24) / our default) -> one-step forecast x 1/2 -> table lookup ->
-  rate-limited :class:`master.scheduler.SigmaScheduler`.
+* ``plain``: plain wave variables, the table's b_ref (10 N s/m), sigma = 0, no passivity controller;
+* ``best_fixed``: the single (b, sigma) of the table's grid with the least mean cost on these same
+  traces and tasks (an in-sample oracle: the strongest fixed competitor the grid can name);
+* ``sigma_path``: the seed's schedule, sigma from the table's sigma path, b fixed at b_ref;
+* ``scheduled``: the default schedule, (b, sigma) from the table for the real forecast (simulated
+  probes -> the master's predictor -> RTT/2);
+* ``oracle``: the same schedule fed the true future delay (at t + ``oracle_lead_s``): the bound a
+  forecast can reach.
 
-Delay sequence. A trace is replayed step-hold, one sample per ``step_s`` (RIPE's 240 s interval is
-compressed in time, 5G's ~1 s interval is kept), T = RTT/2 per direction; lost trace samples hold the
-previous value (a lost measurement probe says nothing about the link). :func:`load_replay` makes the
+All but ``plain`` run with the passivity controller the daemons run (common.passivity) when the table
+was built with it. Every schedule goes through :class:`master.policy.GainPolicy`, the master's own
+pipeline (retarget hysteresis, log-b ramps, the staleness rule). Cost: common.metrics.normalised_cost
+against ``plain`` on the same trace and task (``plain`` = 1), averaged over the tasks.
+
+Delay sequence. A trace is replayed one sample per ``step_s`` (RIPE's 240 s interval compressed in
+time, 5G's ~1 s interval kept), T = RTT/2 per direction, interpolated between samples and FIFO (no
+packet overtakes another); lost trace samples hold the previous value. :func:`load_replay` makes the
 replay once, and both modes read that one sequence: the simulator through a ``trace`` delay model,
 the daemons through the NFQUEUE injector on a canonical CSV written from it (or the in-process
 emulator when not root).
 
-Offline (the simulator) the schedule depends only on delay measurements, never on the loop state,
-so it is computed before the batch (:func:`offline_schedule`) from simulated probes of the same delay
-realisation: a probe sent at t returns at t + T(t) + T(t + T(t)) with that RTT (lost with the link's
-loss both ways), and the predictor sees it on arrival, as the master's prober thread does.
-
-Online the metrics come from the two MCAP logs: eqs. (6)-(7) via ``teleop log metrics``'s causal
-alignment, the channel energy E(t) = int P_m dt - int P_s dt from the logged waves
-(:func:`log_energy`), and the simulator's stability bounds.
+Offline the schedule depends only on delay measurements, never on the loop state, so it is computed
+before the batch (:func:`offline_gains`) from simulated probes of the same delay realisation: a probe
+sent at t returns at t + T(t) + T(t + T(t)) with that RTT, and the predictor sees it on arrival, as
+the master's prober thread does.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from common.channel import ChannelSpec, DelayModel
-from common.metrics import StabilityBounds
-from common.sim import Scenario, default_scenario, simulate_batch
+from common.metrics import COST_KEYS, StabilityBounds, normalised_cost
+from common.sim import Scenario, default_scenario, simulate_many
+from common.tasks import tasks as task_list
 from common.trace import Trace, load_trace, write_trace
-from master.scheduler import SchedulerParams, SigmaScheduler
-from master.table import SigmaTable, objective_values
+from master.policy import GainPolicy, PolicyParams
+from master.table import GainTable
 from probe.predictors import DEFAULT_PREDICTOR
 
-CONDITIONS = ("sigma0", "best_fixed", "scheduled_ar24", "scheduled_default")
-PREDICTORS = {"scheduled_ar24": "ar24", "scheduled_default": DEFAULT_PREDICTOR}
-METRICS = ("F_err", "xdot_err", "F_rms", "xdot_rms", "energy_generated")
+CONDITIONS = ("plain", "best_fixed", "sigma_path", "scheduled", "oracle")
+METRICS = ("pos_rms", "F_rms", "xdot_rms", "F_err", "xdot_err", "drift", "generated")
+VOLATILE_RATIO = 2.0  # RTT p95/p5 at or above this: a volatile path (issue 15's class)
 
 
 @dataclass(frozen=True)
@@ -126,203 +129,224 @@ def probe_samples(model: DelayModel, duration_s: float, rate_hz: float = 20.0, l
     return arrive[order], rtt_ms[order]
 
 
-def offline_schedule(table: SigmaTable, predictor: str, arrive_s: np.ndarray, rtt_ms: np.ndarray,
-                     duration_s: float, dt: float = 0.001, params: SchedulerParams | None = None,
-                     oneway_factor: float = 0.5) -> tuple[tuple[float, float], ...]:
-    """The master's sigma over time as ((t_s, sigma), ...) change points: per tick, feed the probes that
-    arrived by then to the predictor, forecast one step, x ``oneway_factor`` -> one-way delay, and let
-    the scheduler pick and rate-limit sigma (as master.core does; its passivity observer, which
-    watches the loop state, is not modelled offline)."""
+def offline_gains(policy: GainPolicy, forecast, duration_s: float, dt: float = 0.001,
+                  decide_every: int = 1) -> tuple[tuple[float, float, float], ...]:
+    """The master's gains over time as ((t_s, b, sigma), ...) change points: per tick, ask
+    ``forecast(t) -> (one-way delay s, time of its newest sample s or None)`` and let the policy pick,
+    ramp and rate-limit the gains (as master.core does; the passivity observer, which watches the
+    loop state, is not modelled offline -- the passivity controller in the simulator is)."""
+    n = int(round(duration_s / dt))
+    out: list[tuple[float, float, float]] = []
+    last = (math.nan, math.nan)
+    for j in range(0, n, decide_every):
+        t = j * dt
+        d, t_sample = forecast(t)
+        g = policy.update(int(round(t * 1e9)), d, None if t_sample is None else int(round(t_sample * 1e9)))
+        cur = (g.b, g.sigma)
+        if j == 0 or abs(cur[0] - last[0]) > 1e-4 * last[0] or cur[1] != last[1]:
+            out.append((round(t, 9), float(g.b), float(g.sigma)))
+            last = cur
+    return tuple(out)
+
+
+def predictor_forecast(predictor: str, arrive_s: np.ndarray, rtt_ms: np.ndarray, oneway_factor: float = 0.5):
+    """``forecast(t)`` over simulated probes: the predictor fed each probe on arrival; the forecast is
+    the one-step RTT forecast x ``oneway_factor``, dated by the newest valid sample."""
     from probe.predictors import make_predictor
 
     pred = make_predictor(predictor)
-    sched = SigmaScheduler(table, params or SchedulerParams())
-    n = int(round(duration_s / dt))
-    out: list[tuple[float, float]] = []
-    last = 0.0
-    k = 0
-    forecast_ms = math.nan
-    for j in range(n):
-        t = j * dt
+    state = {"k": 0, "f": math.nan, "t": None}
+
+    def f(t: float):
         fed = False
-        while k < arrive_s.size and arrive_s[k] <= t:
-            pred.update(float(rtt_ms[k]))
-            k += 1
+        while state["k"] < arrive_s.size and arrive_s[state["k"]] <= t:
+            r = float(rtt_ms[state["k"]])
+            pred.update(r)
+            if math.isfinite(r):
+                state["t"] = float(arrive_s[state["k"]])
+            state["k"] += 1
             fed = True
         if fed:
-            forecast_ms = pred.forecast(1)
-        sigma, _ = sched.update(int(round(t * 1e9)), forecast_ms * oneway_factor / 1e3, True, True)
-        if sigma != last or (j == 0 and sigma != 0.0):
-            out.append((round(t, 9), float(sigma)))
-            last = sigma
-    return tuple(out)
+            state["f"] = pred.forecast(1)
+        return state["f"] * oneway_factor / 1e3, state["t"]
+
+    return f
+
+
+def oracle_forecast(model: DelayModel, lead_s: float):
+    """``forecast(t)``: the true one-way delay at t + ``lead_s``, always fresh (the perfect forecast)."""
+    return lambda t: (model.mean_at(t + lead_s), t)
 
 
 # ------------------------------------------------------------------------------------- aggregation
 
-def cost(table: SigmaTable, F_rms: float, xdot_rms: float, F_err: float, xdot_err: float,
-         ref: dict) -> float:
-    """The table's own objective for one run, normalised by the sigma0 run of the same trace (``ref``)."""
-    obj = table.objective
-    c = objective_values(obj.get("name", "weighted-rms"), float(obj.get("weight", 0.5)),
-                         np.array([[ref["F_err"], F_err]]), np.array([[ref["xdot_err"], xdot_err]]),
-                         np.array([[ref["F_rms"], F_rms]]), np.array([[ref["xdot_rms"], xdot_rms]]))
-    return float(c[0, 1])
-
-
-def pick_best_fixed(table: SigmaTable, per_sigma: dict[float, list[dict]], tie: float = 0.01) -> tuple[float, dict]:
-    """Best single sigma of the table's grid across traces: stable on every trace, least mean cost
-    (the table's objective, each trace normalised by its own sigma = 0 run); costs within ``tie`` of
-    the best count as equal and the smallest sigma wins (the table's rule). ``per_sigma[s]`` lists the
-    run metrics per trace, in the same trace order, and must hold sigma 0."""
-    ref = per_sigma[0.0]
-    costs = {}
-    for s, runs in per_sigma.items():
-        if any(r["unstable"] for r in runs):
-            continue
-        costs[s] = float(np.mean([cost(table, r["F_rms"], r["xdot_rms"], r["F_err"], r["xdot_err"], r0)
-                                  for r, r0 in zip(runs, ref)]))
-    best = min(costs.values())
-    pick = min(s for s, c in costs.items() if c <= best + tie * abs(best))
-    return pick, costs
-
-
-def summarise(table: SigmaTable, per_trace: dict[str, dict[str, dict]]) -> dict[str, dict]:
-    """Overall M per condition: errors and energy averaged over traces, ``unstable`` the count of
-    unstable runs, ``cost`` the mean normalised objective (the ranking key), ``wins`` the traces where
-    the condition has the least cost."""
+def summarise(per_trace: dict[str, dict[str, dict]], names=None) -> dict[str, dict]:
+    """Overall M per condition over ``names`` (default all traces): metrics averaged, ``unstable`` the
+    count of unstable runs, ``cost`` the mean normalised cost, ``wins`` traces with the least cost."""
+    names = list(per_trace) if names is None else list(names)
     out = {}
-    names = list(per_trace)
+    if not names:
+        return out
     for c in CONDITIONS:
         runs = [per_trace[t][c] for t in names]
         m = {k: float(np.mean([r[k] for r in runs])) for k in METRICS}
-        m["F_err_max"] = float(np.max([r["F_err"] for r in runs]))
-        m["unstable"] = int(sum(int(r["unstable"]) for r in runs))  # a bool per run, or a count of repeats
+        m["unstable"] = int(sum(int(r["unstable"]) for r in runs))
         m["cost"] = float(np.mean([r["cost"] for r in runs]))
-        m["sigma_mean"] = float(np.mean([r["sigma_mean"] for r in runs]))
         m["runs"] = int(sum(int(r.get("runs", 1)) for r in runs))
         out[c] = m
     for c in CONDITIONS:
-        # ties (within 0.1 %) are shared wins: identical runs must not credit whichever comes first
         out[c]["wins"] = sum(1 for t in names
                              if per_trace[t][c]["cost"] <= 1.001 * min(per_trace[t][k]["cost"] for k in CONDITIONS))
     return out
 
 
-def ranking(conditions: dict[str, dict]) -> list[str]:
-    """Conditions from best to worst: fewest unstable runs, then least mean cost."""
-    return sorted(conditions, key=lambda c: (conditions[c]["unstable"], conditions[c]["cost"]))
-
-
-def compare_rankings(a: dict[str, dict], b: dict[str, dict], tol: float = 0.02) -> dict:
-    """Pairwise order of mean cost in two result sets. A pair counts as ordered in a set only if the
-    costs differ by more than ``tol`` (relative) or the unstable counts differ; ``disagree`` lists
-    the pairs ordered oppositely, ``tied_in_one`` those tied in one set and ordered in the other,
-    ``ordered_in_both`` the agreeing pairs that are not ties (if empty, agreement says nothing)."""
-    def order(m, x, y):
-        if m[x]["unstable"] != m[y]["unstable"]:
-            return -1 if m[x]["unstable"] < m[y]["unstable"] else 1
-        cx, cy = m[x]["cost"], m[y]["cost"]
-        if abs(cx - cy) <= tol * max(abs(cx), abs(cy), 1e-12):
-            return 0
-        return -1 if cx < cy else 1
-
-    disagree, tied, agree = [], [], []
-    for i, x in enumerate(CONDITIONS):
-        for y in CONDITIONS[i + 1:]:
-            oa, ob = order(a, x, y), order(b, x, y)
-            if oa == ob:
-                agree.append([x, y])
-            elif oa == 0 or ob == 0:
-                tied.append([x, y])
-            else:
-                disagree.append([x, y])
-    def text(m):
-        rk = ranking(m)
-        out = rk[0]
-        for x, y in zip(rk, rk[1:]):
-            out += (" = " if order(m, x, y) == 0 else " > ") + y
-        return out
-
-    both = [p for p in agree if order(a, *p) != 0]
-    return {"agree": not disagree, "tolerance": tol, "agreeing_pairs": agree, "ordered_in_both": both,
-            "tied_in_one": tied,
-            "disagreeing_pairs": disagree, "ranking_a": ranking(a), "ranking_b": ranking(b),
-            "ranking_a_text": text(a), "ranking_b_text": text(b)}
+def targets(groups: dict[str, dict]) -> dict:
+    """Issue 15's targets on the volatile and steady groups, each with the numbers behind it."""
+    out = {}
+    v = groups.get("volatile")
+    if v:
+        s, p, bf, o = (v[c]["cost"] for c in ("scheduled", "plain", "best_fixed", "oracle"))
+        gain_o = 1 - o / bf
+        gain_s = 1 - s / bf
+        out["volatile_scheduled_le_0.70_plain"] = {"ok": s <= 0.70 * p, "scheduled_over_plain": s / p}
+        out["volatile_captures_80pct_of_oracle_gain"] = {
+            "ok": gain_s >= 0.8 * gain_o if gain_o > 0 else gain_s >= 0,
+            "scheduled_gain_over_best_fixed": gain_s, "oracle_gain_over_best_fixed": gain_o}
+        out["volatile_scheduled_le_best_fixed"] = {"ok": s <= bf, "scheduled_over_best_fixed": s / bf}
+        out["volatile_oracle_le_0.85_best_fixed"] = {"ok": o <= 0.85 * bf, "oracle_over_best_fixed": o / bf}
+        out["volatile_zero_unstable"] = {"ok": v["scheduled"]["unstable"] == 0,
+                                         "unstable_scheduled": v["scheduled"]["unstable"]}
+    st = groups.get("steady")
+    if st:
+        r = st["scheduled"]["cost"] / st["best_fixed"]["cost"]
+        out["steady_scheduled_within_2pct_of_best_fixed"] = {"ok": r <= 1.02, "scheduled_over_best_fixed": r}
+    return out
 
 
 # ------------------------------------------------------------------------------------- offline run
 
 @dataclass(frozen=True)
 class ExperimentParams:
-    """duration_s: per run; loss: Bernoulli per direction; probe_hz: the master's probe rate;
-    seed: channel (loss) and probe randomness; scheduler: the master's scheduler parameters."""
+    """duration_s: per run; loss/burst: per direction (common.channel.ChannelSpec); probe_hz: the
+    master's probe rate; seed: channel and probe randomness; policy: the master's policy parameters
+    (its mode is set per condition); predictor: the master's; oracle_lead_s: how far ahead the oracle
+    looks (default: the policy's ramp time, so a ramp ends as the delay arrives); task: "all" or a
+    task name (single task: the table's schedule tuned for it)."""
 
-    duration_s: float = 20.0
+    duration_s: float = 40.0
     loss: float = 0.0
+    burst: float = 1.0
     probe_hz: float = 20.0
     seed: int = 0
-    scheduler: SchedulerParams = SchedulerParams()
-    base: Scenario = default_scenario()
+    policy: PolicyParams = PolicyParams()
+    predictor: str = DEFAULT_PREDICTOR
+    oracle_lead_s: float | None = None
+    task: str = "all"
+    base: Scenario = field(default_factory=default_scenario)
 
 
-def _run_metrics(res, i: int, sigma_mean: float) -> dict:
+def _metrics(res, i: int) -> dict:
     r = res.run(i)
-    return {"F_err": r.F_err, "xdot_err": r.xdot_err, "F_rms": r.F_rms, "xdot_rms": r.xdot_rms,
-            "energy_generated": r.energy_generated, "unstable": not r.stable, "verdict": r.verdict,
-            "sigma_mean": sigma_mean}
+    return {"pos_rms": r.pos_rms, "F_rms": r.F_rms, "xdot_rms": r.xdot_rms, "F_err": r.F_err,
+            "xdot_err": r.xdot_err, "drift": r.drift, "generated": r.energy_generated,
+            "unstable": not r.stable and r.conclusive > 0, "verdict": r.verdict}
 
 
-def offline_scenarios(table: SigmaTable, replays: list[Replay], p: ExperimentParams) -> tuple[list, list, dict]:
-    """Per trace: one scenario per grid sigma and one per schedule, all with the trace's ChannelSpec
-    and seed, so every condition of a trace sees the same packets (delays and losses). Returns
-    (scenarios, keys (trace, condition), schedules)."""
+def offline_scenarios(table: GainTable, replays: list[Replay], p: ExperimentParams):
+    """Per trace x task: plain, one scenario per grid (b, sigma), and one per schedule, all with the
+    trace's ChannelSpec and seed, so every condition of a trace sees the same packets. Returns
+    (scenarios, keys (trace, task, condition), schedules)."""
     base = replace(p.base, duration=p.duration_s)
+    tks = task_list(p.task)
+    tab = table.for_task(p.task if len(tks) == 1 else None)
+    lead = p.policy.ramp_s if p.oracle_lead_s is None else p.oracle_lead_s
+    b_ref = float(table.objective.get("b_ref", 10.0))
     scs, keys, schedules = [], [], {}
     for rp in replays:
-        ch = ChannelSpec(rp.delay_model(), loss=p.loss)
+        ch = ChannelSpec(rp.delay_model(), loss=p.loss, burst=p.burst)
         arrive, rtt = probe_samples(ch.delay, p.duration_s, p.probe_hz, p.loss, p.seed)
-        for s in table.sigmas:
-            scs.append(replace(base, m2s=ch, s2m=None, sigma=float(s), seed=p.seed))
-            keys.append((rp.name, ("fixed", float(s))))
-        for cond, pred in PREDICTORS.items():
-            sch = offline_schedule(table, pred, arrive, rtt, p.duration_s, base.dt, p.scheduler)
-            schedules[(rp.name, cond)] = sch
-            scs.append(replace(base, m2s=ch, s2m=None, sigma=0.0, sigma_schedule=sch, seed=p.seed))
-            keys.append((rp.name, cond))
+        gains = {
+            "sigma_path": offline_gains(GainPolicy(tab, replace(p.policy, mode="sigma_path", b=b_ref)),
+                                        predictor_forecast(p.predictor, arrive, rtt), p.duration_s, base.dt),
+            "scheduled": offline_gains(GainPolicy(tab, replace(p.policy, mode="schedule")),
+                                       predictor_forecast(p.predictor, arrive, rtt), p.duration_s, base.dt),
+            "oracle": offline_gains(GainPolicy(tab, replace(p.policy, mode="schedule")),
+                                    oracle_forecast(ch.delay, lead), p.duration_s, base.dt),
+        }
+        for c, g in gains.items():
+            schedules[(rp.name, c)] = g
+        for tk in tks:
+            tb = replace(base, operator=tk.operator, wall=tk.wall, m2s=ch, s2m=None, seed=p.seed)
+            scs.append(replace(tb, b=b_ref, sigma=0.0, pc=False))
+            keys.append((rp.name, tk.name, "plain"))
+            for b in table.bs:
+                for s in table.sigmas:
+                    scs.append(replace(tb, b=float(b), sigma=float(s), pc=table.pc))
+                    keys.append((rp.name, tk.name, ("fixed", float(b), float(s))))
+            for c, g in gains.items():
+                scs.append(replace(tb, b=g[0][1], sigma=g[0][2], gains=g, pc=table.pc))
+                keys.append((rp.name, tk.name, c))
     return scs, keys, schedules
 
 
-def run_offline(table: SigmaTable, replays: list[Replay], p: ExperimentParams = ExperimentParams(),
-                progress=None) -> dict:
-    """All traces x (every grid sigma + the two schedules) in one simulator batch."""
+def run_offline(table: GainTable, replays: list[Replay], p: ExperimentParams = ExperimentParams(),
+                progress=None, workers: int = 2) -> dict:
+    """All traces x tasks x (plain + every grid setting + the three schedules) in simulator batches."""
     scs, keys, schedules = offline_scenarios(table, replays, p)
-    res = simulate_batch(scs, record=False, progress=progress)
-    t = np.arange(scs[0].steps) * scs[0].dt
+    res = simulate_many(scs, workers=workers, progress=progress)
     runs: dict = {}
-    for i, (name, key) in enumerate(keys):
-        sm = float(np.mean(scs[i].sigma_at(t)))
-        runs.setdefault(name, {})[key] = _run_metrics(res, i, sm)
-    per_sigma = {float(s): [runs[rp.name][("fixed", float(s))] for rp in replays] for s in table.sigmas}
-    if 0.0 not in per_sigma:
-        raise ValueError("the table's sigma grid must hold 0")
-    best, fixed_costs = pick_best_fixed(table, per_sigma)
-    per_trace = {}
+    for i, (name, tk, key) in enumerate(keys):
+        runs.setdefault(name, {}).setdefault(tk, {})[key] = _metrics(res, i)
+
+    def with_cost(m: dict, ref: dict) -> dict:
+        m = dict(m)
+        m["cost"] = float(normalised_cost(m, ref, COST_KEYS))
+        return m
+
+    # best fixed: least mean cost over traces and tasks, stable everywhere if any setting is
+    fixed = [("fixed", float(b), float(s)) for b in table.bs for s in table.sigmas]
+    fixed_costs = {}
+    for k in fixed:
+        cs = [with_cost(runs[n][t][k], runs[n][t]["plain"]) for n in runs for t in runs[n]]
+        fixed_costs[k] = (any(c["unstable"] for c in cs), float(np.mean([c["cost"] for c in cs])))
+    best = min(fixed, key=lambda k: fixed_costs[k])
+    per_trace, per_task = {}, {}
     for rp in replays:
-        r = runs[rp.name]
-        ref = r[("fixed", 0.0)]
-        d = {"sigma0": dict(r[("fixed", 0.0)]), "best_fixed": dict(r[("fixed", best)]),
-             "scheduled_ar24": dict(r["scheduled_ar24"]), "scheduled_default": dict(r["scheduled_default"])}
-        for c, m in d.items():
-            m["cost"] = cost(table, m["F_rms"], m["xdot_rms"], m["F_err"], m["xdot_err"], ref)
-            if c in PREDICTORS:
-                m["sigma_changes"] = len(schedules[(rp.name, c)])
-                m["sigma_max"] = max((s for _, s in schedules[(rp.name, c)]), default=0.0)
-        d["_replay"] = replay_info(rp)
+        tasks_here = runs[rp.name]
+        d = {}
+        for c in CONDITIONS:
+            key = best if c == "best_fixed" else c
+            ms = [with_cost(tasks_here[t][key], tasks_here[t]["plain"]) for t in tasks_here]
+            m = {k: float(np.mean([x[k] for x in ms])) for k in (*METRICS, "cost")}
+            m["unstable"] = int(sum(int(x["unstable"]) for x in ms))
+            m["runs"] = len(ms)
+            if c in schedules_conds():
+                g = np.asarray(schedules[(rp.name, c)])
+                m["switches"] = int(g.shape[0])
+                m["b_range"] = [float(g[:, 1].min()), float(g[:, 1].max())]
+                m["sigma_max"] = float(g[:, 2].max())
+            d[c] = m
+            per_task.setdefault(rp.name, {})[c] = {t: round(x["cost"], 4) for t, x in zip(tasks_here, ms)}
         per_trace[rp.name] = d
-    return {"mode": "offline", "best_fixed_sigma": best,
-            "best_fixed_costs": {f"{k:g}": v for k, v in fixed_costs.items()},
-            "per_trace": per_trace, "schedules": {f"{k[0]}/{k[1]}": list(v) for k, v in schedules.items()}}
+    volatile = [rp.name for rp in replays if is_volatile(rp)]
+    steady = [rp.name for rp in replays if not is_volatile(rp)]
+    groups = {"volatile": summarise(per_trace, volatile), "steady": summarise(per_trace, steady)}
+    return {"mode": "offline", "conditions": summarise(per_trace), "per_trace": per_trace,
+            "per_task_cost": per_task, "groups": groups, "group_members": {"volatile": volatile, "steady": steady},
+            "targets": targets(groups), "best_fixed": {"b": best[1], "sigma": best[2]},
+            "fixed_costs": {f"b={k[1]:g},sigma={k[2]:g}": v[1] for k, v in fixed_costs.items()},
+            "schedules": {f"{k[0]}/{k[1]}": [list(x) for x in v] for k, v in schedules.items()}}
+
+
+def schedules_conds() -> tuple[str, ...]:
+    return ("sigma_path", "scheduled", "oracle")
+
+
+def is_volatile(rp: Replay) -> bool:
+    """RTT p95/p5 >= 2 over the replay (cellular bursts, handovers, satellite spikes)."""
+    x = rp.oneway_s[np.isfinite(rp.oneway_s)]
+    p5, p95 = np.percentile(x, [5, 95])
+    return bool(p95 >= VOLATILE_RATIO * max(p5, 1e-9))
 
 
 def replay_info(rp: Replay) -> dict:
@@ -330,10 +354,6 @@ def replay_info(rp: Replay) -> dict:
     return {"source": rp.source, "step_s": rp.step_s, "trace_interval_s": rp.interval_s,
             "compression": rp.compression, "samples": int(rp.oneway_s.size),
             "oneway_ms": {"min": float(ms.min()), "median": float(np.median(ms)), "max": float(ms.max())}}
-
-
-def conditions_of(per_trace: dict) -> dict[str, dict[str, dict]]:
-    return {t: {c: v[c] for c in CONDITIONS} for t, v in per_trace.items()}
 
 
 # ------------------------------------------------------------------------------------- online metrics

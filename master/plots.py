@@ -54,41 +54,43 @@ def plot_run(batch, path: str, title: str = "") -> None:
 
 
 def plot_table(table, path: str) -> None:
-    """Fig. 5: velocity and force error over (T, sigma), unstable cells hatched, sigma-path marked."""
+    """Fig. 5 with b and sigma: (a) the cost surface over (delay, b) at the path's sigma, unstable cells
+    marked, the b path drawn; (b) the b paths (all tasks and per task) and (c) the sigma paths over the
+    forecast one-way delay."""
     plt = _plt()
     d = np.asarray(table.delays_s) * 1e3
-    s = np.asarray(table.sigmas)
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2))
-    panels = (("xdot_err", table.xdot_err, "(a) velocity error max [m/s]"),
-              ("F_err", table.F_err, "(b) force error max [N]"),
-              ("cost", None, f"(c) sigma-path objective: {table.objective['name']}"))
-    from master.table import objective_values
-
-    cost = objective_values(table.objective["name"], table.objective.get("weight", 0.5), table.F_err,
-                            table.xdot_err, table.F_rms, table.xdot_rms)
-    for ax, (_, grid, label) in zip(axes, panels):
-        z = cost if grid is None else grid
-        from matplotlib.colors import LogNorm
-
-        z = np.asarray(z, float)
-        im = ax.imshow(z.T, origin="lower", aspect="auto", cmap="viridis",
-                       norm=LogNorm(vmin=max(z[z > 0].min(), 1e-9), vmax=z.max()) if (z > 0).any() else None,
-                       extent=(-0.5, len(d) - 0.5, -0.5, len(s) - 0.5))
-        fig.colorbar(im, ax=ax, fraction=0.046)
-        ui, uj = np.nonzero(table.unstable)
-        ax.scatter(ui, uj, marker="x", color="red", s=14, lw=0.8, label="unstable")
-        path_j = [int(np.argmin(np.abs(s - p))) for p in table.sigma_path]
-        ax.plot(range(len(d)), path_j, "w-o", ms=4, lw=1.5, label="sigma-path")
-        kx, ky = tick_stride(len(d)), tick_stride(len(s))
-        ax.set_xticks(range(len(d))[::kx], [f"{x:.0f}" for x in d[::kx]], rotation=45, fontsize=7)
-        ax.set_yticks(range(len(s))[::ky], [f"{x:.2g}" for x in s[::ky]], fontsize=7)
-        ax.set_xlabel("mean one-way delay T [ms]")
-        ax.set_ylabel("sigma [1/s]")
-        ax.set_title(label, fontsize=9)
-    # one legend for the three panels, below them: inside a panel it covered the unstable markers
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    bs = np.asarray(table.bs)
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.0))
+    ax = axes[0]
+    js = [int(np.argmin(np.abs(np.asarray(table.sigmas) - s))) for _, s in table.path]
+    z = np.array([table.cost[i, :, js[i]] for i in range(len(d))])  # (D, B)
+    im = ax.imshow(z.T, origin="lower", aspect="auto", cmap="viridis", extent=(-0.5, len(d) - 0.5, -0.5, len(bs) - 0.5))
+    fig.colorbar(im, ax=ax, fraction=0.046, label="cost vs plain (1 = plain wave variables)")
+    bad = np.asarray(table.unstable).any(axis=0)  # (D, B, S)
+    ui, uj = np.nonzero(np.array([bad[i, :, js[i]] for i in range(len(d))]))
+    ax.scatter(ui, uj, marker="x", color="red", s=18, lw=0.9, label="unstable")
+    pj = [int(np.argmin(np.abs(np.log(bs) - np.log(b)))) for b, _ in table.path]
+    ax.plot(range(len(d)), pj, "w-o", ms=4, lw=1.5, label="gain path (b)")
+    kx = tick_stride(len(d))
+    ax.set_xticks(range(len(d))[::kx], [f"{x:.0f}" for x in d[::kx]], rotation=45, fontsize=7)
+    ax.set_yticks(range(len(bs)), [f"{x:g}" for x in bs], fontsize=7)
+    ax.set_xlabel("forecast one-way delay T [ms]")
+    ax.set_ylabel("wave impedance b [N s/m]")
+    ax.set_title(f"(a) cost ({table.objective['name']} v{table.objective['version']}), at the path's sigma", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    for ax, k, lab in ((axes[1], 0, "(b) b path [N s/m]"), (axes[2], 1, "(c) sigma path [1/s]")):
+        ax.plot(d, [p[k] for p in table.path], "k-o", lw=2, ms=4, label="all tasks (the default)")
+        for name, path_ in table.task_paths.items():
+            ax.plot(d, [p[k] for p in path_], "--.", lw=1, label=f"tuned for {name}")
+        if k == 1:
+            ax.plot(d, list(table.sigma_path), ":", color="grey", label="seed's sigma path (b = b_ref)")
+        ax.set_xscale("log")
+        ax.set_xlabel("forecast one-way delay T [ms]")
+        ax.set_title(lab, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[1].set_yscale("log")
+    fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 

@@ -1,14 +1,27 @@
-"""The sigma lookup table (paper Fig. 5 and Sec. IV.1): delay x sigma sweep, error surfaces, the
-unstable mask and the sigma-path the master follows.
+"""The gain table (paper Fig. 5 and Sec. IV.1, extended to the wave impedance b): a sweep of the task
+suite over forecast one-way delay x b x sigma, its error surfaces, the unstable mask and the gain path
+the master follows.
 
-A table is computed offline by :func:`build_table` (``teleop table``) for one scenario and saved as
-JSON (schema below, versioned and validated on load). The master loads it and calls
-:meth:`SigmaTable.lookup` with the forecast one-way delay.
+A table is computed offline by :func:`build_table` (``teleop table``) and saved as JSON (schema
+below, versioned and validated on load). The master loads it and calls :meth:`GainTable.lookup` with
+the forecast one-way delay (through master.policy.GainPolicy, which adds ramps and staleness).
 
-JSON (schema_version 1): ``delays_s`` (D), ``sigmas`` (S), ``F_err``, ``xdot_err``, ``F_rms``,
-``xdot_rms`` (lists [D][S], mean over seeds), ``unstable`` ([D][S] bools: any seed unstable),
-``objective`` {"name", "weight"}, ``sigma_path`` (D), ``scenario`` (the base scenario and the sweep's
-jitter, loss and seeds), ``created_by``.
+The delay axis is the delay the receiver experiences: every cell runs a FIFO channel (common.channel:
+correlated jitter of std ``jitter`` x delay, no overtaking), whose held-packet age equals its nominal
+delay within a few percent, in the same units as the master's forecast (RTT/2).
+
+Objective (stored in the JSON with its version): per task and delay, the equal-weight mean of
+pos_rms, F_rms and xdot_rms, each divided by plain wave variables' (b = ``b_ref``, sigma = 0, no
+passivity controller) on the same channel (common.metrics.normalised_cost); averaged over the tasks.
+An unstable cell (any task) is never chosen.
+
+JSON (schema_version 2): ``delays_s`` (D), ``bs`` (B), ``sigmas`` (S), ``tasks`` (T), ``metrics``
+{name: [T][D][B][S]} for pos_rms, F_rms, xdot_rms, F_err, xdot_err, ``plain`` {name: [T][D]},
+``unstable`` [T][D][B][S] bools, ``cost`` [D][B][S], ``objective`` {"name", "version", "keys",
+"b_ref", "smooth"}, ``path`` [[b, sigma]] x D (all tasks), ``task_paths`` {task: [[b, sigma]] x D} (the schedule
+tuned for one task, used by ``teleop experiment --task``), ``sigma_path`` (D, sigma at b_ref: the seed's
+schedule), ``fallback`` [b, sigma] (least worst-case cost over all delays: used without a forecast),
+``pc`` (passivity controller on in the sweep), ``scenario``, ``created_by``.
 """
 
 from __future__ import annotations
@@ -21,225 +34,308 @@ from pathlib import Path
 import numpy as np
 
 from common.channel import ChannelSpec, DelayModel
+from common.metrics import COST_KEYS, normalised_cost
 from common.sim import Scenario, default_scenario, simulate_many
+from common.tasks import TASK_NAMES, task
 
-SCHEMA_VERSION = 1
-OBJECTIVES = ("force", "velocity", "weighted", "force-rms", "velocity-rms", "weighted-rms")
+SCHEMA_VERSION = 2
+OBJECTIVE = {"name": "equal-weight-rms", "version": 1, "keys": list(COST_KEYS)}
+METRICS = ("pos_rms", "F_rms", "xdot_rms", "F_err", "xdot_err")
 
 
 class TableError(ValueError):
-    """A sigma table that cannot be used; the message names the problem."""
+    """A gain table that cannot be used; the message names the problem."""
 
 
 def default_delays() -> tuple[float, ...]:
-    return tuple(float(x) for x in np.round(np.linspace(0.02, 0.8, 20), 4))
+    return (0.005, 0.01, 0.02, 0.035, 0.06, 0.1, 0.15, 0.25, 0.4, 0.65, 1.0)
+
+
+def default_bs() -> tuple[float, ...]:
+    return (4.0, 7.0, 10.0, 14.0, 20.0, 30.0)
 
 
 def default_sigmas() -> tuple[float, ...]:
-    return (0.0,) + tuple(float(x) for x in np.round(np.geomspace(0.25, 64.0, 19), 4))
+    return (0.0, 1.0, 4.0)
 
 
 @dataclass(frozen=True)
 class TableSpec:
-    """What to sweep: one-way delay means ``delays_s`` (s) x gains ``sigmas`` (1/s), per-packet normal
-    jitter with std ``jitter`` x mean (the seed's model), Bernoulli ``loss``, ``seeds`` channel
-    realisations per cell, and the sigma-path objective (see :func:`objective_values`)."""
+    """What to sweep: one-way delays ``delays_s`` (s) x wave impedances ``bs`` (N s/m) x gains ``sigmas``
+    (1/s) x ``tasks``; FIFO correlated jitter of std ``jitter`` x delay (time constant ``tau`` s),
+    Bernoulli ``loss``, ``seeds`` realisations per cell of ``duration`` s; ``pc``: passivity controller
+    on (as in the daemons); ``b_ref``: plain wave variables' b (the normalisation); ``smooth``: the
+    path minimises the cost averaged over +-``smooth`` neighbouring delays (robust to forecast error);
+    ``margin``: it leaves the table-wide best setting only for a gain above this fraction."""
 
     delays_s: tuple[float, ...] = field(default_factory=default_delays)
+    bs: tuple[float, ...] = field(default_factory=default_bs)
     sigmas: tuple[float, ...] = field(default_factory=default_sigmas)
-    jitter: float = 0.2
-    loss: float = 0.02
-    seeds: int = 3
-    objective: str = "weighted-rms"
-    weight: float = 0.5
-    tie: float = 0.01
+    tasks: tuple[str, ...] = TASK_NAMES
+    jitter: float = 0.1
+    tau: float = 0.5
+    loss: float = 0.0
+    seeds: int = 1
+    duration: float = 8.0
+    pc: bool = False
+    b_ref: float = 10.0
+    smooth: int = 1
+    margin: float = 0.03
     base: Scenario = field(default_factory=default_scenario)
 
     def __post_init__(self) -> None:
-        if len(self.delays_s) < 1 or len(self.sigmas) < 1:
-            raise ValueError("need at least one delay and one sigma")
-        d = self.delays_s
-        if any(not (x >= 0 and math.isfinite(x)) for x in d) or list(d) != sorted(d):
-            raise ValueError("delays must be finite, >= 0 and increasing")
-        if any(not (s >= 0 and math.isfinite(s)) for s in self.sigmas) or list(self.sigmas) != sorted(self.sigmas):
-            raise ValueError("sigmas must be finite, >= 0 and increasing")
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}")
-        if not 0 <= self.weight <= 1:
-            raise ValueError("weight must be in [0, 1]")
-        if self.seeds < 1:
-            raise ValueError("seeds must be >= 1")
+        for name, v in (("delays", self.delays_s), ("bs", self.bs), ("sigmas", self.sigmas)):
+            if len(v) < 1:
+                raise ValueError(f"need at least one of {name}")
+            if any(not (x >= 0 and math.isfinite(x)) for x in v) or list(v) != sorted(set(v)):
+                raise ValueError(f"{name} must be finite, >= 0 and strictly increasing")
+        if min(self.bs) <= 0:
+            raise ValueError("bs must be > 0 N s/m")
+        for t in self.tasks:
+            task(t)
+        if self.seeds < 1 or not self.duration > 0:
+            raise ValueError("seeds must be >= 1 and duration > 0 s")
+        if not self.b_ref > 0:
+            raise ValueError("b_ref must be > 0 N s/m")
 
-    def scenarios(self) -> list[Scenario]:
-        out = []
-        for d in self.delays_s:
-            ch = ChannelSpec(DelayModel("normal", mean=d, std=self.jitter * d), loss=self.loss)
-            for s in self.sigmas:
+    def channel(self, d: float) -> ChannelSpec:
+        return ChannelSpec(DelayModel("normal", mean=d, std=self.jitter * d, tau=self.tau), loss=self.loss)
+
+    def scenarios(self) -> tuple[list[Scenario], list[Scenario]]:
+        """(grid scenarios in [T][D][B][S][seed] order, plain references in [T][D][seed] order)."""
+        grid, plain = [], []
+        for tn in self.tasks:
+            tk = task(tn)
+            base = replace(self.base, operator=tk.operator, wall=tk.wall, duration=self.duration)
+            for d in self.delays_s:
+                ch = self.channel(d)
                 for k in range(self.seeds):
-                    out.append(replace(self.base, m2s=ch, s2m=None, sigma=s, seed=self.base.seed + k))
-        return out
+                    plain.append(replace(base, m2s=ch, s2m=None, b=self.b_ref, sigma=0.0, pc=False,
+                                         seed=self.base.seed + k))
+                for b in self.bs:
+                    for s in self.sigmas:
+                        for k in range(self.seeds):
+                            grid.append(replace(base, m2s=ch, s2m=None, b=b, sigma=s, pc=self.pc,
+                                                seed=self.base.seed + k))
+        return grid, plain
 
 
-def objective_values(name: str, weight: float, F_err, xdot_err, F_rms, xdot_rms) -> np.ndarray:
-    """The cost the sigma-path minimises. "force"/"velocity": eqs. (6)/(7); "weighted": weight x
-    force + (1 - weight) x velocity, each normalised by its value at sigma = 0 for that delay (so the
-    units cancel); "-rms" variants use the RMS errors instead of the maxima."""
-    F, X = (F_rms, xdot_rms) if name.endswith("-rms") else (F_err, xdot_err)
-    F, X = np.asarray(F, float), np.asarray(X, float)
-    base = name.removesuffix("-rms")
-    if base == "force":
-        return F
-    if base == "velocity":
-        return X
-    f0 = np.maximum(F[:, :1], 1e-12)
-    x0 = np.maximum(X[:, :1], 1e-12)
-    return weight * F / f0 + (1 - weight) * X / x0
+def global_best(cost: np.ndarray, bad: np.ndarray) -> tuple[int, int]:
+    """(b index, sigma index) of the setting with the least mean cost over all delays, stable at all of
+    them if any is."""
+    c = np.where(bad.any(axis=0), np.inf, cost.mean(axis=0))
+    if not np.isfinite(c).any():
+        c = cost.mean(axis=0)
+    jb, js = np.unravel_index(int(np.argmin(c)), c.shape)
+    return int(jb), int(js)
 
 
-def sigma_path(sigmas, unstable, cost, tie: float = 0.0) -> list[float]:
-    """Per delay, the sigma of least cost among stable cells; 0 where no sigma > 0 is stable.
-
-    ``tie`` (fraction): stable sigmas whose cost is within ``tie`` x the minimum count as equally
-    good and the smallest of them is taken, so sigma leaves 0 only where it measurably helps (with a
-    few seeds per cell, differences below ~1 % are noise)."""
-    sig = np.asarray(sigmas, float)
+def select_path(cost: np.ndarray, bad: np.ndarray, bs, sigmas, smooth: int = 1,
+                margin: float = 0.0) -> list[tuple[float, float]]:
+    """Per delay, the (b, sigma) of least cost averaged over +-``smooth`` neighbouring delays among cells
+    stable at all those delays; the smallest sigma wins ties within 0.5 % (sigma leaves 0 only where it
+    measurably helps). ``margin`` (fraction): stay at the table-wide best setting unless the local
+    best beats it by more than this -- every switch costs (a ramp, a transient), so the schedule
+    moves only where the table shows a real gain."""
+    D, B, S = cost.shape
+    gb, gs = global_best(cost, bad)
     out = []
-    for row_u, row_c in zip(np.asarray(unstable, bool), np.asarray(cost, float)):
-        ok = ~row_u & np.isfinite(row_c)
-        if not ok[sig > 0].any():
-            out.append(0.0)
+    for i in range(D):
+        lo, hi = max(0, i - smooth), min(D, i + smooth + 1)
+        c = np.where(bad[lo:hi].any(axis=0), np.inf, cost[lo:hi].mean(axis=0))
+        if not np.isfinite(c).any():
+            c = np.where(bad[i], np.inf, cost[i])
+        if not np.isfinite(c).any():  # nothing stable: the most damped corner
+            out.append((float(bs[-1]), 0.0))
             continue
-        c = np.where(ok, row_c, np.inf)
-        best = float(np.min(c))
-        near = np.nonzero(c <= best + tie * abs(best))[0]
-        out.append(float(sig[int(near[0])]))
+        best = float(c.min())
+        if margin > 0 and np.isfinite(c[gb, gs]) and best >= c[gb, gs] * (1.0 - margin):
+            out.append((float(bs[gb]), float(sigmas[gs])))
+            continue
+        for s in range(S):  # smallest sigma first
+            near = np.nonzero(c[:, s] <= best * 1.005)[0]
+            if near.size:
+                jb = int(near[np.argmin(c[near, s])])
+                out.append((float(bs[jb]), float(sigmas[s])))
+                break
     return out
 
 
 @dataclass(frozen=True)
-class SigmaTable:
+class GainTable:
     """A loaded or computed table (see module docstring for the fields)."""
 
     delays_s: tuple[float, ...]
+    bs: tuple[float, ...]
     sigmas: tuple[float, ...]
-    F_err: np.ndarray
-    xdot_err: np.ndarray
-    F_rms: np.ndarray
-    xdot_rms: np.ndarray
+    tasks: tuple[str, ...]
+    metrics: dict
+    plain: dict
     unstable: np.ndarray
+    cost: np.ndarray
     objective: dict
+    path: tuple[tuple[float, float], ...]
     sigma_path: tuple[float, ...]
+    fallback: tuple[float, float]
+    pc: bool
     scenario: dict
-    energy_generated: np.ndarray | None = None
+    task_paths: dict = field(default_factory=dict)
 
-    def lookup(self, delay_s: float) -> tuple[float, str]:
-        """Sigma for a forecast one-way delay, and why. Outside the table's delay range (or NaN)
-        sigma is 0 (passive plain wave variables). Between two grid delays the smaller of their
-        two sigma-path values is used: the larger delay usually tolerates less sigma, and the
-        surface is not known between grid points."""
+    def for_task(self, name: str | None) -> GainTable:
+        """This table with ``path`` replaced by the one tuned for task ``name`` (None/"all": unchanged)."""
+        if name in (None, "all") or name not in self.task_paths:
+            return self
+        return replace(self, path=tuple(tuple(p) for p in self.task_paths[name]))
+
+    @classmethod
+    def from_path(cls, delays_s, path, sigma_path=None, fallback=None, pc: bool = True) -> GainTable:
+        """A hand-made table (tests, site overrides): just the delays and their (b, sigma)."""
+        d = tuple(float(x) for x in delays_s)
+        p = tuple((float(b), float(s)) for b, s in path)
+        bs = tuple(sorted({b for b, _ in p}))
+        sg = tuple(sorted({s for _, s in p} | {0.0}))
+        z = np.zeros((1, len(d), len(bs), len(sg)))
+        return cls(d, bs, sg, ("wall",), {k: z for k in METRICS}, {k: np.ones((1, len(d))) for k in METRICS},
+                   np.zeros(z.shape, bool), z[0], dict(OBJECTIVE, b_ref=10.0, smooth=0), p,
+                   tuple(sigma_path if sigma_path is not None else [s for _, s in p]),
+                   tuple(fallback) if fallback is not None else p[0], pc, {"hand_made": True})
+
+    def lookup(self, delay_s: float) -> tuple[float, float, str]:
+        """(b, sigma, why) for a forecast one-way delay (s). NaN: the fallback (no forecast). Outside the
+        grid: the nearest end. Between two grid delays: b interpolated in log b over log delay (b is
+        the knob with leverage and moves smoothly), sigma the smaller of the two (the surface is not
+        known in between)."""
         d = self.delays_s
         if not math.isfinite(delay_s):
-            return 0.0, "no forecast"
-        if delay_s < d[0] - 1e-12 or delay_s > d[-1] + 1e-12:
-            return 0.0, f"forecast {delay_s * 1e3:.1f} ms outside table [{d[0] * 1e3:.0f}, {d[-1] * 1e3:.0f}] ms"
+            return self.fallback[0], self.fallback[1], "no forecast: fallback"
+        if delay_s <= d[0]:
+            return self.path[0][0], self.path[0][1], f"table at {d[0] * 1e3:.0f} ms (below the grid)"
+        if delay_s >= d[-1]:
+            return self.path[-1][0], self.path[-1][1], f"table at {d[-1] * 1e3:.0f} ms (above the grid)"
         i = int(np.searchsorted(d, delay_s))
-        if i < len(d) and abs(d[i] - delay_s) < 1e-12:
-            return self.sigma_path[i], f"table at {d[i] * 1e3:.0f} ms"
-        lo, hi = max(i - 1, 0), min(i, len(d) - 1)
-        return min(self.sigma_path[lo], self.sigma_path[hi]), \
+        lo, hi = i - 1, i
+        f = (math.log(max(delay_s, 1e-6)) - math.log(max(d[lo], 1e-6))) / \
+            (math.log(max(d[hi], 1e-6)) - math.log(max(d[lo], 1e-6)))
+        b = math.exp(math.log(self.path[lo][0]) * (1 - f) + math.log(self.path[hi][0]) * f)
+        return b, min(self.path[lo][1], self.path[hi][1]), \
             f"table between {d[lo] * 1e3:.0f} and {d[hi] * 1e3:.0f} ms"
+
+    def sigma_lookup(self, delay_s: float) -> float:
+        """The seed's sigma-only schedule: sigma of ``sigma_path`` (b stays at b_ref); 0 without a forecast."""
+        d = self.delays_s
+        if not math.isfinite(delay_s):
+            return 0.0
+        i = int(np.argmin(np.abs(np.log(np.maximum(d, 1e-6)) - math.log(max(delay_s, 1e-6)))))
+        return self.sigma_path[i]
+
+    def best_fixed(self) -> tuple[float, float]:
+        """The single (b, sigma) of least mean cost over the table's delays (stable everywhere if any)."""
+        bad = self.unstable.any(axis=(0, 1))
+        c = np.where(bad, np.inf, self.cost.mean(axis=0))
+        if not np.isfinite(c).any():
+            c = self.cost.mean(axis=0)
+        jb, js = np.unravel_index(int(np.argmin(c)), c.shape)
+        return float(self.bs[jb]), float(self.sigmas[js])
 
     def to_json(self) -> dict:
         def lst(a):
             return np.asarray(a).tolist()
 
-        out = {
+        return {
             "schema_version": SCHEMA_VERSION,
-            "delays_s": list(self.delays_s),
-            "sigmas": list(self.sigmas),
-            "F_err": lst(self.F_err),
-            "xdot_err": lst(self.xdot_err),
-            "F_rms": lst(self.F_rms),
-            "xdot_rms": lst(self.xdot_rms),
+            "delays_s": list(self.delays_s), "bs": list(self.bs), "sigmas": list(self.sigmas),
+            "tasks": list(self.tasks),
+            "metrics": {k: lst(v) for k, v in self.metrics.items()},
+            "plain": {k: lst(v) for k, v in self.plain.items()},
             "unstable": lst(self.unstable.astype(bool)),
+            "cost": lst(self.cost),
             "objective": dict(self.objective),
+            "path": [list(p) for p in self.path],
+            "task_paths": {k: [list(p) for p in v] for k, v in self.task_paths.items()},
             "sigma_path": list(self.sigma_path),
+            "fallback": list(self.fallback),
+            "pc": bool(self.pc),
             "scenario": self.scenario,
             "created_by": "teleop table",
         }
-        if self.energy_generated is not None:
-            out["energy_generated"] = lst(self.energy_generated)
-        return out
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
 
     @classmethod
-    def from_json(cls, obj: dict, source: str = "<table>") -> SigmaTable:
+    def from_json(cls, obj: dict, source: str = "<table>") -> GainTable:
         """Validate and load; raises :class:`TableError` naming the first problem found."""
         if not isinstance(obj, dict):
             raise TableError(f"{source}: not a JSON object")
         v = obj.get("schema_version")
         if v != SCHEMA_VERSION:
-            raise TableError(f"{source}: schema_version is {v!r}, this build reads {SCHEMA_VERSION}")
-        for k in ("delays_s", "sigmas", "F_err", "xdot_err", "unstable", "objective", "sigma_path", "scenario"):
+            raise TableError(f"{source}: schema_version is {v!r}, this build reads {SCHEMA_VERSION} "
+                             "(rebuild it with `teleop table`)")
+        for k in ("delays_s", "bs", "sigmas", "tasks", "metrics", "plain", "unstable", "cost", "objective",
+                  "path", "sigma_path", "fallback", "pc", "scenario"):
             if k not in obj:
                 raise TableError(f"{source}: missing key {k!r}")
 
-        def vec(k):
+        def arr(k, shape=None, value=None, ndim=None):
             try:
-                a = np.asarray(obj[k], dtype=float)
+                a = np.asarray(obj[k] if value is None else value, dtype=float)
             except (TypeError, ValueError):
-                raise TableError(f"{source}: {k} is not a list of numbers") from None
-            if a.ndim != 1 or a.size == 0:
-                raise TableError(f"{source}: {k} must be a non-empty list")
-            if not np.all(np.isfinite(a)):
-                raise TableError(f"{source}: {k} has NaN or infinite values")
+                raise TableError(f"{source}: {k} is not an array of numbers") from None
+            if ndim is not None and a.ndim != ndim:
+                raise TableError(f"{source}: {k} must have {ndim} dimension(s)")
+            if shape is not None and a.shape != shape:
+                raise TableError(f"{source}: {k} has shape {a.shape}, expected {shape}")
+            if a.size == 0 or not np.all(np.isfinite(a)):
+                raise TableError(f"{source}: {k} is empty or has NaN/infinite values")
             return a
 
-        d, s, path = vec("delays_s"), vec("sigmas"), vec("sigma_path")
-        if np.any(np.diff(d) <= 0) or d[0] < 0:
-            raise TableError(f"{source}: delays_s must be >= 0 and strictly increasing")
-        if np.any(np.diff(s) <= 0) or s[0] < 0:
-            raise TableError(f"{source}: sigmas must be >= 0 and strictly increasing")
-        if path.size != d.size:
-            raise TableError(f"{source}: sigma_path has {path.size} entries for {d.size} delays")
-        if np.any(path < 0):
-            raise TableError(f"{source}: sigma_path has negative values")
-
-        def grid(k, dtype=float, required=True):
-            if k not in obj:
-                if required:
-                    raise TableError(f"{source}: missing key {k!r}")
-                return None
-            try:
-                a = np.asarray(obj[k], dtype=dtype)
-            except (TypeError, ValueError):
-                raise TableError(f"{source}: {k} is not a [delay][sigma] grid of numbers") from None
-            if a.shape != (d.size, s.size):
-                raise TableError(f"{source}: {k} has shape {a.shape}, expected ({d.size}, {s.size})")
-            if dtype is float and not np.all(np.isfinite(a)):
-                raise TableError(f"{source}: {k} has NaN or infinite values")
-            return a
-
+        d, bs, sg = arr("delays_s", ndim=1), arr("bs", ndim=1), arr("sigmas", ndim=1)
+        for name, a in (("delays_s", d), ("bs", bs), ("sigmas", sg)):
+            if np.any(np.diff(a) <= 0) or a[0] < 0:
+                raise TableError(f"{source}: {name} must be >= 0 and strictly increasing")
+        if bs[0] <= 0:
+            raise TableError(f"{source}: bs must be > 0 N s/m")
+        tasks = obj["tasks"]
+        if not isinstance(tasks, list) or not tasks or not all(isinstance(t, str) and t in TASK_NAMES for t in tasks):
+            raise TableError(f"{source}: tasks must be a non-empty list of {TASK_NAMES}")
+        T, D, B, S = len(tasks), d.size, bs.size, sg.size
+        if not isinstance(obj["metrics"], dict) or not isinstance(obj["plain"], dict):
+            raise TableError(f"{source}: metrics and plain must be objects")
+        metrics = {k: arr(f"metrics.{k}", (T, D, B, S), obj["metrics"].get(k)) for k in METRICS
+                   if k in obj["metrics"]}
+        plain = {k: arr(f"plain.{k}", (T, D), obj["plain"].get(k)) for k in METRICS if k in obj["plain"]}
         unstable = np.asarray(obj["unstable"], dtype=object)
-        if unstable.shape != (d.size, s.size) or not all(isinstance(x, bool) for x in unstable.ravel()):
-            raise TableError(f"{source}: unstable must be a [delay][sigma] grid of booleans")
+        if unstable.shape != (T, D, B, S) or not all(isinstance(x, bool) for x in unstable.ravel()):
+            raise TableError(f"{source}: unstable must be a [task][delay][b][sigma] grid of booleans")
+        cost = arr("cost", (D, B, S))
+        path = arr("path", (D, 2))
+        if np.any(path[:, 0] <= 0) or np.any(path[:, 1] < 0):
+            raise TableError(f"{source}: path needs b > 0 and sigma >= 0")
+        spath = arr("sigma_path", (D,))
+        fb = arr("fallback", (2,))
+        if fb[0] <= 0 or fb[1] < 0 or np.any(spath < 0):
+            raise TableError(f"{source}: fallback/sigma_path need b > 0 and sigma >= 0")
+        tp = obj.get("task_paths", {})
+        if not isinstance(tp, dict) or not set(tp) <= set(tasks):
+            raise TableError(f"{source}: task_paths must map the table's tasks to paths")
+        task_paths = {}
+        for k, v in tp.items():
+            a = arr(f"task_paths.{k}", (D, 2), v)
+            if np.any(a[:, 0] <= 0) or np.any(a[:, 1] < 0):
+                raise TableError(f"{source}: task_paths.{k} needs b > 0 and sigma >= 0")
+            task_paths[k] = tuple((float(b), float(s)) for b, s in a)
         objective = obj["objective"]
-        if not isinstance(objective, dict) or objective.get("name") not in OBJECTIVES:
-            raise TableError(f"{source}: objective must be an object with name in {OBJECTIVES}")
-        F_err, xdot_err = grid("F_err"), grid("xdot_err")
-        F_rms = grid("F_rms", required=False)
-        xdot_rms = grid("xdot_rms", required=False)
-        eg = grid("energy_generated", required=False)
-        if not isinstance(obj["scenario"], dict):
-            raise TableError(f"{source}: scenario must be an object")
-        return cls(tuple(d.tolist()), tuple(s.tolist()), F_err, xdot_err,
-                   F_err if F_rms is None else F_rms, xdot_err if xdot_rms is None else xdot_rms,
-                   unstable.astype(bool), dict(objective), tuple(path.tolist()), obj["scenario"], eg)
+        if not isinstance(objective, dict) or objective.get("name") != OBJECTIVE["name"] \
+                or objective.get("version") != OBJECTIVE["version"]:
+            raise TableError(f"{source}: objective must be {OBJECTIVE['name']!r} version {OBJECTIVE['version']}")
+        if not isinstance(obj["pc"], bool) or not isinstance(obj["scenario"], dict):
+            raise TableError(f"{source}: pc must be a boolean and scenario an object")
+        return cls(tuple(d.tolist()), tuple(bs.tolist()), tuple(sg.tolist()), tuple(tasks), metrics, plain,
+                   unstable.astype(bool), cost, dict(objective), tuple((float(b), float(s)) for b, s in path),
+                   tuple(spath.tolist()), (float(fb[0]), float(fb[1])), obj["pc"], obj["scenario"], task_paths)
 
     @classmethod
-    def load(cls, path: str | Path) -> SigmaTable:
+    def load(cls, path: str | Path) -> GainTable:
         p = Path(path)
         try:
             text = p.read_text()
@@ -253,29 +349,56 @@ class SigmaTable:
 
 
 def scenario_dict(sc: Scenario) -> dict:
-    """A JSON-able description of a scenario (trace samples elided)."""
+    """A JSON-able description of a scenario (trace samples and long schedules elided)."""
     d = asdict(sc)
     for key in ("m2s", "s2m"):
         if d.get(key) and d[key]["delay"]["trace_s"]:
             d[key]["delay"]["trace_s"] = f"<{len(d[key]['delay']['trace_s'])} samples>"
+    if d.get("gains"):
+        d["gains"] = f"<{len(d['gains'])} steps>"
+    d["operator"] = {k: v for k, v in d["operator"].items() if k != "points"}
     return d
 
 
-def build_table(spec: TableSpec, workers: int = 1, progress=None) -> SigmaTable:
-    """Run the sweep (all cells x seeds in one vectorised batch per worker) and derive the table."""
-    scs = spec.scenarios()
-    res = simulate_many(scs, workers=workers, progress=progress)
-    D, S, K = len(spec.delays_s), len(spec.sigmas), spec.seeds
+def build_table(spec: TableSpec, workers: int = 1, progress=None) -> GainTable:
+    """Run the sweep (all cells x seeds in vectorised batches over ``workers`` processes) and derive the
+    table."""
+    grid, plain = spec.scenarios()
+    res = simulate_many(grid + plain, workers=workers, progress=progress)
+    T, D, B, S, K = len(spec.tasks), len(spec.delays_s), len(spec.bs), len(spec.sigmas), spec.seeds
+    ng = len(grid)
 
     def cell(k):
-        return res.metrics[k].reshape(D, S, K).mean(axis=2)
+        return res.metrics[k][:ng].reshape(T, D, B, S, K).mean(axis=4)
 
-    unstable = (~res.stable).reshape(D, S, K).any(axis=2)
-    F_err, xdot_err, F_rms, xdot_rms = cell("F_err"), cell("xdot_err"), cell("F_rms"), cell("xdot_rms")
-    cost = objective_values(spec.objective, spec.weight, F_err, xdot_err, F_rms, xdot_rms)
-    path = sigma_path(spec.sigmas, unstable, cost, spec.tie)
-    scen = {"base": scenario_dict(spec.base), "delay_model": "normal", "jitter_fraction": spec.jitter,
-            "loss": spec.loss, "seeds": spec.seeds}
-    return SigmaTable(tuple(spec.delays_s), tuple(spec.sigmas), F_err, xdot_err, F_rms, xdot_rms, unstable,
-                      {"name": spec.objective, "weight": spec.weight, "tie": spec.tie}, tuple(path), scen,
-                      res.metrics["energy_generated"].reshape(D, S, K).max(axis=2))
+    def ref(k):
+        return res.metrics[k][ng:].reshape(T, D, K).mean(axis=2)
+
+    metrics = {k: cell(k) for k in METRICS}
+    pl = {k: ref(k) for k in METRICS}
+    # judged unstable (diverged or sustained active power); an inconclusive verdict (too few round trips
+    # in the run at the longest delays) is not counted against a cell, but recorded
+    conclusive = res.metrics["conclusive"][:ng] > 0
+    unstable = (~res.stable[:ng] & conclusive).reshape(T, D, B, S, K).any(axis=4)
+    per_task = normalised_cost(metrics, {k: pl[k][:, :, None, None] for k in COST_KEYS})  # (T, D, B, S)
+    cost = per_task.mean(axis=0)
+    bad = unstable.any(axis=0)
+    path = select_path(cost, bad, spec.bs, spec.sigmas, spec.smooth, spec.margin)
+    task_paths = {tn: tuple(select_path(per_task[i], unstable[i], spec.bs, spec.sigmas, spec.smooth, spec.margin))
+                  for i, tn in enumerate(spec.tasks)} if len(spec.tasks) > 1 else {}
+    jb = int(np.argmin(np.abs(np.asarray(spec.bs) - spec.b_ref)))
+    spath = [p[1] for p in select_path(cost[:, jb:jb + 1, :], bad[:, jb:jb + 1, :], spec.bs[jb:jb + 1],
+                                       spec.sigmas, 0)]
+    worst = np.where(bad.any(axis=0), np.inf, cost.max(axis=0))
+    if not np.isfinite(worst).any():
+        worst = cost.max(axis=0)
+    fb_b, fb_s = np.unravel_index(int(np.argmin(worst)), worst.shape)
+    scen = {"base": scenario_dict(spec.base), "delay_model": "normal (FIFO, correlated)",
+            "jitter_fraction": spec.jitter, "tau_s": spec.tau, "loss": spec.loss, "seeds": spec.seeds,
+            "duration_s": spec.duration,
+            "unstable_plain": int((~res.stable[ng:] & (res.metrics["conclusive"][ng:] > 0)).sum()),
+            "inconclusive_cells": int((~conclusive).sum())}
+    return GainTable(tuple(spec.delays_s), tuple(spec.bs), tuple(spec.sigmas), tuple(spec.tasks), metrics, pl,
+                     unstable, cost, dict(OBJECTIVE, b_ref=spec.b_ref, smooth=spec.smooth, margin=spec.margin),
+                     tuple(path), tuple(spath), (float(spec.bs[fb_b]), float(spec.sigmas[fb_s])), spec.pc, scen,
+                     task_paths)

@@ -19,14 +19,18 @@ Backends:
     throttles a TCP sender to a few packets per RTT (measured: 1.1 MB/s at 10 ms RTT, the same
     trap as netem on the sending host); re-sent, the original is freed at once, as on a real path.
   ``Injector(..., reinject=False)`` accepts egress packets late instead. The worker runs at the
-  lowest real-time priority (SCHED_FIFO 1) when allowed. Packets are released in due-time order, so jitter
-  reorders them as netem does. The worker is driven over a JSON-lines control pipe: ``set``
-  changes the delay law while running, ``stats`` reads the counters.
+  lowest real-time priority (SCHED_FIFO 1) when allowed. Packets are released FIFO by default (a packet
+  is never released before the one queued ahead of it, as on a real path); ``reorder=True`` releases
+  in due-time order, so i.i.d. jitter reorders them as bare netem does. The worker is driven over a
+  JSON-lines control pipe: ``set`` changes the delay law while running, ``stats`` reads the counters.
 
-Delay law (:class:`DelayModel`, pure): constant ``delay_ms`` plus normal jitter ``N(0, jitter_ms)``
-truncated at 0; or trace replay -- the one-way delay is RTT/2 of the trace sample current at the
-elapsed wall time since the spec was set (step-hold, looping; a lost sample drops the packets
-of its interval), plus the jitter if given. Bernoulli loss and duplication on top.
+Delay law (:class:`DelayModel`, pure): constant ``delay_ms`` plus jitter of standard deviation
+``jitter_ms`` truncated at 0 -- by default the simulator's correlated process
+(``common.channel.SmoothJitter``, time constant ``jitter_tau_ms``), FIFO; ``reorder=True`` draws it
+i.i.d. per packet (netem's own law); or trace replay -- the one-way delay is RTT/2 of the trace
+interpolated at the elapsed wall time since the spec was set (looping; a lost sample drops the
+packets of its interval), plus the jitter if given. Bernoulli loss and duplication on top. Real netem
+gets a ``pfifo`` child qdisc when FIFO is asked for, which stops its jitter from reordering.
 
 Removal is clean: the jump rule goes first (no new packets queued), then the worker drains the
 queue, accepts everything it still holds, unbinds and exits, then the chain is deleted.
@@ -89,8 +93,13 @@ class NetemSpec:
     loss: float = 0.0
     duplicate: float = 0.0
     trace: str | None = None
+    reorder: bool = False
+    jitter_tau_ms: float = 500.0
+    trace_hold: bool = False
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.jitter_tau_ms) and 0 < self.jitter_tau_ms <= 600_000):
+            raise ValueError(f"jitter_tau_ms must be within 0..600000 ms, got {self.jitter_tau_ms}")
         for k in ("delay_ms", "jitter_ms"):
             v = getattr(self, k)
             if not (math.isfinite(v) and 0 <= v <= 60_000):
@@ -105,7 +114,8 @@ class NetemSpec:
 
     @classmethod
     def from_json(cls, d: dict) -> NetemSpec:
-        unknown = set(d) - {"delay_ms", "jitter_ms", "loss", "duplicate", "trace"}
+        unknown = set(d) - {"delay_ms", "jitter_ms", "loss", "duplicate", "trace", "reorder", "jitter_tau_ms",
+                            "trace_hold"}
         if unknown:
             raise ValueError(f"unknown spec keys: {sorted(unknown)}")
         return cls(**d)
@@ -121,6 +131,13 @@ class DelayModel:
         self.t0_ns = t0_ns
         self.rng = rng or random.Random()
         self.trace = trace
+        self._last_due_ns = 0
+        self._jitter = None
+        if spec.jitter_ms > 0 and not spec.reorder:
+            from common.channel import SmoothJitter
+
+            self._jitter = SmoothJitter(spec.jitter_tau_ms / 1e3,
+                                        np.random.default_rng(self.rng.getrandbits(64)))
         if spec.trace and trace is None:
             from common.trace import load_trace
 
@@ -141,15 +158,28 @@ class DelayModel:
             return self.spec.delay_ms
         tau = ((now_ns - self.t0_ns) / 1e9) % self._period
         i = int(np.searchsorted(self._t, tau, side="right")) - 1
-        return float(self.trace[1][max(i, 0)]) / 2
+        i = max(i, 0)
+        r = self.trace[1]
+        if self.spec.trace_hold or math.isnan(r[i]) or i + 1 >= len(r) or math.isnan(r[i + 1]):
+            return float(r[i]) / 2  # a lost sample drops its interval; the last one is held
+        f = (tau - self._t[i]) / max(self._t[i + 1] - self._t[i], 1e-9)
+        return float(r[i] + (r[i + 1] - r[i]) * min(max(f, 0.0), 1.0)) / 2  # interpolated, as the simulator
 
     def one(self, now_ns: int) -> float | None:
         base = self.base_ms(now_ns)
         if math.isnan(base):
             return None
         j = self.spec.jitter_ms
-        d = self.rng.gauss(base, j) if j > 0 else base
-        return max(d, 0.0) * 1e6
+        if j > 0:
+            d = base + j * self._jitter.next(now_ns / 1e9) if self._jitter is not None else self.rng.gauss(base, j)
+        else:
+            d = base
+        d_ns = max(d, 0.0) * 1e6
+        if not self.spec.reorder:
+            # FIFO: never due before the packet queued ahead of this one
+            d_ns = max(d_ns, self._last_due_ns - now_ns)
+            self._last_due_ns = now_ns + int(d_ns)
+        return d_ns
 
     def decide(self, now_ns: int) -> list[float]:
         s = self.spec
@@ -191,22 +221,31 @@ def tc_commands(dev: str, direction: str, spec: NetemSpec, action: str = "add") 
         raise ValueError(f"direction must be egress or ingress, not {direction!r}")
     if action not in ("add", "change", "del"):
         raise ValueError(action)
+    # netem's own queue (tfifo) sorts by send time, so its jitter reorders; a pfifo child keeps FIFO
+    # order (netem documentation, "reordering"), which is what a real path does
+    fifo = [] if spec.reorder or spec.jitter_ms == 0 else None
     if direction == "egress":
         if action == "del":
             return [["tc", "qdisc", "del", "dev", dev, "root"]]
-        return [["tc", "qdisc", action, "dev", dev, "root", *netem_args(spec)]]
+        cmds = [["tc", "qdisc", action, "dev", dev, "root", "handle", "1:", *netem_args(spec)]]
+        if fifo is None and action == "add":
+            cmds.append(["tc", "qdisc", "add", "dev", dev, "parent", "1:1", "pfifo", "limit", "100000"])
+        return cmds
     ifb = ifb_name(dev)
     if action == "del":
         return [["tc", "qdisc", "del", "dev", dev, "ingress"], ["ip", "link", "del", ifb]]
     if action == "change":
-        return [["tc", "qdisc", "change", "dev", ifb, "root", *netem_args(spec)]]
+        return [["tc", "qdisc", "change", "dev", ifb, "root", "handle", "1:", *netem_args(spec)]]
+    child = ([["tc", "qdisc", "add", "dev", ifb, "parent", "1:1", "pfifo", "limit", "100000"]]
+             if fifo is None else [])
     return [
         ["ip", "link", "add", ifb, "type", "ifb"],
         ["ip", "link", "set", ifb, "up"],
         ["tc", "qdisc", "add", "dev", dev, "handle", "ffff:", "ingress"],
         ["tc", "filter", "add", "dev", dev, "parent", "ffff:", "protocol", "all", "matchall",
          "action", "mirred", "egress", "redirect", "dev", ifb],
-        ["tc", "qdisc", "add", "dev", ifb, "root", *netem_args(spec)],
+        ["tc", "qdisc", "add", "dev", ifb, "root", "handle", "1:", *netem_args(spec)],
+        *child,
     ]
 
 

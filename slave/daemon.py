@@ -60,10 +60,19 @@ class SlaveConfig:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, "slave")
     p.add_argument("--echo-bind", help="UDP echo responder host:port ('' = off)")
+    p.add_argument("--task", choices=("wall", "free", "cycle"),
+                   help="the simulated environment of this task (common.tasks: the wall, or free space)")
 
 
 def config_from_args(args: argparse.Namespace) -> SlaveConfig:
-    return load_daemon_config(SlaveConfig, args, {"echo.bind": args.echo_bind})
+    cfg = load_daemon_config(SlaveConfig, args, {"echo.bind": args.echo_bind})
+    if getattr(args, "task", None):
+        from dataclasses import replace
+
+        from common.tasks import task
+
+        cfg = replace(cfg, control=replace(cfg.control, wall=task(args.task).wall))
+    return cfg
 
 
 def run(args: argparse.Namespace) -> int:

@@ -51,7 +51,9 @@ def make_logs(tmp_path):
                 ml.write(mch["/loop/timing"], tm, (tm, i + 1, 2, 12.0, 80.0, 300.0, 15.0, 0))
                 ml.write(mch["/net/counters"], tm, logschema.counters_row(
                     tm, {"ok": i - 10, "tx": i + 1, "bad_tag": 3, "stale": 1}))
-                ml.write(mch["/master/delay"], tm, (tm, 19.0, 20.0, 9.5, 1.0, 0.9))
+                ml.write(mch["/master/delay"], tm, logschema.row(
+                    "/master/delay", t_ns=tm, rtt_ms=19.0, inband_rtt_ms=20.0, forecast_oneway_ms=9.5,
+                    sigma_target=1.0, sigma=0.9, b_target=10.0, b=10.0))
         ml.event(5_000 * MS, "start", role="master")
         ml.event(5_500 * MS, "sigma_change", old=0.5, new=1.0)
     return mp, sp

@@ -1,5 +1,6 @@
 """The simulator: passivity, analytic steady state, zero delay = direct coupling, batch == single,
-eq. (5) under loss and jitter, and the stability verdict."""
+eq. (5) under loss and jitter, drift correction after delay steps, gain schedules (b switching is
+passive; ramps are bumpless), the tasks, and the windowed stability verdict."""
 
 from dataclasses import replace
 
@@ -11,6 +12,7 @@ from hypothesis import strategies as st
 from common.channel import ChannelSpec, DelayModel
 from common.plant import OperatorProfile, PlantParams, Wall
 from common.sim import Scenario, default_scenario, simulate, simulate_batch
+from common.tasks import TASK_NAMES, task, tasks
 
 
 def const(ms: float, loss: float = 0.0) -> ChannelSpec:
@@ -32,7 +34,9 @@ def test_constant_delay_channel_never_generates_energy(pts, delay_ms, b, wall):
     E = batch.series["energy"][:, 0]
     scale = 1e-9 * (1 + res.energy_through)
     assert E.min() >= -scale, f"channel generated {-E.min()} J"
-    assert res.stable, res.verdict
+    assert res.generated_u <= 1e-8 and res.generated_v <= 1e-8  # the observers agree
+    # 2 s are too few round trips at the longer delays to judge; never unstable
+    assert res.stable or res.verdict.startswith("inconclusive"), res.verdict
 
 
 def test_step_against_spring_wall_reaches_analytic_steady_state():
@@ -89,20 +93,114 @@ def test_batch_equals_single_runs_bit_for_bit():
 
 
 def test_sigma_restores_the_integral_under_loss_and_jitter():
-    ch = ChannelSpec(DelayModel("normal", mean=0.1, std=0.02), loss=0.1)
-    runs = simulate_batch([default_scenario(m2s=ch, sigma=s, duration=6.0) for s in (0.0, 5.0)], record=True)
-    du = np.abs(runs.series["delta_u"][-2000:])
-    dv = np.abs(runs.series["delta_v"][-2000:])
-    assert du[:, 1].mean() < 0.3 * du[:, 0].mean()
-    assert dv[:, 1].mean() < 0.3 * dv[:, 0].mean()
+    """i.i.d. jitter (90 % of packets overtaken) plus 10 % loss, 3 seeds: eq. (5) keeps the integral
+    mismatch Delta well below its sigma = 0 random walk, both ways."""
+    ch = ChannelSpec(DelayModel("iid", mean=0.1, std=0.02), loss=0.1)
+    runs = simulate_batch([default_scenario(m2s=ch, sigma=s, duration=6.0, seed=k)
+                           for k in range(3) for s in (0.0, 5.0)], record=True)
+    for key in ("delta_u", "delta_v"):
+        d = np.abs(runs.series[key][1000:]).mean(axis=0).reshape(3, 2)
+        assert d[:, 1].sum() < 0.6 * d[:, 0].sum(), (key, d)
     assert runs.stable.all()
 
 
+def test_sigma_at_both_ports_removes_the_drift_of_a_delay_step():
+    """The issue's measurement: free motion with the delay stepping 20 -> 150 -> 20 ms leaves the slave
+    offset from the master at rest (sigma = 0: 17.7 mm here); sigma = 4 at both ports removes it
+    (0.05 mm); at the slave only it does not (11 mm)."""
+    tk = task("free")
+    ch = ChannelSpec(DelayModel.parse("steps:20ms@0s,150ms@2.5s,20ms@4s"))
+    r = simulate_batch([Scenario(sigma=s, sigma_master=sm, operator=tk.operator, wall=tk.wall, m2s=ch,
+                                 duration=9.6) for s, sm in ((0.0, True), (4.0, True), (4.0, False))])
+    drift = r.metrics["drift"] * 1e3  # mm, at rest at the end of the run
+    assert drift[0] > 10 and drift[1] < 0.5 and drift[2] > 5, drift
+
+
+def test_switching_b_is_passive_under_constant_delay():
+    """Wave power (u^2 - v^2)/2 = F xdot does not depend on b, and each packet carries the b it was
+    encoded with: random b in [2, 200] every 100 ms over a 100 ms delay generates no energy in either
+    direction (the observer's balance stays at rounding level)."""
+    rng = np.random.default_rng(4)
+    gains = tuple((0.1 * i, float(np.exp(rng.uniform(np.log(2), np.log(200)))), 0.0) for i in range(60))
+    for name in TASK_NAMES:
+        tk = task(name)
+        res, _ = simulate(Scenario(operator=tk.operator, wall=tk.wall, m2s=const(100), duration=6.0, gains=gains),
+                          record=False)
+        assert res.generated_u < 1e-8 and res.generated_v < 1e-8, (name, res.generated_u, res.generated_v)
+        assert res.stable, res.verdict
+
+
+def test_the_slave_decodes_with_the_b_of_the_packet_it_holds():
+    sc = Scenario(m2s=const(50), duration=1.0, gains=((0.0, 10.0, 0.0), (0.5, 20.0, 0.0)))
+    _, batch = simulate(sc)
+    bm, bs = batch.series["b_m"][:, 0], batch.series["b_s"][:, 0]
+    assert bm[499] == 10.0 and bm[500] == 20.0
+    assert bs[549] == 10.0 and bs[550] == 20.0  # 50 ms later: the first packet with b = 20 arrives
+
+
+def test_constant_gain_schedule_equals_fixed_gains():
+    a, _ = simulate(default_scenario(b=14.0, sigma=2.0, duration=2.0), record=False)
+    b, _ = simulate(default_scenario(duration=2.0, gains=((0.0, 14.0, 2.0),)), record=False)
+    assert a == b
+
+
+def test_tasks_exercise_motion_and_contact():
+    assert [t.name for t in tasks("all")] == list(TASK_NAMES)
+    with pytest.raises(ValueError, match="task must be one of"):
+        task("dance")
+    out = {}
+    for tk in tasks("all"):
+        _, b = simulate(Scenario(operator=tk.operator, wall=tk.wall, m2s=const(20), duration=6.0))
+        s = b.series
+        out[tk.name] = (float(np.abs(s["F_env"]).max()), float(np.ptp(s["x_s"])), float(np.abs(s["xdot_s"]).max()))
+    assert out["free"][0] == 0.0 and out["free"][1] > 0.04  # free space: no contact, 5 cm reaches
+    assert out["cycle"][0] > 1.0 and out["cycle"][1] > 0.03  # motion and contact
+    assert out["wall"][0] > 1.0  # the seed's push into the wall
+
+
+def _stable_at(scs, dur):
+    return simulate_batch([replace(sc, duration=dur) for sc in scs]).stable
+
+
+@pytest.mark.slow
+def test_verdict_does_not_flip_with_run_length_on_the_default_grid():
+    """The verdict compares the observers' net energy drop with a rate x time plus a fluctuation
+    allowance, so a stationary run gets the same verdict at 10 s and 30 s on the table's whole default
+    grid (the old cumulative rule flipped at 100 ms for sigma = 34.6)."""
+    from master.table import TableSpec
+
+    grid, _ = TableSpec().scenarios()
+    short = simulate_batch([replace(sc, duration=10.0) for sc in grid])
+    long_ = simulate_batch([replace(sc, duration=30.0) for sc in grid])
+    # never stable at 10 s and unstable at 30 s
+    flips = [(g.m2s.delay.mean, g.b, g.sigma, g.operator.kind) for g, a, b in zip(grid, short.stable, long_.stable)
+             if a and not b]
+    assert not flips, flips
+    # where both verdicts are conclusive they agree; inconclusive only at long delays (few round trips)
+    both = (short.metrics["conclusive"] > 0) & (long_.metrics["conclusive"] > 0)
+    assert np.array_equal(short.stable[both], long_.stable[both])
+    inconclusive = [g.m2s.delay.mean for g, c in zip(grid, short.metrics["conclusive"]) if not c]
+    assert min(inconclusive, default=1.0) >= 0.4, sorted(set(inconclusive))
+
+
+def test_chatter_is_unstable_at_both_lengths():
+    """The seed's i.i.d. jitter at 200 +- 40 ms (2 % loss): sigma = 20 pumps energy in (~19 mW
+    sustained) and sigma = 200 diverges, at 10 s and at 30 s; sigma = 0 is stable at both. With FIFO
+    delay of the same spread sigma = 200 is stable and only sigma = 1000 chatters (the seed's falling
+    sigma limit is an artefact of packets overtaking each other)."""
+    for spec, sigmas, want in (("iid:200ms,40ms", (0.0, 20.0, 200.0), [True, False, False]),
+                               ("normal:200ms,40ms", (0.0, 200.0, 1000.0), [True, True, False])):
+        ch = ChannelSpec(DelayModel.parse(spec), loss=0.02)
+        scs = [default_scenario(m2s=ch, sigma=s) for s in sigmas]
+        for dur in (10.0, 30.0):
+            assert _stable_at(scs, dur).tolist() == want, (spec, dur)
+
+
 def test_far_too_large_sigma_is_flagged_unstable_with_a_reason():
-    ch = ChannelSpec(DelayModel("normal", mean=0.2, std=0.04), loss=0.02)
+    ch = ChannelSpec(DelayModel("iid", mean=0.2, std=0.04), loss=0.02)
     res, _ = simulate(default_scenario(m2s=ch, sigma=200.0), record=False)
     assert not res.stable
-    assert res.verdict.startswith("unstable: ")
+    assert res.verdict.startswith("unstable: ") and "diverged" in res.verdict
     ok, _ = simulate(default_scenario(m2s=ch, sigma=0.0), record=False)
     assert ok.stable, ok.verdict
 
@@ -112,7 +210,7 @@ def test_integral_reconstruction_mode_is_exact_for_constant_delay_and_stays_boun
     b, _ = simulate(default_scenario(m2s=const(80), duration=3.0, reconstruction="integral"), record=False)
     assert b.F_err == pytest.approx(a.F_err, rel=1e-6) and b.x_s_final == pytest.approx(a.x_s_final, rel=1e-6)
     c, _ = simulate(default_scenario(reconstruction="integral", m2s=ChannelSpec(
-        DelayModel("normal", mean=0.1, std=0.03), 0.1), duration=4.0), record=False)
+        DelayModel("iid", mean=0.1, std=0.03), 0.1), duration=4.0), record=False)
     assert c.stable, c.verdict
 
 

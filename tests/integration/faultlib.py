@@ -1,4 +1,4 @@
-"""Helpers shared by the fault and attack tests: a hand-made sigma table and readers of the daemons'
+"""Helpers shared by the fault and attack tests: a hand-made gain table and readers of the daemons'
 MCAP state rows (safe onsets, watchdog gaps, peaks, port power). Everything works on what the logs
 hold; nothing here talks to the daemons."""
 
@@ -11,21 +11,20 @@ from pathlib import Path
 
 import numpy as np
 
-from master.table import SCHEMA_VERSION
+from master.table import GainTable
 
 SIGMA_HI = 3.0
+B_HI = 6.0  # the table's b from 80 ms on (10 N s/m below): the schedule switches b too
 FLAG_SAFE = 0x01
 REPO = Path(__file__).resolve().parents[2]
 
 
 def write_table(path: Path) -> Path:
-    """sigma 0 up to 50 ms one-way, SIGMA_HI from 80 to 400 ms (the table ends at 400 ms)."""
+    """(b, sigma) = (10, 0) up to 50 ms one-way, (B_HI, SIGMA_HI) from 80 to 400 ms (the grid ends at
+    400 ms; beyond it the last entry holds); fallback without a fresh forecast (10, 0)."""
     d = [0.01, 0.05, 0.08, 0.12, 0.2, 0.4]
-    grid = [[0.0, 0.0] for _ in d]
-    obj = {"schema_version": SCHEMA_VERSION, "delays_s": d, "sigmas": [0.0, SIGMA_HI], "F_err": grid,
-           "xdot_err": grid, "unstable": [[False, False] for _ in d], "objective": {"name": "force"},
-           "sigma_path": [0.0, 0.0, SIGMA_HI, SIGMA_HI, SIGMA_HI, SIGMA_HI], "scenario": {"test": True}}
-    path.write_text(json.dumps(obj))
+    path_ = [(10.0, 0.0), (10.0, 0.0)] + [(B_HI, SIGMA_HI)] * 4
+    GainTable.from_path(d, path_, sigma_path=[s for _, s in path_], fallback=(10.0, 0.0)).save(path)
     return path
 
 

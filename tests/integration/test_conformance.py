@@ -28,16 +28,11 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
-    from master.table import SCHEMA_VERSION
+    from master.table import GainTable
 
     tmp = tmp_path_factory.mktemp("conf")
-    d = [0.01, 0.05, 0.4]
-    grid = [[0.0, 0.0] for _ in d]
     table = tmp / "table.json"
-    table.write_text(json.dumps({"schema_version": SCHEMA_VERSION, "delays_s": d, "sigmas": [0.0, 1.0],
-                                 "F_err": grid, "xdot_err": grid, "unstable": [[False, False] for _ in d],
-                                 "objective": {"name": "force"}, "sigma_path": [0.0, 1.0, 1.0],
-                                 "scenario": {"test": True}}))
+    GainTable.from_path([0.01, 0.05, 0.4], [(10.0, 0.0), (8.0, 1.0), (8.0, 1.0)], fallback=(10.0, 0.0)).save(table)
     port = 30000 + secrets.randbelow(20000)
     cfg = tmp / "master.toml"
     cfg.write_text(f'[probe]\nkind = "udp"\ntarget = "127.0.0.1"\nport = {port}\nrate_hz = 50.0\n')

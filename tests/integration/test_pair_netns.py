@@ -1,7 +1,6 @@
 """The real daemons in two network namespaces with delay injected on the veth link (probe.netem:
 netem where the kernel has it, else NFQUEUE). Everything asserted is read back from the MCAP logs."""
 
-import json
 import signal
 import time
 
@@ -10,7 +9,7 @@ import pytest
 
 from common.mcaplog import read_log
 from common.pair import run_pair
-from master.table import SCHEMA_VERSION
+from tests.integration.faultlib import B_HI, write_table
 
 pytestmark = [pytest.mark.root, pytest.mark.slow]
 
@@ -19,15 +18,8 @@ SIGMA_HI = 3.0
 
 @pytest.fixture
 def table(tmp_path):
-    """A hand-made table: sigma 0 up to 50 ms, SIGMA_HI from 80 to 400 ms (the master must follow it)."""
-    d = [0.01, 0.05, 0.08, 0.12, 0.2, 0.4]
-    grid = [[0.0, 0.0] for _ in d]
-    obj = {"schema_version": SCHEMA_VERSION, "delays_s": d, "sigmas": [0.0, SIGMA_HI], "F_err": grid,
-           "xdot_err": grid, "unstable": [[False, False] for _ in d], "objective": {"name": "force"},
-           "sigma_path": [0.0, 0.0, SIGMA_HI, SIGMA_HI, SIGMA_HI, SIGMA_HI], "scenario": {"test": True}}
-    p = tmp_path / "table.json"
-    p.write_text(json.dumps(obj))
-    return p
+    """A hand-made table: (10, 0) up to 50 ms, (B_HI, SIGMA_HI) from 80 to 400 ms (the master must follow it)."""
+    return write_table(tmp_path / "table.json")
 
 
 def _rows(log, topic):
@@ -63,9 +55,14 @@ def test_delay_step_forecast_sigma_and_timing(tmp_path, table, require):
     reached = t[(t > step_at) & (sig >= SIGMA_HI - 1e-9)]
     assert reached.size and reached[0] - step_at < 3.0, "sigma did not follow the table after the step"
     assert np.all(sig[(t > reached[0] + 0.5) & (t < duration)] == SIGMA_HI)
-    # the slave applies the sigma the packets carry
+    # b switched too, ramped in log b (bumpless), and the slave decoded with the b the packets carry
+    b = st["b"]
+    assert np.all(b[(t > 1.0) & (t < step_at - 0.3)] == 10.0)
+    assert np.all(b[(t > reached[0] + 1.5) & (t < duration)] == B_HI)
+    steps = np.abs(np.diff(np.log(b[t > step_at])))
+    assert steps.max() < 0.01, "b jumped instead of ramping"
     ss = _rows(s, "/slave/state")
-    assert np.max(ss["sigma"]) == SIGMA_HI
+    assert np.max(ss["sigma"]) == SIGMA_HI and np.min(ss["b"]) == B_HI
     # stable: bounded forces, no watchdog trip, no observer trip
     assert np.max(np.abs(st["F"])) < 20 and np.max(np.abs(ss["F"])) < 20
     kinds = [e["kind"] for e in m.events] + [e["kind"] for e in s.events]

@@ -9,12 +9,12 @@ from common.cli import main
 
 def test_sim_json_keys_and_plot(tmp_path, capsys):
     png = tmp_path / "run.png"
-    rc = main(["sim", "--delay", "normal:100ms,20ms", "--loss", "0.02", "--sigma", "2", "--duration", "2",
+    rc = main(["sim", "--delay", "normal:100ms,20ms", "--loss", "0.02", "--sigma", "2", "--duration", "5",
                "--json", "--plot", str(png)])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
-    for k in ("F_err", "xdot_err", "F_rms", "xdot_rms", "x_m_final", "x_s_final", "F_m_final", "F_s_final",
-              "stable", "verdict"):
+    for k in ("F_err", "xdot_err", "F_rms", "xdot_rms", "pos_rms", "drift", "x_m_final", "x_s_final", "F_m_final",
+              "F_s_final", "generated_u", "generated_v", "gen_power_mean", "stable", "verdict"):
         assert k in out
     assert out["stable"] is True and isinstance(out["verdict"], str)
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
@@ -29,9 +29,25 @@ def test_sim_flags_change_the_physics(capsys):
 
 
 def test_sim_unstable_exit_code(capsys):
-    rc = main(["sim", "--delay", "normal:200ms,40ms", "--sigma", "300", "--duration", "4", "--json"])
+    rc = main(["sim", "--delay", "iid:200ms,40ms", "--sigma", "300", "--duration", "4", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 1 and out["stable"] is False and out["verdict"].startswith("unstable")
+    # too short a run for the delay: inconclusive, not an error
+    rc = main(["sim", "--delay", "const:300ms", "--duration", "3", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and out["stable"] is False and out["verdict"].startswith("inconclusive")
+
+
+def test_sim_task_and_loss_burst_flags(capsys):
+    main(["sim", "--task", "free", "--delay", "steps:20ms@0s,150ms@2.5s,20ms@4s", "--duration", "9.6", "--json"])
+    plain = json.loads(capsys.readouterr().out)
+    main(["sim", "--task", "free", "--delay", "steps:20ms@0s,150ms@2.5s,20ms@4s", "--duration", "9.6", "--sigma", "4",
+          "--json"])
+    fed = json.loads(capsys.readouterr().out)
+    assert plain["drift"] > 0.01 and fed["drift"] < 0.001  # sigma removes the drift of the delay step
+    assert main(["sim", "--loss", "5%", "--loss-burst", "20", "--duration", "5", "--json"]) == 0
+    capsys.readouterr()
+    assert main(["sim", "--loss", "5%", "--loss-burst", "0.5"]) == 2
 
 
 def test_sim_bad_delay_spec_is_a_clean_error(capsys):
@@ -42,7 +58,7 @@ def test_sim_bad_delay_spec_is_a_clean_error(capsys):
 def test_sim_trace_delay(tmp_path, capsys):
     f = tmp_path / "tr.csv"
     f.write_text("t_s,rtt_ms\n" + "".join(f"{i * 0.5},{80 + 40 * (i % 3)}\n" for i in range(10)))
-    assert main(["sim", "--delay", f"trace:{f}", "--duration", "2", "--json"]) == 0
+    assert main(["sim", "--delay", f"trace:{f}", "--duration", "5", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["stable"] is True
     (tmp_path / "bad.csv").write_text("t_s,rtt_ms\n0,abc\n")
     assert main(["sim", "--delay", f"trace:{tmp_path / 'bad.csv'}"]) == 2
@@ -51,13 +67,14 @@ def test_sim_trace_delay(tmp_path, capsys):
 
 def test_table_cli_writes_json_and_plot(tmp_path, capsys):
     out, png = tmp_path / "t.json", tmp_path / "fig5.png"
-    rc = main(["table", "--delays", "0.05,0.3", "--sigmas", "0,2,50", "--seeds", "1", "--duration", "3",
-               "--out", str(out), "--plot", str(png), "--json", "--no-progress"])
+    rc = main(["table", "--delays", "50ms,300ms", "--bs", "4,14", "--sigmas", "0,2", "--seeds", "1", "--duration", "3s",
+               "--out", str(out), "--plot", str(png), "--json", "--no-progress", "--workers", "1"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     t = json.loads(out.read_text())
-    assert t["schema_version"] == 1 and len(t["sigma_path"]) == 2 and np.asarray(t["unstable"]).shape == (2, 3)
-    assert summary["sigma_path"] == t["sigma_path"]
+    assert t["schema_version"] == 2 and len(t["path"]) == 2 and np.asarray(t["unstable"]).shape == (3, 2, 2, 2)
+    assert t["objective"]["name"] == "equal-weight-rms" and t["objective"]["version"] == 1
+    assert summary["path"] == t["path"] and set(t["task_paths"]) == {"wall", "free", "cycle"}
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 

@@ -14,7 +14,7 @@ from common.link import Link
 from common.plant import OperatorProfile
 from common.sim import default_scenario, simulate
 from master.core import MasterCore, MasterParams
-from master.scheduler import SchedulerParams, SigmaScheduler
+from master.policy import GainPolicy, PolicyParams
 from slave.core import SlaveCore, SlaveParams
 
 
@@ -27,8 +27,8 @@ def run_pair(n: int, delay_ticks: int, sigma: float = 0.0, drop=lambda k: False,
     sc = default_scenario()
     mp = MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator, timeout_ms=timeout_ms)
     sp = SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall, timeout_ms=timeout_ms)
-    m = MasterCore(mp, Link(7, None, "master", insecure=True), SigmaScheduler(None, SchedulerParams(fixed=sigma,
-                                                                                                     rate=1e9)))
+    m = MasterCore(mp, Link(7, None, "master", insecure=True), GainPolicy(None, PolicyParams(mode="fixed", sigma=sigma,
+                                                                                          sigma_rate=1e9)))
     s = SlaveCore(sp, Link(7, None, "slave", insecure=True))
     m2s, s2m = deque(), deque()
     rows_m, rows_s = [], []
@@ -67,7 +67,7 @@ def test_cores_reproduce_the_simulator_under_constant_delay():
 def test_watchdog_safe_state_and_resume_without_energy_jump():
     # packets stop both ways for 300 ms (ticks 1500-1800): both sides go safe after the 100 ms timeout
     rm, rs, m, s = run_pair(4000, 20, sigma=2.0, drop=lambda k: 1500 <= k < 1800)
-    safe = rs[:, -1]
+    safe = rs[:, 18]
     first_safe = int(np.argmax(safe[1000:] > 0)) + 1000
     # last packet sent at 1499 arrives at 1519; silence > 100 ms from then
     assert first_safe == pytest.approx(1519 + 101, abs=2)
@@ -84,7 +84,7 @@ def test_watchdog_safe_state_and_resume_without_energy_jump():
 def test_bye_puts_the_peer_in_safe_state_at_once():
     sc = default_scenario()
     m = MasterCore(MasterParams(), Link(7, None, "master", insecure=True),
-                   SigmaScheduler(None, SchedulerParams(fixed=0)))
+                   GainPolicy(None, PolicyParams(mode="fixed")))
     s = SlaveCore(SlaveParams(plant=sc.plant, wall=sc.wall), Link(7, None, "slave", insecure=True))
     for k in range(50):
         s.receive(m.tick(k, k * 1_000_000).datagram, k * 1_000_000 + 1)
@@ -92,12 +92,12 @@ def test_bye_puts_the_peer_in_safe_state_at_once():
     assert not s.rx.safe
     s.receive(m.bye(50_000_000), 50_000_001)
     out = s.tick(50, 50_000_002)
-    assert s.rx.safe and out.state[-1] == 1 and out.events and out.events[0][0] == "peer_bye"
+    assert s.rx.safe and out.state[18] == 1 and out.events and out.events[0][0] == "peer_bye"
 
 
 def test_operator_waits_for_the_link():
     m = MasterCore(MasterParams(operator=OperatorProfile("step", 2.0, start=0.0)),
-                   Link(7, None, "master", insecure=True), SigmaScheduler(None, SchedulerParams(fixed=0)))
+                   Link(7, None, "master", insecure=True), GainPolicy(None, PolicyParams(mode="fixed")))
     for k in range(500):
         st = m.tick(k, k * 1_000_000).state
     assert st[15] == 0.0 and m.x == 0.0  # F_h = 0 while no slave was ever heard

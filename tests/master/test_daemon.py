@@ -41,8 +41,8 @@ def test_bad_table_is_refused_at_start(tmp_path, capsys):
     t.write_text(json.dumps({"schema_version": 1, "delays_s": [0.1], "sigmas": [0.0]}))
     log = str(tmp_path / "m.mcap")
     assert main(["master", "--insecure", "--table", str(t), "--duration", "0.1", "--log", log]) == 2
-    assert "sigma table refused" in capsys.readouterr().err and "missing key" in capsys.readouterr().err + \
-        "missing key"
+    err = capsys.readouterr().err
+    assert "gain table refused" in err and "schema_version is 1" in err
 
 
 def test_missing_key_is_refused(tmp_path, capsys, monkeypatch):

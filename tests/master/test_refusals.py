@@ -13,19 +13,21 @@ from pathlib import Path
 import pytest
 
 from common.cli import main
-from master.table import SCHEMA_VERSION
+from master.table import SCHEMA_VERSION, GainTable
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _table(**over) -> dict:
-    d = [0.01, 0.05, 0.1]
-    grid = [[0.0, 0.0] for _ in d]
-    obj = {"schema_version": SCHEMA_VERSION, "delays_s": d, "sigmas": [0.0, 1.0], "F_err": grid, "xdot_err": grid,
-           "unstable": [[False, False] for _ in d], "objective": {"name": "force"}, "sigma_path": [0.0, 1.0, 1.0],
-           "scenario": {}}
+    obj = GainTable.from_path([0.01, 0.05, 0.1], [(10.0, 0.0), (8.0, 1.0), (8.0, 1.0)]).to_json()
     obj.update(over)
     return obj
+
+
+def _metric(name, value):
+    o = _table()
+    o["metrics"][name][0][0][0][0] = value
+    return o
 
 
 def _refused(capsys, argv: list[str], log: Path, match: str) -> str:
@@ -47,7 +49,10 @@ MASTER_CONFIGS = [
     ("[control]\nrate_hz = 0.0\n", "control.rate_hz: 0.0 is below the minimum"),
     ("[control.plant]\nm_master = -1.0\n", "plant.m_master must be > 0"),
     ("[control.operator]\nkind = \"punch\"\n", "operator.kind"),
-    ("[scheduler]\nrate = nan\n", "scheduler.rate: nan is not a finite number"),
+    ("[policy]\nsigma_rate = nan\n", "policy sigma_rate must be finite and >= 0"),
+    ("[policy]\nramp_s = -1.0\n", "policy ramp_s must be finite and >= 0"),
+    ("[policy]\ntask = \"juggle\"\n", "policy task must be all or one of"),
+    ("[scheduler]\nrate = 20\n", "scheduler: unknown key"),
     ("[probe]\nrate_hz = nan\n", "probe.rate_hz: nan is not a finite number"),
     ("[probe]\nrate_hz = 0.0\n", "probe.rate_hz: 0.0 is below the minimum"),
     ("[transport]\nlease_ms = 10\n", "transport.lease_ms: 10 is below the minimum"),
@@ -94,14 +99,17 @@ def _no_key(o):
 BAD_TABLES = [
     (json.dumps(_no_key(_table())), "missing key 'sigma_path'"),
     (json.dumps(_table(schema_version=SCHEMA_VERSION + 1)), f"schema_version is {SCHEMA_VERSION + 1}"),
+    (json.dumps(_table(schema_version=1)), "schema_version is 1, this build reads 2"),  # the old sigma table
     (json.dumps(_table(schema_version="1")), "schema_version is '1'"),
     # Python's json writes and reads the NaN literal: a table file can really hold it
-    (json.dumps(_table(F_err=[[0.0, float("nan")], [0.0, 0.0], [0.0, 0.0]])), "F_err has NaN"),
-    (json.dumps(_table(delays_s=[0.01, float("nan"), 0.1])), "delays_s has NaN"),
-    (json.dumps(_table(sigma_path=[0.0, float("inf"), 1.0])), "sigma_path has NaN or infinite"),
+    (json.dumps(_metric("F_rms", float("nan"))), "metrics.F_rms is empty or has NaN"),
+    (json.dumps(_table(delays_s=[0.01, float("nan"), 0.1])), "delays_s is empty or has NaN"),
+    (json.dumps(_table(sigma_path=[0.0, float("inf"), 1.0])), "sigma_path is empty or has NaN"),
     (json.dumps(_table(delays_s=[0.1, 0.05, 0.01])), "strictly increasing"),
-    (json.dumps(_table(sigma_path=[0.0, 1.0])), "sigma_path has 2 entries for 3 delays"),
-    (json.dumps(_table(sigma_path=[0.0, -1.0, 1.0])), "negative"),
+    (json.dumps(_table(sigma_path=[0.0, 1.0])), "sigma_path has shape (2,), expected (3,)"),
+    (json.dumps(_table(path=[[10.0, 0.0], [-8.0, 1.0], [8.0, 1.0]])), "path needs b > 0"),
+    (json.dumps(_table(objective={"name": "force"})), "objective must be 'equal-weight-rms' version 1"),
+    (json.dumps(_table(tasks=["wall", "dance"])), "tasks must be a non-empty list"),
     (json.dumps(_table())[:40], "not valid JSON"),
     ("", "not valid JSON"),
     ("[1, 2, 3]", "not a JSON object"),
@@ -115,7 +123,17 @@ def test_bad_table_refused(tmp_path, capsys, text, match):
     log = tmp_path / "m.mcap"
     err = _refused(capsys, ["master", "--insecure", "--table", str(t), "--duration", "0.2", "--log", str(log)],
                    log, match)
-    assert "sigma table refused" in err and str(t) in err
+    assert "gain table refused" in err and str(t) in err
+
+
+def test_bad_policy_mode_refused(tmp_path, capsys):
+    f = tmp_path / "m.toml"
+    f.write_text('[policy]\nmode = "psychic"\n')
+    log = tmp_path / "m.mcap"
+    _refused(capsys, ["master", "--config", str(f), "--insecure", "--table", "default", "--duration", "0.2",
+                      "--log", str(log)], log, "policy mode must be one of")
+    _refused(capsys, ["master", "--insecure", "--gains-fixed", "14", "--duration", "0.2", "--log", str(log)], log,
+             "--gains-fixed: expected B,SIGMA")
 
 
 def test_missing_table_file_refused(tmp_path, capsys):

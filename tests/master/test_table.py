@@ -1,99 +1,114 @@
-"""The sigma table: the seed's qualitative findings on the default scenario, the JSON schema and its
-validation, the lookup the master uses."""
+"""The gain table: the sweep over delay x b x sigma x tasks, its objective, the path rule, lookup,
+JSON round trip and refusal of bad files, and the shipped default table."""
 
 import json
+import math
 
 import numpy as np
 import pytest
 
-from master.table import SCHEMA_VERSION, SigmaTable, TableError, TableSpec, build_table, sigma_path
+from master import DEFAULT_TABLE
+from master.table import (
+    SCHEMA_VERSION,
+    GainTable,
+    TableError,
+    TableSpec,
+    build_table,
+    global_best,
+    select_path,
+)
 
 
 @pytest.fixture(scope="module")
-def coarse_table():
-    """The default scenario on a coarser grid (same physics, fewer cells) to keep the suite fast."""
-    spec = TableSpec(delays_s=(0.02, 0.1, 0.25, 0.45, 0.8), sigmas=(0.0, 1.0, 4.0, 16.0, 64.0), seeds=2)
-    return build_table(spec, workers=2)
+def small_table():
+    spec = TableSpec(delays_s=(0.02, 0.15), bs=(4.0, 14.0), sigmas=(0.0, 4.0), duration=4.0)
+    return spec, build_table(spec, workers=1)
 
 
-def _largest_stable(table):
-    s = np.asarray(table.sigmas)
-    return [float(s[~row].max()) if (~row).any() else 0.0 for row in table.unstable]
+def test_table_holds_every_cell_and_the_declared_objective(small_table):
+    spec, t = small_table
+    assert t.metrics["pos_rms"].shape == (3, 2, 2, 2) and t.unstable.shape == (3, 2, 2, 2)
+    assert t.cost.shape == (2, 2, 2) and t.objective["name"] == "equal-weight-rms" and t.objective["version"] == 1
+    # the cost is the mean over tasks of each metric over plain's on the same channel
+    tb = 1  # b = 14
+    want = np.mean([np.mean([t.metrics[k][i, 0, tb, 0] / t.plain[k][i, 0] for k in ("pos_rms", "F_rms", "xdot_rms")])
+                    for i in range(3)])
+    assert t.cost[0, tb, 0] == pytest.approx(want, rel=1e-12)
+    assert len(t.path) == 2 and set(t.task_paths) == {"wall", "free", "cycle"}
 
 
-def test_largest_stable_sigma_does_not_grow_with_delay(coarse_table):
-    ls = _largest_stable(coarse_table)
-    assert ls[-1] < ls[0], ls
-    assert all(b <= a for a, b in zip(ls, ls[1:])), ls
+def test_path_rule_margin_and_smoothing():
+    cost = np.ones((3, 2, 2))
+    cost[:, 1, 0] = 0.9  # b index 1, sigma 0: best everywhere
+    cost[2, 0, 0] = 0.85  # a local optimum only 5.6 % better at one delay
+    bad = np.zeros(cost.shape, bool)
+    assert global_best(cost, bad) == (1, 0)
+    bs, sg = (4.0, 14.0), (0.0, 4.0)
+    assert select_path(cost, bad, bs, sg, smooth=0, margin=0.0)[2] == (4.0, 0.0)
+    assert select_path(cost, bad, bs, sg, smooth=0, margin=0.1)[2] == (14.0, 0.0)  # not worth a switch
+    bad[:, 1, 0] = True  # the global best unstable somewhere: never chosen
+    assert (14.0, 0.0) not in select_path(cost, bad, bs, sg, smooth=1, margin=0.1)
 
 
-def test_unstable_region_at_large_sigma(coarse_table):
-    u = np.asarray(coarse_table.unstable)
-    assert u[1:, -1].all(), "the largest sigma should be unstable beyond the shortest delay"
-    assert not u[:, 0].any(), "plain wave variables (sigma = 0) should be stable"
+def test_lookup_interpolates_log_b_and_takes_the_smaller_sigma():
+    t = GainTable.from_path([0.02, 0.2], [(16.0, 4.0), (4.0, 1.0)], fallback=(10.0, 0.0))
+    assert t.lookup(0.02)[:2] == (16.0, 4.0) and t.lookup(0.01)[:2] == (16.0, 4.0)
+    b, s, why = t.lookup(math.sqrt(0.02 * 0.2))  # half-way in log delay: half-way in log b
+    assert b == pytest.approx(8.0) and s == 1.0 and "between" in why
+    assert t.lookup(5.0)[:2] == (4.0, 1.0)  # above the grid: the last entry
+    assert t.lookup(math.nan)[:2] == (10.0, 0.0)  # no forecast: the fallback
 
 
-def test_sigma_path_only_uses_stable_cells(coarse_table):
-    s = list(coarse_table.sigmas)
-    for i, p in enumerate(coarse_table.sigma_path):
-        assert p == 0.0 or not coarse_table.unstable[i][s.index(p)]
-
-
-def test_sigma_path_rule():
-    sig = [0.0, 1.0, 2.0, 4.0]
-    unstable = np.array([[False, False, False, True], [False, True, True, True], [True, False, False, False]])
-    cost = np.array([[1.0, 0.8, 0.9, 0.1], [1.0, 0.5, 0.5, 0.5], [0.1, 1.0, 0.995, 0.7]])
-    assert sigma_path(sig, unstable, cost) == [1.0, 0.0, 4.0]
-    # within the tie tolerance the smallest sigma wins
-    assert sigma_path(sig, unstable, np.array([[1.0, 0.999, 0.995, 1], [1, 1, 1, 1], [1, 1, 1, 1]]), tie=0.01)[0] == 0.0
-
-
-def test_json_round_trip_and_lookup(tmp_path, coarse_table):
+def test_json_round_trip(tmp_path, small_table):
+    _, t = small_table
     f = tmp_path / "t.json"
-    coarse_table.save(f)
-    t2 = SigmaTable.load(f)
-    assert t2.sigma_path == coarse_table.sigma_path and t2.delays_s == coarse_table.delays_s
-    obj = json.loads(f.read_text())
-    for key in ("schema_version", "delays_s", "sigmas", "F_err", "xdot_err", "unstable", "objective",
-                "sigma_path", "scenario"):
-        assert key in obj
-    assert np.asarray(obj["F_err"]).shape == (5, 5)
-    assert t2.lookup(10.0)[0] == 0.0 and "outside" in t2.lookup(10.0)[1]
-    assert t2.lookup(float("nan"))[0] == 0.0
-    d = t2.delays_s
-    assert t2.lookup(d[1])[0] == t2.sigma_path[1]
-    mid = 0.5 * (d[1] + d[2])
-    assert t2.lookup(mid)[0] == min(t2.sigma_path[1], t2.sigma_path[2])
-
-
-def _valid():
-    return {"schema_version": SCHEMA_VERSION, "delays_s": [0.1, 0.2], "sigmas": [0.0, 1.0],
-            "F_err": [[1, 2], [3, 4]], "xdot_err": [[1, 2], [3, 4]], "unstable": [[False, False], [False, True]],
-            "objective": {"name": "force", "weight": 0.5}, "sigma_path": [1.0, 0.0], "scenario": {}}
+    t.save(f)
+    t2 = GainTable.load(f)
+    assert t2.path == t.path and t2.task_paths == t.task_paths and t2.fallback == t.fallback
+    assert np.array_equal(t2.cost, t.cost) and np.array_equal(t2.unstable, t.unstable)
+    assert t2.for_task("free").path == t.task_paths["free"] and t2.for_task("all").path == t.path
 
 
 @pytest.mark.parametrize("mutate,match", [
-    (lambda o: o.pop("sigma_path"), "missing key 'sigma_path'"),
-    (lambda o: o.update(schema_version=99), "schema_version is 99"),
-    (lambda o: o.update(F_err=[[1, float("nan")], [3, 4]]), "F_err has NaN"),
-    (lambda o: o.update(delays_s=[0.2, 0.1]), "strictly increasing"),
-    (lambda o: o.update(sigma_path=[1.0]), "sigma_path has 1 entries"),
-    (lambda o: o.update(unstable=[[0, 1], [1, 1]]), "booleans"),
-    (lambda o: o.update(xdot_err=[[1, 2]]), "xdot_err has shape"),
-    (lambda o: o.update(objective={"name": "vibes"}), "objective"),
-    (lambda o: o.update(sigmas=["a", "b"]), "sigmas is not a list of numbers"),
+    (lambda o: o.update(schema_version=1), "schema_version is 1"),
+    (lambda o: o.pop("path"), "missing key 'path'"),
+    (lambda o: o.update(bs=[0.0, 14.0]), "bs must be > 0"),
+    (lambda o: o.update(cost="x"), "not an array of numbers"),
+    (lambda o: o.update(path=[[1.0, 0.0]]), "path has shape"),
+    (lambda o: o.update(task_paths={"juggle": o["path"]}), "task_paths must map"),
+    (lambda o: o.update(pc="yes"), "pc must be a boolean"),
 ])
-def test_bad_tables_are_refused_naming_the_problem(mutate, match):
-    o = _valid()
-    SigmaTable.from_json(o)
+def test_bad_tables_are_refused_naming_the_problem(small_table, mutate, match):
+    o = json.loads(json.dumps(small_table[1].to_json()))
     mutate(o)
     with pytest.raises(TableError, match=match):
-        SigmaTable.from_json(o)
+        GainTable.from_json(o)
 
 
 def test_unreadable_table_files(tmp_path):
     with pytest.raises(TableError, match="cannot read"):
-        SigmaTable.load(tmp_path / "missing.json")
-    (tmp_path / "bad.json").write_text("{not json")
+        GainTable.load(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{")
     with pytest.raises(TableError, match="not valid JSON"):
-        SigmaTable.load(tmp_path / "bad.json")
+        GainTable.load(tmp_path / "bad.json")
+
+
+def test_the_shipped_table_is_built_from_the_default_spec():
+    """master/table_default.json is `teleop table` with its defaults (rebuild it when the physics changes)."""
+    t = GainTable.load(DEFAULT_TABLE)
+    spec = TableSpec()
+    assert t.delays_s == spec.delays_s and t.bs == spec.bs and t.sigmas == spec.sigmas
+    assert t.tasks == spec.tasks and t.objective["margin"] == spec.margin and t.pc == spec.pc
+    assert t.scenario["duration_s"] == spec.duration and SCHEMA_VERSION == 2
+
+
+def test_table_axis_is_the_delay_the_receiver_experiences():
+    """On a FIFO path the held packet's age (what the table's axis means) and the forecast's one-way
+    delay (RTT/2) agree within 5 %."""
+    from common.channel import realise
+
+    spec = TableSpec()
+    for d in (0.02, 0.1, 0.4):
+        held = realise(spec.channel(d), 40_000, 1e-3, seed=0, direction=0)
+        age = ((np.arange(held.size) - held)[held >= 0] * 1e-3).mean()
+        assert abs(age / d - 1) < 0.05, (d, age)

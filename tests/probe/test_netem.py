@@ -63,13 +63,28 @@ def test_constant_delay():
     assert m.decide(5 * MS) == [20 * MS]
 
 
-def test_jitter_is_normal_truncated_at_zero():
-    m = DelayModel(NetemSpec(delay_ms=10, jitter_ms=4), 0, random.Random(1))
+def test_iid_jitter_is_normal_truncated_at_zero():
+    m = DelayModel(NetemSpec(delay_ms=10, jitter_ms=4, reorder=True), 0, random.Random(1))
     d = np.array([m.decide(0)[0] for _ in range(20000)]) / MS
     assert abs(d.mean() - 10) < 0.1 and abs(d.std() - 4) < 0.1
-    m = DelayModel(NetemSpec(delay_ms=1, jitter_ms=5), 0, random.Random(2))
+    m = DelayModel(NetemSpec(delay_ms=1, jitter_ms=5, reorder=True), 0, random.Random(2))
     d = np.array([m.decide(0)[0] for _ in range(20000)])
     assert d.min() == 0 and (d == 0).mean() == pytest.approx(0.42, abs=0.02)  # P(N(1,5) < 0)
+
+
+def test_default_jitter_is_correlated_and_fifo():
+    """1 kHz packets with 20 ms jitter (tau 500 ms): the spread is as asked, consecutive delays are
+    close (a queue's smooth delay), and no packet is due before the one sent ahead of it."""
+    m = DelayModel(NetemSpec(delay_ms=100, jitter_ms=20), 0, random.Random(1))
+    sent = np.arange(60_000) * MS
+    d = np.array([m.decide(int(t))[0] for t in sent])
+    due = sent + d
+    assert np.all(np.diff(due) >= 0)
+    assert abs(d.mean() / MS - 100) < 8 and 12 < d.std() / MS < 28
+    assert np.abs(np.diff(d)).mean() / MS < 0.2  # i.i.d. 20 ms jitter would move ~22 ms per packet
+    iid = DelayModel(NetemSpec(delay_ms=100, jitter_ms=20, reorder=True), 0, random.Random(1))
+    di = np.array([iid.decide(int(t))[0] for t in sent[:5000]])
+    assert (np.diff(sent[:5000] + di) < 0).mean() > 0.3  # the i.i.d. law reorders
 
 
 def test_loss_and_duplicate_rates():
@@ -80,10 +95,18 @@ def test_loss_and_duplicate_rates():
     assert abs(lost - 0.1) < 0.01 and abs(dup - 0.2) < 0.015
 
 
+def test_trace_replay_interpolates_like_the_simulator():
+    t = np.array([0.0, 1.0, 2.0])
+    r = np.array([20.0, 60.0, 100.0])
+    m = DelayModel(NetemSpec(), 0, random.Random(0), trace=(t, r))
+    assert m.decide(250 * MS)[0] == pytest.approx(15 * MS)
+    assert m.decide(1500 * MS)[0] == pytest.approx(40 * MS)
+
+
 def test_trace_replay_step_hold_loop_and_loss():
     t = np.array([0.0, 1.0, 2.0, 3.0])
     r = np.array([20.0, 60.0, np.nan, 100.0])
-    m = DelayModel(NetemSpec(), 10 * 10**9, random.Random(0), trace=(t, r))
+    m = DelayModel(NetemSpec(trace_hold=True), 10 * 10**9, random.Random(0), trace=(t, r))
     t0 = 10 * 10**9
     assert m.decide(t0) == [10 * MS]
     assert m.decide(t0 + 999 * MS) == [10 * MS]
@@ -96,17 +119,21 @@ def test_trace_replay_step_hold_loop_and_loss():
 def test_trace_replay_from_file(tmp_path):
     f = tmp_path / "t.csv"
     f.write_text("t_s,rtt_ms\n0,40\n0.5,80\n")
-    m = DelayModel(NetemSpec(trace=str(f)), 0, random.Random(0))
+    m = DelayModel(NetemSpec(trace=str(f), trace_hold=True), 0, random.Random(0))
     assert m.decide(0) == [20 * MS] and m.decide(600 * MS) == [40 * MS]
 
 
 def test_tc_commands_egress():
     spec = NetemSpec(delay_ms=50, jitter_ms=10, loss=0.01, duplicate=0.005)
     assert tc_commands("veth0", "egress", spec) == [[
-        "tc", "qdisc", "add", "dev", "veth0", "root", "netem", "limit", "100000", "delay", "50ms", "10ms",
-        "distribution", "normal", "loss", "1%", "duplicate", "0.5%"]]
+        "tc", "qdisc", "add", "dev", "veth0", "root", "handle", "1:", "netem", "limit", "100000", "delay",
+        "50ms", "10ms", "distribution", "normal", "loss", "1%", "duplicate", "0.5%"],
+        # FIFO: a pfifo child stops netem's jitter from reordering
+        ["tc", "qdisc", "add", "dev", "veth0", "parent", "1:1", "pfifo", "limit", "100000"]]
+    assert tc_commands("veth0", "egress", NetemSpec(delay_ms=50, jitter_ms=10, reorder=True))[1:] == []
     assert tc_commands("veth0", "egress", NetemSpec(delay_ms=20), "change") == [[
-        "tc", "qdisc", "change", "dev", "veth0", "root", "netem", "limit", "100000", "delay", "20ms"]]
+        "tc", "qdisc", "change", "dev", "veth0", "root", "handle", "1:", "netem", "limit", "100000", "delay",
+        "20ms"]]
     assert tc_commands("veth0", "egress", spec, "del") == [["tc", "qdisc", "del", "dev", "veth0", "root"]]
 
 
@@ -118,7 +145,8 @@ def test_tc_commands_ingress_uses_ifb():
         ["tc", "qdisc", "add", "dev", "veth-ab", "handle", "ffff:", "ingress"],
         ["tc", "filter", "add", "dev", "veth-ab", "parent", "ffff:", "protocol", "all", "matchall",
          "action", "mirred", "egress", "redirect", "dev", "ifbvethab"],
-        ["tc", "qdisc", "add", "dev", "ifbvethab", "root", "netem", "limit", "100000", "delay", "5ms"],
+        ["tc", "qdisc", "add", "dev", "ifbvethab", "root", "handle", "1:", "netem", "limit", "100000", "delay",
+         "5ms"],
     ]
     assert tc_commands("veth-ab", "ingress", NetemSpec(), "del") == [
         ["tc", "qdisc", "del", "dev", "veth-ab", "ingress"], ["ip", "link", "del", "ifbvethab"]]
@@ -241,7 +269,7 @@ def test_delay_changed_while_running(lab):
 def test_jitter_reorders_and_has_requested_spread(lab):
     pair = EchoPair(lab)
     try:
-        with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=20, jitter_ms=5), seed=4):
+        with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=20, jitter_ms=5, reorder=True), seed=4):
             samples = pair.prober.run(300, 300)
     finally:
         pair.close()
@@ -252,6 +280,21 @@ def test_jitter_reorders_and_has_requested_spread(lab):
     # probes 3.3 ms apart with 5 ms jitter overtake each other: arrival order != send order
     arrival = np.array([s.sent_ns + s.rtt_ms * 1e6 for s in samples])
     assert (np.diff(arrival) < 0).sum() > 20
+
+
+@pytest.mark.root
+def test_default_jitter_keeps_fifo_order_on_the_link(lab):
+    """The default (correlated, FIFO) law: the same spread over a run, but no probe overtakes another."""
+    pair = EchoPair(lab)
+    try:
+        with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=20, jitter_ms=5, jitter_tau_ms=100), seed=4):
+            samples = pair.prober.run(600, 300)
+    finally:
+        pair.close()
+    assert sum(not s.lost for s in samples) == 600
+    arrival = np.array([s.sent_ns + s.rtt_ms * 1e6 for s in samples])
+    assert (np.diff(arrival) < -0.5e6).sum() <= 2  # (wake-up noise of the echo path, not the queue)
+    assert np.std([s.rtt_ms for s in samples]) > 1.5
 
 
 @pytest.mark.root
@@ -275,7 +318,7 @@ def test_trace_replay_on_the_link(lab, tmp_path):
     f.write_text("t_s,rtt_ms\n0,20\n0.5,60\n1.0,\n1.5,20\n")  # one way: 10, 30, lost, 10 ms
     pair = EchoPair(lab, timeout_s=0.3)
     try:
-        with Injector(lab.a.ns, lab.a.dev, NetemSpec(trace=str(f))) as inj:
+        with Injector(lab.a.ns, lab.a.dev, NetemSpec(trace=str(f), trace_hold=True)) as inj:
             samples = pair.prober.run(200, 100)
             tstart = inj.t0_ns  # the trace clock (same monotonic clock in every namespace)
     finally:

@@ -6,7 +6,7 @@ import numpy as np
 from common.link import Link
 from common.sim import default_scenario
 from master.core import MasterCore, MasterParams
-from master.scheduler import SchedulerParams, SigmaScheduler
+from master.policy import GainPolicy, PolicyParams
 from slave.core import SlaveCore, SlaveParams
 
 MS = 1_000_000
@@ -15,7 +15,8 @@ MS = 1_000_000
 def test_sigma_from_packets_and_safe_state_rest():
     sc = default_scenario()
     m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator),
-                   Link(3, None, "master", insecure=True), SigmaScheduler(None, SchedulerParams(fixed=2.0, rate=1e9)))
+                   Link(3, None, "master", insecure=True),
+                   GainPolicy(None, PolicyParams(mode="fixed", sigma=2.0, sigma_rate=1e9)))
     s = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall), Link(3, None, "slave", insecure=True))
     rows = []
     for k in range(6000):
@@ -27,7 +28,7 @@ def test_sigma_from_packets_and_safe_state_rest():
             m.receive(out.datagram, now + 3)
         rows.append(out.state)
     st = np.array(rows, dtype=float)
-    sigma, safe, x, xdot, F = st[:, 14], st[:, -1], st[:, 4], st[:, 5], st[:, 6]
+    sigma, safe, x, xdot, F = st[:, 14], st[:, 18], st[:, 4], st[:, 5], st[:, 6]
     assert sigma[2000] == 2.0  # applied what the master sent
     assert x[2900] > sc.wall.position  # pushing into the wall while teleoperated
     assert not safe[100:3000].any() and safe[3101:].all()  # watchdog: 100 ms after the last packet

@@ -1,0 +1,146 @@
+"""The one gain policy (issue 15): forecast -> table -> retarget/ramp -> staleness rule -> (b, sigma).
+
+Used by the master core every tick and by the offline experiment for its schedules, so both run the
+same pipeline. Pure: ``update(now_ns, forecast_oneway_s, forecast_ns, link_up, observer_ok)`` returns
+the :class:`Gains` in force; time is always passed in.
+
+- mode ``schedule``: (b, sigma) from :meth:`master.table.GainTable.lookup`; ``sigma_path``: the seed's
+  schedule, sigma from the table's sigma path with b fixed at ``b``; ``fixed``: ``b`` and ``sigma``.
+- **Staleness**: a forecast older than ``max_age_s`` (no valid RTT sample refreshed it) counts as
+  missing: the table's fallback (the setting with the least worst-case cost over all delays), not the
+  last value -- the predictors skip lost probes, so a delay beyond the probe timeout would otherwise
+  freeze the schedule at the last delay measured.
+- **Bumpless switching**: b moves along a straight line in log b and reaches a new target in
+  ``ramp_s`` + ``ramp_rtts`` x the forecast RTT per doubling (the wave channel needs about a round trip
+  to settle after each change; measured: an abrupt 14 -> 4 switch gives 40-90 % force excursions). A new
+  target is taken only when it differs from the current one by more than ``retarget`` (relative), so
+  forecast noise does not chatter the gains. sigma moves at ``sigma_rate`` (1/s per s).
+- **Safety**: link down or the passivity observer tripped -> sigma 0 at once (held ``holdoff_s`` after
+  a trip); b is held (changing it while the link is down would be unannounced to the peer).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from master.table import GainTable
+
+MODES = ("schedule", "sigma_path", "fixed")
+
+
+@dataclass(frozen=True)
+class PolicyParams:
+    """mode: see module docstring; b (N s/m)/sigma (1/s): the fixed gains (sigma_path: b);
+    ramp_s (s) and ramp_rtts: ramp time per doubling of b; retarget: relative hysteresis on b;
+    sigma_rate (1/s^2); max_age_s: forecast staleness (s); holdoff_s: sigma 0 after an observer trip (s);
+    task: which of the table's paths to follow ("all": the suite's; or the one tuned for wall, free or
+    cycle, when the site knows its work)."""
+
+    mode: str = "schedule"
+    task: str = "all"
+    b: float = 10.0
+    sigma: float = 0.0
+    ramp_s: float = 0.5
+    ramp_rtts: float = 2.5
+    retarget: float = 0.1
+    sigma_rate: float = 20.0
+    max_age_s: float = 1.0
+    holdoff_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"policy mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+        if not (self.b > 0 and math.isfinite(self.b)) or not (self.sigma >= 0 and math.isfinite(self.sigma)):
+            raise ValueError("policy b must be > 0 N s/m and sigma >= 0 1/s")
+        for k in ("ramp_s", "ramp_rtts", "retarget", "sigma_rate", "max_age_s", "holdoff_s"):
+            v = getattr(self, k)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"policy {k} must be finite and >= 0")
+        if self.max_age_s <= 0:
+            raise ValueError("policy max_age_s must be > 0 s")
+        from common.tasks import TASK_NAMES
+
+        if self.task != "all" and self.task not in TASK_NAMES:
+            raise ValueError(f"policy task must be all or one of {', '.join(TASK_NAMES)}, not {self.task!r}")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """The gains in force (b N s/m, sigma 1/s), their targets, and the reason when the target changed."""
+
+    b: float
+    sigma: float
+    b_target: float
+    sigma_target: float
+    changed: str | None = None
+
+
+class GainPolicy:
+    def __init__(self, table: GainTable | None, params: PolicyParams = PolicyParams()):
+        if table is None and params.mode != "fixed":
+            raise ValueError(f"policy mode {params.mode!r} needs a gain table")
+        self.table = table.for_task(params.task) if table is not None else None
+        self.p = params
+        # schedule mode starts where a missing forecast puts it: the table's fallback
+        self.b = self.b_target = self.table.fallback[0] if params.mode == "schedule" else params.b
+        self.sigma = self.sigma_target = params.sigma if params.mode == "fixed" else 0.0
+        self.reason = "start"
+        self._last_ns: int | None = None
+        self._hold_until = -1
+        self._ramp_rate = 0.0  # |d log b / dt| of the ramp in progress (1/s)
+        self.stale = False
+
+    def is_fresh(self, now_ns: int, forecast_ns: int | None) -> bool:
+        return forecast_ns is not None and now_ns - forecast_ns <= self.p.max_age_s * 1e9
+
+    def _target(self, now_ns, forecast_oneway_s, forecast_ns, link_up, observer_ok) -> tuple[float, float, str]:
+        p = self.p
+        if not observer_ok:
+            self._hold_until = now_ns + int(p.holdoff_s * 1e9)
+        fresh = self.is_fresh(now_ns, forecast_ns) and math.isfinite(forecast_oneway_s)
+        self.stale = not fresh
+        if p.mode == "fixed":
+            b, s, why = p.b, p.sigma, "fixed gains"
+        elif p.mode == "sigma_path":
+            b, s = p.b, self.table.sigma_lookup(forecast_oneway_s if fresh else math.nan)
+            why = "sigma path" if fresh else "sigma path: no fresh forecast"
+        elif fresh:
+            b, s, why = self.table.lookup(forecast_oneway_s)
+        else:
+            b, s = self.table.fallback
+            why = "no fresh forecast: fallback"
+        if not link_up:
+            return self.b, 0.0, "link down"
+        if now_ns < self._hold_until:
+            return b, 0.0, "passivity observer tripped"
+        return b, s, why
+
+    def update(self, now_ns: int, forecast_oneway_s: float, forecast_ns: int | None, link_up: bool = True,
+               observer_ok: bool = True) -> Gains:
+        b_t, s_t, why = self._target(now_ns, forecast_oneway_s, forecast_ns, link_up, observer_ok)
+        changed = None
+        if abs(math.log(b_t / self.b_target)) > math.log1p(self.p.retarget) or \
+                (b_t != self.b_target and why in ("link down",)):
+            changed = f"b target {self.b_target:.3g} -> {b_t:.3g} N s/m: {why}"
+            self.b_target = b_t
+            rtt = 2 * forecast_oneway_s if math.isfinite(forecast_oneway_s) else 0.0
+            per_doubling = self.p.ramp_s + self.p.ramp_rtts * rtt
+            self._ramp_rate = math.log(2.0) / per_doubling if per_doubling > 0 else math.inf
+        if s_t != self.sigma_target:
+            changed = (changed + "; " if changed else "") + f"sigma target {self.sigma_target:g} -> {s_t:g} 1/s: {why}"
+            self.sigma_target = s_t
+        self.reason = why
+        dt = 0.0 if self._last_ns is None else max(0, now_ns - self._last_ns) * 1e-9
+        self._last_ns = now_ns
+        # b: straight line in log b towards the target
+        lb, lt = math.log(self.b), math.log(self.b_target)
+        step = self._ramp_rate * dt if math.isfinite(self._ramp_rate) else math.inf  # no ramp: jump
+        self.b = self.b_target if abs(lt - lb) <= step else math.exp(lb + math.copysign(step, lt - lb))
+        if s_t == 0.0 and why in ("link down", "passivity observer tripped"):
+            self.sigma = 0.0  # safety first: no ramp down when forced
+        else:
+            st = self.p.sigma_rate * dt
+            self.sigma = self.sigma_target if abs(self.sigma_target - self.sigma) <= st else \
+                self.sigma + math.copysign(st, self.sigma_target - self.sigma)
+        return Gains(self.b, self.sigma, self.b_target, self.sigma_target, changed)
