@@ -2,9 +2,9 @@
 
 As root it makes two network namespaces joined by a veth pair and injects the delay on the link
 (netem, or the NFQUEUE fallback); otherwise both daemons run on loopback with the delay emulated
-in-process at each receiver. Both daemons run the push/pull ``cycle`` task (common.tasks) and the master
-follows the shipped gain table's path tuned for it, so the delay step visibly switches the gains (b and
-sigma, ramped). It writes ``DIR/master.mcap`` and ``DIR/slave.mcap``, prints the log summaries, the
+in-process at each receiver. Both daemons run the ``free`` motion task (common.tasks) and the master
+follows the shipped gain table's path tuned for it, so the delay step (20 -> 500 ms) visibly switches the
+gains (b 10 -> 4 N s/m ramped in log b, sigma 0 -> 1 1/s). It writes ``DIR/master.mcap`` and ``DIR/slave.mcap``, prints the log summaries, the
 gain switches and the eq. (6)-(7) metrics, and plots both logs.
 """
 
@@ -29,11 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="netns (root: real link + injected delay) or local (loopback + emulated delay)")
     p.add_argument("--delay", type=duration_arg(unit="ms"), default=20.0,
                    help="one-way delay before the step, e.g. 20ms (default 20ms)")
-    p.add_argument("--step-to", type=duration_arg(unit="ms"), default=150.0,
-                   help="one-way delay after the step, e.g. 150ms (default 150ms)")
+    p.add_argument("--step-to", type=duration_arg(unit="ms"), default=500.0,
+                   help="one-way delay after the step, e.g. 150ms (default 500ms: where the table's path for "
+                        "free motion moves both b and sigma)")
     p.add_argument("--table", help="gain table JSON (default: the shipped one, master/table_default.json)")
-    p.add_argument("--task", choices=("wall", "free", "cycle"), default="cycle",
-                   help="the task both daemons simulate, and the table path the master follows (default cycle)")
+    p.add_argument("--task", choices=("wall", "free", "cycle"), default="free",
+                   help="the task both daemons simulate, and the table path the master follows (default free)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 

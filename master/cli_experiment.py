@@ -83,6 +83,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rtt-scale", type=nonneg(positive=True), default=1.0,
                    help="multiply every RTT by this (a synthetic longer path; default 1 = as measured)")
     p.add_argument("--seed", type=nonneg(int), default=0, help="loss/probe randomness (default 0)")
+    p.add_argument("--upper", type=float, metavar="Q",
+                   help="offline: schedule from the forecast's calibrated upper bound forecast_upper(Q), e.g. 0.95, "
+                        "instead of the point forecast")
     p.add_argument("--workers", type=nonneg(int, positive=True), default=2, help="simulator processes (default 2)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
                    help="online: netns (root) or local (loopback, emulated delay); default auto")
@@ -138,8 +141,10 @@ def run(args: argparse.Namespace) -> int:
     names = [r.name for r in replays]
     if len(set(names)) != len(names):
         raise UserError(f"traces must have distinct file names, got {names}")
+    if args.upper is not None and not 0.5 <= args.upper < 1.0:
+        raise UserError("--upper must be a quantile in [0.5, 1)")
     params = ExperimentParams(duration_s=args.duration, loss=args.loss, burst=max(args.loss_burst, 1.0),
-                              seed=args.seed, task=args.task)
+                              seed=args.seed, task=args.task, upper_q=args.upper)
     ntask = 3 if args.task == "all" else 1
     n_off = len(replays) * ntask * (len(table.bs) * len(table.sigmas) + 4) * int(round(args.duration / 1e-3))
     t0 = time.monotonic()

@@ -149,9 +149,11 @@ def offline_gains(policy: GainPolicy, forecast, duration_s: float, dt: float = 0
     return tuple(out)
 
 
-def predictor_forecast(predictor: str, arrive_s: np.ndarray, rtt_ms: np.ndarray, oneway_factor: float = 0.5):
+def predictor_forecast(predictor: str, arrive_s: np.ndarray, rtt_ms: np.ndarray, oneway_factor: float = 0.5,
+                       upper_q: float | None = None):
     """``forecast(t)`` over simulated probes: the predictor fed each probe on arrival; the forecast is
-    the one-step RTT forecast x ``oneway_factor``, dated by the newest valid sample."""
+    the one-step RTT forecast (or, with ``upper_q``, its calibrated upper bound ``forecast_upper(q)``)
+    x ``oneway_factor``, dated by the newest valid sample."""
     from probe.predictors import make_predictor
 
     pred = make_predictor(predictor)
@@ -167,7 +169,7 @@ def predictor_forecast(predictor: str, arrive_s: np.ndarray, rtt_ms: np.ndarray,
             state["k"] += 1
             fed = True
         if fed:
-            state["f"] = pred.forecast(1)
+            state["f"] = pred.forecast(1) if upper_q is None else pred.forecast_upper(upper_q, 1)
         return state["f"] * oneway_factor / 1e3, state["t"]
 
     return f
@@ -231,7 +233,8 @@ class ExperimentParams:
     master's probe rate; seed: channel and probe randomness; policy: the master's policy parameters
     (its mode is set per condition); predictor: the master's; oracle_lead_s: how far ahead the oracle
     looks (default: the policy's ramp time, so a ramp ends as the delay arrives); task: "all" or a
-    task name (single task: the table's schedule tuned for it)."""
+    task name (single task: the table's schedule tuned for it); upper_q: schedule from the forecast's
+    calibrated upper bound at this quantile instead of the point forecast (docs/experiment.md)."""
 
     duration_s: float = 40.0
     loss: float = 0.0
@@ -242,6 +245,7 @@ class ExperimentParams:
     predictor: str = DEFAULT_PREDICTOR
     oracle_lead_s: float | None = None
     task: str = "all"
+    upper_q: float | None = None
     base: Scenario = field(default_factory=default_scenario)
 
 
@@ -269,7 +273,8 @@ def offline_scenarios(table: GainTable, replays: list[Replay], p: ExperimentPara
             "sigma_path": offline_gains(GainPolicy(tab, replace(p.policy, mode="sigma_path", b=b_ref)),
                                         predictor_forecast(p.predictor, arrive, rtt), p.duration_s, base.dt),
             "scheduled": offline_gains(GainPolicy(tab, replace(p.policy, mode="schedule")),
-                                       predictor_forecast(p.predictor, arrive, rtt), p.duration_s, base.dt),
+                                       predictor_forecast(p.predictor, arrive, rtt, upper_q=p.upper_q),
+                                       p.duration_s, base.dt),
             "oracle": offline_gains(GainPolicy(tab, replace(p.policy, mode="schedule")),
                                     oracle_forecast(ch.delay, lead), p.duration_s, base.dt),
         }

@@ -120,14 +120,25 @@ class TableSpec:
         return grid, plain
 
 
-def global_best(cost: np.ndarray, bad: np.ndarray) -> tuple[int, int]:
+def _smallest_sigma_within(c: np.ndarray, tol: float) -> tuple[int, int]:
+    """(b index, sigma index) of the least cost in ``c`` [B, S], taking the smallest sigma whose best b is
+    within ``tol`` (fraction) of the overall best."""
+    best = float(np.min(c))
+    for s in range(c.shape[1]):
+        near = np.nonzero(c[:, s] <= best * (1.0 + tol))[0]
+        if near.size:
+            return int(near[np.argmin(c[near, s])]), s
+    jb, js = np.unravel_index(int(np.argmin(c)), c.shape)
+    return int(jb), int(js)
+
+
+def global_best(cost: np.ndarray, bad: np.ndarray, margin: float = 0.0) -> tuple[int, int]:
     """(b index, sigma index) of the setting with the least mean cost over all delays, stable at all of
-    them if any is."""
+    them if any is; a larger sigma only when it beats a smaller one by more than ``margin``."""
     c = np.where(bad.any(axis=0), np.inf, cost.mean(axis=0))
     if not np.isfinite(c).any():
         c = cost.mean(axis=0)
-    jb, js = np.unravel_index(int(np.argmin(c)), c.shape)
-    return int(jb), int(js)
+    return _smallest_sigma_within(c, max(margin, 0.0))
 
 
 def select_path(cost: np.ndarray, bad: np.ndarray, bs, sigmas, smooth: int = 1,
@@ -136,9 +147,11 @@ def select_path(cost: np.ndarray, bad: np.ndarray, bs, sigmas, smooth: int = 1,
     stable at all those delays; the smallest sigma wins ties within 0.5 % (sigma leaves 0 only where it
     measurably helps). ``margin`` (fraction): stay at the table-wide best setting unless the local
     best beats it by more than this -- every switch costs (a ramp, a transient), so the schedule
-    moves only where the table shows a real gain."""
+    moves only where the table shows a real gain -- and take sigma > 0 only where it beats a smaller
+    sigma by more than this (on steady cells sigma = 4 gains < 1 %, on delay bursts it costs 14 %:
+    docs/experiment.md)."""
     D, B, S = cost.shape
-    gb, gs = global_best(cost, bad)
+    gb, gs = global_best(cost, bad, margin)
     out = []
     for i in range(D):
         lo, hi = max(0, i - smooth), min(D, i + smooth + 1)
@@ -152,12 +165,8 @@ def select_path(cost: np.ndarray, bad: np.ndarray, bs, sigmas, smooth: int = 1,
         if margin > 0 and np.isfinite(c[gb, gs]) and best >= c[gb, gs] * (1.0 - margin):
             out.append((float(bs[gb]), float(sigmas[gs])))
             continue
-        for s in range(S):  # smallest sigma first
-            near = np.nonzero(c[:, s] <= best * 1.005)[0]
-            if near.size:
-                jb = int(near[np.argmin(c[near, s])])
-                out.append((float(bs[jb]), float(sigmas[s])))
-                break
+        jb, js = _smallest_sigma_within(c, max(margin, 0.005))
+        out.append((float(bs[jb]), float(sigmas[js])))
     return out
 
 
@@ -213,6 +222,8 @@ class GainTable:
         if delay_s >= d[-1]:
             return self.path[-1][0], self.path[-1][1], f"table at {d[-1] * 1e3:.0f} ms (above the grid)"
         i = int(np.searchsorted(d, delay_s))
+        if abs(d[i] - delay_s) <= 1e-12:
+            return self.path[i][0], self.path[i][1], f"table at {d[i] * 1e3:.0f} ms"
         lo, hi = i - 1, i
         f = (math.log(max(delay_s, 1e-6)) - math.log(max(d[lo], 1e-6))) / \
             (math.log(max(d[hi], 1e-6)) - math.log(max(d[lo], 1e-6)))
@@ -229,12 +240,9 @@ class GainTable:
         return self.sigma_path[i]
 
     def best_fixed(self) -> tuple[float, float]:
-        """The single (b, sigma) of least mean cost over the table's delays (stable everywhere if any)."""
-        bad = self.unstable.any(axis=(0, 1))
-        c = np.where(bad, np.inf, self.cost.mean(axis=0))
-        if not np.isfinite(c).any():
-            c = self.cost.mean(axis=0)
-        jb, js = np.unravel_index(int(np.argmin(c)), c.shape)
+        """The single (b, sigma) of least mean cost over the table's delays (stable everywhere if any),
+        with the path's sigma margin."""
+        jb, js = global_best(self.cost, self.unstable.any(axis=0), float(self.objective.get("margin", 0.0)))
         return float(self.bs[jb]), float(self.sigmas[js])
 
     def to_json(self) -> dict:
