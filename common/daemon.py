@@ -18,7 +18,6 @@ from common.channel import ChannelSpec, DelayLine, DelayModel
 from common.cli import UserError
 from common.clocksync import ClockSync
 from common.mcaplog import McapLog
-from common.packet import FLAG_ECHO
 from common.rtloop import Ticker, try_realtime
 from common.units import duration_arg
 
@@ -163,6 +162,33 @@ class Reporter:
         notify(("READY=1\n" if ready else "") + f"STATUS={text}")
 
 
+SECURITY_EVENTS = ("peer_epoch", "second_peer", "foreign_session", "auth_fail", "replay", "stall")
+
+
+def security_line(kind: str, f: dict) -> str:
+    """The one stderr line for a link event (``common.link``; the events are rate-limited there)."""
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(f.get("counts", {}).items()))
+    since = f" in {f['since_ms'] / 1e3:.1f} s" if f.get("since_ms") else ""
+    if kind == "peer_epoch":
+        return (f"peer incarnation {f.get('epoch')} proved fresh (echoed our epoch {f.get('ours')})"
+                + (f", replacing {f['previous']} (retired)" if f.get("previous") else ""))
+    if kind == "second_peer":
+        return (f"refused a second peer on the session ({f.get('total', 0)} packets{since}: another master or "
+                "slave with the key, proving a different incarnation while ours is live)")
+    if kind == "foreign_session":
+        return (f"the peer {f.get('peer_epoch')} answers another incarnation ({f.get('echoes')}), not us: a second "
+                "daemon of our role holds the session, or a replay")
+    if kind == "auth_fail":
+        return (f"{f.get('total', 0)} unauthenticated datagrams refused{since} ({counts}): a wrong key, or a "
+                "foreign publisher on the session's key")
+    if kind == "replay":
+        return f"{f.get('total', 0)} replayed packets refused{since} ({counts})"
+    if kind == "stall":
+        return (f"own loop stalled {f.get('gap_ms', 0):.0f} ms (> timeout {f.get('timeout_ms', 0):g} ms): safe, "
+                "then only packets sent after the peer heard us again")
+    return kind
+
+
 class Loop:
     """Run ``core`` at ``rate_hz`` until the duration, a signal, or ``stop()``.
 
@@ -180,9 +206,11 @@ class Loop:
         self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000, max_catch_up=run.max_catch_up)
         self.ch = logschema.open_channels(log, [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS,
                                                 logschema.NET_CLOCK])
-        self.clock = ClockSync()  # the peer's monotonic clock, from the echoed stamps (logged on /net/clock)
+        # the peer's monotonic clock, from the echoed stamps (logged on /net/clock): the link's own estimate,
+        # the one its packet-age gate uses
+        link = getattr(core, "link", None)
+        self.clock = link.clock if link is not None and hasattr(link, "clock") else ClockSync()
         self.state_ch = self.ch[f"/{role}/state"]
-        self.peer_seen_gone = False
         self.announced = False
         self.reason = "running"
 
@@ -222,26 +250,22 @@ class Loop:
             for k, now in self.ticker.ticks():
                 if end_ns is not None and now >= end_ns:
                     break
-                # liveliness first: a peer that came back must be reset *before* its first packets of this
-                # tick are taken, else the reset throws them away (and the resume goes unlogged)
+                # liveliness is a hint only (anyone on the Zenoh session can hold a token): it is logged, and
+                # changes nothing. A restarted peer proves its new epoch through the authenticated echo
+                # (common.link); its death is the watchdog's business.
                 for ev in tr.poll_liveliness(now):
                     log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
                     self.say.say("peer_alive" if ev.alive else "peer_gone",
                                  "peer session appeared" if ev.alive else "peer session gone", key=ev.key,
                                  level=6 if ev.alive else 4)
-                    if not ev.alive:
-                        self.peer_seen_gone = True
-                    elif self.peer_seen_gone:
-                        core.peer_restarted()
-                        self.peer_seen_gone = False
                 for d in tr.poll():
                     if emu is None:
-                        self._clock(core.receive(d, now), now)
+                        core.receive(d, now)
                     else:
                         emu.push(d, now)
                 if emu is not None:
                     for d in emu.pop(now):
-                        self._clock(core.receive(d, now), now)
+                        core.receive(d, now)
                 if self.before_tick is not None:
                     self.before_tick(now)
                 out = core.tick(k, now)
@@ -257,6 +281,9 @@ class Loop:
                     elif kind == "resume":
                         self.say.say("resume", "peer packets again: resumed", t_ns=now)
                         self.say.status(f"{self.role}: teleoperating")
+                    elif kind in SECURITY_EVENTS:
+                        self.say.say(kind, security_line(kind, fields), level=6 if kind == "peer_epoch" else 4,
+                                     t_ns=now, **fields)
                     elif kind == "safe":
                         self.say.say("safe", f"safe state: no valid packet for {self.core.rx.timeout_ns / 1e6:g} ms"
                                      if hasattr(self.core, "rx") and hasattr(self.core.rx, "timeout_ns")
@@ -291,10 +318,6 @@ class Loop:
             sys.setswitchinterval(old_switch)
         return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": core.link.counters.as_dict(),
                 "realtime": rt, "cpu": self.cpu}
-
-    def _clock(self, pkt, now: int) -> None:
-        if pkt is not None and pkt.flags & FLAG_ECHO:
-            self.clock.update(pkt.echo_send_ns, pkt.send_ns, pkt.echo_dwell_ns, now)
 
     def _stats(self, now: int) -> None:
         self.log.write(self.ch[logschema.NET_CLOCK], now,

@@ -55,7 +55,9 @@ U64_MAX = (1 << 64) - 1
 MIN_KEY_LEN = 16
 
 REASONS = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-           "bad_gain", "duplicate", "too_old", "stale")
+           "bad_gain", "duplicate", "too_old", "stale",
+           # refused by common.link (authentic packets that are not fresh; see common/link.py)
+           "epoch", "old_epoch", "unproven", "second_peer", "late")
 _ZERO_TAG = bytes(TAG_LEN)
 
 

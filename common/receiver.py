@@ -3,10 +3,17 @@
 Pure state machine: feed it the accepted packets (newest-by-sequence filtering and authentication
 happen in the link layer before), then call :meth:`WaveReceiver.step` once per control tick with the
 time and sigma. It holds the newest packet, applies eq. (5) (common.integral.balance_step), and runs
-the watchdog: no valid packet for ``timeout_ns`` -> safe state (the incoming wave is treated as zero,
-Delta frozen). When packets return it resynchronises the used integral to the received one (Delta
+the watchdog: the held packet older than ``timeout_ns`` -> safe state (the incoming wave is treated as
+zero, Delta frozen). When packets return it resynchronises the used integral to the received one (Delta
 restarts at 0), so the feedback does not dump the integral lost during the outage into the port as
 an energy spike.
+
+The watchdog times the packet's *age*, not its arrival: ``accept`` takes the time the packet would have
+arrived over the path's fastest recent round trip (``Link.arrival_ns``: the sender's stamp mapped to our
+clock by the echoed-stamp offset estimate), so a packet that sat in a queue counts as old from the start.
+Self-stall rule: if our own ticks are more than ``timeout_ns`` apart (the process was stopped, the host
+stalled), the tick after the gap is safe whatever is held, and the integrals resynchronise; the owner
+(``PeerPort``) then tells the link to take only packets sent after the peer heard us again.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ class RxSample:
     send_ns: int  # its send stamp (peer clock)
     safe: bool
     event: str | None  # "safe" / "resume" / None
+    age_ns: int = -1  # age of the held packet at this tick beyond the path delay (-1: none held)
+    stall: bool = False  # this tick follows a gap in our own ticks longer than the timeout
 
 
 class WaveReceiver:
@@ -43,9 +52,25 @@ class WaveReceiver:
         self.last_rx_ns: int | None = None
         self.safe = True  # until the first packet
         self._resync = True
+        self.last_step_ns: int | None = None
+        self.stall_ns: int | None = None  # tick time at which our newest own stall was detected
+        self.stall_gap_ns = 0  # how long that gap was
+        self.stalls = 0
+
+    def check_stall(self, now_ns: int) -> bool:
+        """True if our own previous tick is more than the timeout ago (a stall of this process or host);
+        the first call after the gap records it (``stall_ns``, ``stall_gap_ns``, ``stalls``)."""
+        last = self.last_step_ns
+        if last is None or now_ns - last <= self.timeout_ns:
+            return False
+        if self.stall_ns is None or self.stall_ns <= last:
+            self.stall_ns, self.stall_gap_ns = now_ns, now_ns - last
+            self.stalls += 1
+        return True
 
     def accept(self, seq: int, send_ns: int, wave: float, integral: float, now_ns: int) -> bool:
-        """Offer a decoded packet; returns False (ignored) if not newer than the held one."""
+        """Offer a decoded packet; returns False (ignored) if not newer than the held one. ``now_ns``: its
+        arrival time, or better the time it would have arrived without queueing (``Link.arrival_ns``)."""
         if seq <= self.seq:
             return False
         self.seq, self.send_ns, self.wave, self.integral = seq, send_ns, wave, integral
@@ -61,13 +86,17 @@ class WaveReceiver:
 
     def step(self, now_ns: int, sigma: float) -> RxSample:
         event = None
-        alive = self.last_rx_ns is not None and now_ns - self.last_rx_ns <= self.timeout_ns
+        stall = self.check_stall(now_ns)
+        self.last_step_ns = now_ns
+        age = -1 if self.last_rx_ns is None else now_ns - self.last_rx_ns
+        alive = self.last_rx_ns is not None and age <= self.timeout_ns and not stall
         if not alive:
             if not self.safe:
                 event = "safe"
             self.safe = True
             self._resync = True
-            return RxSample(self.wave, 0.0, self.integral, self.used, 0.0, self.seq, self.send_ns, True, event)
+            return RxSample(self.wave, 0.0, self.integral, self.used, 0.0, self.seq, self.send_ns, True, event,
+                            age, stall)
         if self.safe:
             event = "resume" if self.seq >= 0 else None
             self.safe = False
@@ -77,4 +106,4 @@ class WaveReceiver:
             self._resync = False
         used, self.used, delta = balance_step(self.wave, self.integral, self.used, sigma, self.dt)
         return RxSample(self.wave, float(used), self.integral, float(self.used), float(delta), self.seq,
-                        self.send_ns, False, event)
+                        self.send_ns, False, event, age)

@@ -77,9 +77,10 @@ def _mutants(rng: random.Random, valid: list[bytes], signed: set):
 def test_packet_decoder_fuzz():
     rng = random.Random(20261214)
     sender = Link(7, KEY, "slave")
+    rx = Link(7, KEY, "master")
+    sender.candidate_epoch = rx.epoch  # as if the sender had heard rx: its packets echo rx's epoch (fresh)
     valid = [sender.encode(1_000_000 * i, rng.uniform(-5, 5), rng.uniform(-5, 5), 1.0) for i in range(256)]
     signed = set(valid)
-    rx = Link(7, KEY, "master")
     gen = _mutants(rng, valid, signed)
     t0 = time.monotonic()
     accepted = 0
@@ -99,6 +100,7 @@ def test_packet_decoder_fuzz():
     for reason in ("length", "magic", "reserved", "bad_tag", "session", "direction", "non_finite"):
         assert c[reason] > 100, (reason, c)
     assert c["bad_gain"] > 10, c  # rarer: a hostile gain must also pass the tag, session and direction checks
+    assert c["unproven"] > 10, c  # hostile signed headers with a random epoch: not an answer to rx's epoch
     # replays: duplicates while in the window; once a signed packet with a huge seq was accepted, too old
     assert c["duplicate"] + c["too_old"] + c["stale"] > 1000, c
     assert elapsed < 30, f"{N_DECODER} inputs took {elapsed:.1f} s"

@@ -14,7 +14,12 @@ MS = 1_000_000
 
 
 def pair(**kw):
-    return Link(7, KEY, "master", **kw), Link(7, KEY, "slave", **kw)
+    """A master and a slave link half-way through the epoch handshake, as if the master had heard one
+    slave packet: its first packet proves itself to the slave (tests/common/test_fresh.py runs the
+    handshake itself)."""
+    m, s = Link(7, KEY, "master", **kw), Link(7, KEY, "slave", **kw)
+    m.candidate_epoch = s.epoch
+    return m, s
 
 
 class Wire:
@@ -70,11 +75,12 @@ def test_seq_and_echo_and_inband_rtt_exact():
 def test_symmetric_delay_gives_twice_one_way():
     m, s = pair()
     got_m, got_s = transfer(m, s, delay_ns=20 * MS, loss=0.0, ticks=300)
-    assert len(got_s) == 280 and len(got_m) == 280
+    # the slave's first 20 packets left before it had heard the master: they cannot prove their freshness
+    assert len(got_s) == 280 and len(got_m) == 260
     # each RTT sample: 20 ms each way, dwell removed exactly, so 40 ms give or take nothing
     assert {r for _, r in m.rtt_samples} == {40 * MS}
     assert {r for _, r in s.rtt_samples} == {40 * MS}
-    assert m.counters["ok"] == 280 and m.counters.drops() == 0
+    assert m.counters["ok"] == 260 and m.counters.drops() == m.counters["unproven"] == 20
 
 
 def test_loss_is_not_counted_as_drop_and_rtt_survives():
@@ -108,17 +114,22 @@ def test_reflected_own_packet_and_wrong_key_and_session():
     assert s.receive(d, 1) is not None
 
 
-def test_flags_pass_through_and_peer_restart_needs_reset():
+def test_flags_pass_through_and_a_restarted_peer_proves_its_new_epoch():
     m, s = pair()
     for k in range(5):
         s.receive(m.encode(k * MS, 0.0, 0.0, 0.0, flags=FLAG_SAFE if k == 4 else 0), k * MS + 1)
     assert s.peer.safe and s.peer.seq == 4
     bye = m.encode(5 * MS, 0.0, 0.0, 0.0, flags=FLAG_BYE)
     assert s.receive(bye, 5 * MS + 1).bye
-    m2 = Link(7, KEY, "master")  # the master restarts: seqs from 0 again
-    assert s.receive(m2.encode(9 * MS, 0.0, 0.0, 0.0), 9 * MS) is None
-    s.reset_peer()
-    assert s.receive(m2.encode(10 * MS, 0.0, 0.0, 0.0), 10 * MS).seq == 1
+    m2 = Link(7, KEY, "master")  # the master restarts: seqs from 0 again, a new epoch
+    assert m2.epoch != m.epoch
+    # it has not heard this slave yet: nothing it sends can prove it is not a recording
+    assert s.receive(m2.encode(900 * MS, 0.0, 0.0, 0.0), 900 * MS) is None and s.counters["unproven"] == 1
+    m2.receive(s.encode(901 * MS, 0.0, 0.0, 0.0), 902 * MS)  # it hears the slave, echoes its epoch
+    p = s.receive(m2.encode(903 * MS, 0.0, 0.0, 0.0), 904 * MS)
+    assert p is not None and p.seq == 1 and s.peer_epoch == m2.epoch
+    # no reset_peer() needed, and the old incarnation is retired for good
+    assert s.receive(m.encode(905 * MS, 0.0, 0.0, 0.0), 906 * MS) is None and s.counters["old_epoch"] == 1
 
 
 def test_explicit_seq_must_increase_and_silence():

@@ -102,7 +102,8 @@ def test_link_over_zenoh_in_band_rtt():
             m.send(lm.encode(now, 1.0, 0.0, 0.0))
             time.sleep(0.001)
     assert lm.counters["ok"] > 150 and ls.counters["ok"] > 150
-    assert lm.counters.drops() == 0 and ls.counters.drops() == 0
+    # the only refusals: the handshake's first packets, sent before their sender had heard its peer's epoch
+    assert lm.counters.drops() == lm.counters["unproven"] <= 20 and ls.counters.drops() == ls.counters["unproven"] <= 20
     rtts = sorted(r for _, r in lm.rtt_samples)
     # loopback RTT through two Zenoh hops, measured in-band: well under 50 ms, above 10 us
     assert 10_000 < rtts[len(rtts) // 2] < 50_000_000
@@ -316,5 +317,6 @@ def test_two_process_loops_log_and_align(tmp_path):
     # the master logged as F exactly the slave force carried by packet k, so aligned by seq the error is 0
     assert r["force"]["matched"] > 1000 and r["force"]["unmatched"] == 0 and r["F_err"] == 0.0
     assert r["velocity"]["matched"] > 1000 and r["xdot_err"] == 0.0
-    assert link.counters.drops() == 0 and len(link.rtt_samples) > 1000
+    # the only refusals: the slave's packets sent before it had heard the master's epoch (the handshake)
+    assert link.counters.drops() == link.counters["unproven"] <= 20 and len(link.rtt_samples) > 1000
 

@@ -1,0 +1,83 @@
+"""Watchdog on packet age (issue 8): a side whose own loop stalls 3 s (SIGSTOP, a host stall) while the
+peer's packets queue up must not act on them when it resumes. The real cores with keyed links, driven
+tick by tick through an in-memory channel with a constant delay; one clock for both, so a command's true
+age is simply ``now - send_ns``."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import pytest
+
+from common.link import Link
+from common.sim import default_scenario
+from master.core import MasterCore, MasterParams
+from master.scheduler import SchedulerParams, SigmaScheduler
+from slave.core import SlaveCore, SlaveParams
+
+KEY = bytes(range(32))
+MS = 1_000_000
+TIMEOUT_MS = 100.0
+SAFE_COL, SEND_COL = 16, 3  # state row: flags (FLAG_SAFE), peer_send_ns
+
+
+def run(stalled: str, stall_ticks: int = 3000, delay_ticks: int = 20, n: int = 6000, k_stall: int = 1500):
+    sc = default_scenario()
+    m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator, timeout_ms=TIMEOUT_MS),
+                   Link(7, KEY, "master"), SigmaScheduler(None, SchedulerParams(fixed=2.0, rate=1e9)))
+    s = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall, timeout_ms=TIMEOUT_MS), Link(7, KEY, "slave"))
+    q = {"m": deque(), "s": deque()}  # datagrams in flight *to* the master / the slave: (due tick, data)
+    rows = {"m": [], "s": []}
+    events = {"m": [], "s": []}
+    for k in range(n):
+        now = k * MS
+        for name, core in (("m", m), ("s", s)):
+            if name == stalled[0] and k_stall <= k < k_stall + stall_ticks:
+                continue  # this process is stopped: it neither reads nor ticks; its queue fills
+            while q[name] and q[name][0][0] <= k:
+                core.receive(q[name].popleft()[1], now)
+            out = core.tick(k, now)
+            events[name] += [(k, kind, f) for kind, f in out.events]
+            rows[name].append(out.state)
+            (q["s"] if name == "m" else q["m"]).append((k + delay_ticks, out.datagram))
+    return {n_: np.array(r, dtype=float) for n_, r in rows.items()}, events, m, s
+
+
+@pytest.mark.parametrize("stalled", ["slave", "master"])
+def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(stalled):
+    rows, events, m, s = run(stalled)
+    me = stalled[0]
+    st = rows[me]
+    t = st[:, 0]
+    k_resume = int(np.nonzero(t >= 4500 * MS)[0][0])  # first tick after the stall
+    live = (st[:, SAFE_COL].astype(int) & 1) == 0
+    after = np.arange(len(st)) >= k_resume
+    ages_ms = (t - st[:, SEND_COL]) / 1e6  # true age of the command held (acted on) at each live tick
+    assert not live[k_resume], "the first tick after the stall must be safe (self-stall rule)"
+    acted = live & after
+    assert acted.sum() > 1000, "never resumed after the stall"
+    oldest = float(ages_ms[acted].max())
+    print(f"MEASURED stall_{stalled} oldest_command_after_resume_ms={oldest:.1f} "
+          f"resume_after_ms={(t[np.nonzero(acted)[0][0]] - t[k_resume]) / 1e6:.1f}")
+    assert oldest <= TIMEOUT_MS, f"acted on a command {oldest:.0f} ms old after the stall"
+    # resumed within a couple of round trips (the peer must hear us again first)
+    first_live = int(np.nonzero(acted)[0][0])
+    assert (t[first_live] - t[k_resume]) / 1e6 <= 2 * 40 + 5
+    kinds = [kind for _, kind, _ in events[me]]
+    assert "stall" in kinds and kinds.count("resume") >= 2
+    core = s if stalled == "slave" else m
+    assert core.link.counters["late"] > 0
+    # the integrals resynchronised: Delta restarts at 0 on the resume (no energy dumped into the port)
+    assert abs(st[first_live, 13]) < 1e-9
+
+
+def test_without_stall_the_pair_runs_live_and_ages_stay_at_the_path_delay():
+    rows, events, m, s = run("slave", stall_ticks=0)
+    for name in ("m", "s"):
+        st = rows[name]
+        live = (st[:, SAFE_COL].astype(int) & 1) == 0
+        assert live[100:].all()
+        ages = (st[100:, 0] - st[100:, SEND_COL]) / 1e6
+        assert ages.max() == pytest.approx(20.0)  # the held command is exactly one path delay old
+    assert s.link.counters["late"] == 0 and m.link.counters["late"] == 0
