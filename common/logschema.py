@@ -103,7 +103,9 @@ TOPICS: dict[str, Topic] = {
         F("tx", "uint64", "", "packets sent"),
         *(F(r, "uint64", "", f"packets refused: {r}") for r in (
             "length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-            "bad_gain", "duplicate", "too_old", "stale")),
+            "bad_gain", "duplicate", "too_old", "stale",
+            # common.link (issue 8): authentic but not fresh
+            "epoch", "old_epoch", "unproven", "second_peer", "late")),
         F("log_dropped", "uint64", "", "log records dropped (writer queue full)"),
     ), "every stats_every ticks; counters are totals since start"),
     "/net/clock": Topic("waveteleop/msg/ClockOffset", (

@@ -28,11 +28,13 @@ MAX_S = 10.0  # no phase runs longer than this, whatever n is
 
 
 def _junk(rng: random.Random, kind: str) -> bytes:
+    from common.packet import SIZE
+
     if kind == "truncated":
-        return rng.randbytes(rng.randint(0, 95))
+        return rng.randbytes(rng.randint(0, SIZE - 1))
     if kind == "oversized":
-        return rng.randbytes(rng.randint(97, 1400))
-    return rng.randbytes(96)  # "random": the right length, random content
+        return rng.randbytes(rng.randint(SIZE + 1, 1400))
+    return rng.randbytes(SIZE)  # "random": the right length, random content
 
 
 def _pace(i: int, t0: float, rate: float) -> None:
@@ -167,7 +169,9 @@ def tls_try(host: str, zport: int, ca: str, cert: str, key: str) -> dict:
 
 
 def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
-    """(our 96-byte packets, whole UDP payloads) from a pcap of the master's traffic."""
+    """(our packets, common.packet.SIZE bytes each, and whole UDP payloads) from a pcap of the master's traffic."""
+    from common.packet import SIZE
+
     if not path:
         return [], []
     data = open(path, "rb").read()
@@ -185,8 +189,8 @@ def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
         payload = rec[l2 + ihl + 8:]
         frames.append(payload)
         k = payload.find(b"WTLP")
-        if k >= 0 and len(payload) - k >= 96:
-            pkts.append(payload[k:k + 96])
+        if k >= 0 and len(payload) - k >= SIZE:
+            pkts.append(payload[k:k + SIZE])
     return pkts, frames
 
 

@@ -65,14 +65,25 @@ def watchdog_gap_ms(st: np.ndarray, onset: int) -> float:
     return (int(t[onset]) - int(t[before[-1]])) / 1e6
 
 
-def watchdog_on_time(st: np.ndarray, onset: int, timeout_ms: float) -> bool:
-    """The watchdog fired at the first tick past the timeout: the tick before the onset was still within
-    it. (Measured in ms from the last new packet; a tick the OS ran late shows up as a longer gap, not as
-    a watchdog fault.)"""
+def held_age_ms(st: np.ndarray, k: int, window: int = 64) -> float:
+    """Age at tick ``k`` of the packet held there, beyond the path's delay, as the receiver's watchdog
+    counts it (common.link: ``now - (to_local(send_ns) + rtt_min / 2)``): ``t - peer_send_ns`` minus the
+    smallest one-way delay (arrival tick - send stamp) among the last ``window`` packets taken before. The
+    namespaces share CLOCK_MONOTONIC, so the peer's stamps are on our clock. The receiver's own baseline is
+    half its smallest round trip, so the two differ by up to the jitter plus a tick of polling."""
     ticks = new_packet_ticks(st)
-    last = int(t_ns(st)[ticks[ticks < onset][-1]])
-    t = t_ns(st)
-    return (int(t[onset]) - last) / 1e6 > timeout_ms and (int(t[onset - 1]) - last) / 1e6 <= timeout_ms
+    before = ticks[ticks <= k][-window:]
+    assert before.size, "no packet before this tick"
+    t, send = t_ns(st), st["peer_send_ns"].astype(np.int64)
+    base = int(np.min(t[before] - send[before]))
+    return (int(t[k]) - int(send[k]) - base) / 1e6
+
+
+def watchdog_on_time(st: np.ndarray, onset: int, timeout_ms: float, tol_ms: float = 2.0) -> bool:
+    """The watchdog fired at the first tick at which the held packet was older than the timeout (its age
+    beyond the path delay, ``held_age_ms``), within ``tol_ms`` for the difference between our baseline and
+    the receiver's. (A tick the OS ran late shows up as an older packet, not as a watchdog fault.)"""
+    return held_age_ms(st, onset) > timeout_ms - tol_ms and held_age_ms(st, onset - 1) <= timeout_ms + tol_ms
 
 
 def port_power(st: np.ndarray, role: str) -> np.ndarray:

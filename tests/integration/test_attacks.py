@@ -91,8 +91,11 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     #    reaches our decoder, and the link is not disturbed
     c0, c1 = fl.counters_at(s, marks["raw0"]), fl.counters_at(s, marks["raw1"] + 150_000_000)
     refusals = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-                "bad_gain", "duplicate", "too_old", "stale")
-    raw_reached = {k: c1[k] - c0[k] for k in refusals if c1[k] != c0[k]}
+                "bad_gain", "duplicate", "too_old", "stale", "epoch", "old_epoch", "unproven", "second_peer", "late")
+    # ("late" is left out: it counts *genuine* packets the network or the loaded machine held longer than
+    # the watchdog timeout -- refused since issue 8, where they used to reach the plant -- not the attacker's)
+    raw_reached = {k: c1[k] - c0[k] for k in refusals if c1[k] != c0[k] and k != "late"}
+    late_during_raw = c1["late"] - c0["late"]
     assert raw_reached == {}, f"raw junk reached the decoder: {raw_reached}"
     sent_raw_zenoh = sum(v for k, v in raw["sent"].items() if k.startswith("zenoh/") and "error" not in k)
     sent_raw_echo = sum(v for k, v in raw["sent"].items() if k.startswith("echo/") and "error" not in k)
@@ -113,8 +116,22 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
         assert 0.8 * n_sent <= got[reason] <= n_sent, (reason, got[reason], n_sent, got)
     replay_refused = got["duplicate"] + got["too_old"] + got["stale"]
     assert 0.8 * replays <= replay_refused <= replays, (replay_refused, replays, got)
-    for reason in ("version", "reserved", "session", "direction", "non_finite"):
+    for reason in ("version", "reserved", "session", "direction", "non_finite", "epoch", "old_epoch", "second_peer"):
         assert got[reason] == 0, got
+    # visibility (issue 8): the wrong-key traffic produced an /events entry (rate-limited: one a second)
+    # and a stderr line, within 1 s of the first forged packet counted
+    nc = s.channels["/net/counters"]
+    tc = nc["t_ns"].astype(np.int64)
+    bad_rows = np.nonzero((nc["bad_tag"].astype(np.int64) > z0["bad_tag"]) & (tc >= marks["z0"]))[0]
+    assert bad_rows.size, "no bad_tag counted"
+    t_first_row = int(tc[bad_rows[0]])
+    auth = [e for e in s.events if e["kind"] == "auth_fail" and e["t_ns"] >= marks["z0"]]
+    assert auth, "no auth_fail event"
+    auth_delay_ms = (auth[0]["t_ns"] - t_first_row) / 1e6
+    assert auth_delay_ms <= 1000.0, f"auth_fail event {auth_delay_ms:.0f} ms after the first bad_tag row"
+    span_s = (marks["z1"] - marks["z0"]) / 1e9
+    assert len(auth) <= span_s + 3, f"{len(auth)} auth_fail events in {span_s:.1f} s: not rate-limited"
+    assert '"event": "auth_fail"' in res.stderr["slave"]  # the stderr line (JSON under common.pair)
 
     # 3. the slave did not move because of them: every packet it held came from the master, unchanged
     mseq = ms["seq"].astype(np.int64)
@@ -168,6 +185,8 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
             echo=echo, echo_answers_to_attacker=raw["echo_answers"], zenoh_sent=sent, zenoh_s=zen["elapsed_s"],
             slave_counted=got, ticks_per_ms_slave=rate_s, ticks_per_ms_master=rate_m, after_attack=(base_s, base_m),
             live=live_frac, echo_flood_rate=flood_rate, kernel_rcvbuf_drops=rcvbuf,
+            late_genuine_during_raw=late_during_raw, auth_fail_events=len(auth),
+            auth_fail_first_ms_vs_counter_row=auth_delay_ms,
             genuine_ticks=int(covered.sum()))
 
 

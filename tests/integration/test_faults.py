@@ -22,10 +22,14 @@ pytestmark = [pytest.mark.root, pytest.mark.slow]
 
 TIMEOUT_MS = 100.0  # the daemons' default watchdog
 TICK_MS = 1.0
-# The watchdog is checked at ticks: it must fire at the first tick past the timeout (fl.watchdog_on_time).
-# The gap itself is then timeout + up to one tick, plus however late the OS ran that tick: 100.0-101.0 ms
+# The watchdog is checked at ticks: it must fire at the first tick at which the held packet is older than
+# the timeout beyond the path delay (fl.watchdog_on_time; issue 8: the watchdog times packet age, not
+# arrival). The gap after the last packet's arrival is then the timeout minus the time that packet had
+# queued beyond the fastest path (WD_TOL_MS), plus up to one tick, plus however late the OS ran that tick.
+# Before issue 8 (arrival-based): 100.0-101.0 ms
 # measured at load 3-5, 103.4 ms once at load 7. Reported, and bounded loosely by SLACK_MS.
 SLACK_MS = 10.0
+WD_TOL_MS = 3.0
 
 
 @pytest.fixture
@@ -103,7 +107,7 @@ def test_sigkill_then_restart(tmp_path, table, require, victim):
     gap = fl.watchdog_gap_ms(st, onset)
     t_safe_after_kill_ms = (int(t[onset]) - kill_ns) / 1e6
     assert fl.watchdog_on_time(st, onset, TIMEOUT_MS), f"{survivor}: watchdog not at the first tick past the timeout"
-    assert TIMEOUT_MS < gap <= TIMEOUT_MS + TICK_MS + SLACK_MS, \
+    assert TIMEOUT_MS - WD_TOL_MS < gap <= TIMEOUT_MS + TICK_MS + SLACK_MS, \
         f"{survivor} safe {gap:.2f} ms after the last packet (timeout {TIMEOUT_MS} ms + 1 tick)"
     kinds_after = [e for e in surv_log.events if e.get("t_ns", 0) >= kill_ns - 50_000_000]
     assert any(e["kind"] == "safe" for e in kinds_after), "safe state not logged"
@@ -181,7 +185,8 @@ def test_partition_2s_then_heal(tmp_path, table, require):
         onset = [i for i in fl.safe_onsets(st) if t[i] <= t0a + 200_000_000][-1]
         gap = fl.watchdog_gap_ms(st, onset)
         assert fl.watchdog_on_time(st, onset, TIMEOUT_MS), f"{role}: watchdog not at the first tick past the timeout"
-        assert TIMEOUT_MS < gap <= TIMEOUT_MS + TICK_MS + SLACK_MS, f"{role}: safe {gap:.2f} ms after last packet"
+        assert TIMEOUT_MS - WD_TOL_MS < gap <= TIMEOUT_MS + TICK_MS + SLACK_MS, \
+            f"{role}: safe {gap:.2f} ms after last packet"
         t_safe = (int(t[onset]) - t0) / 1e6
         inside = fl.window(st, max(int(t[onset]), t0a + 150_000_000), t1)
         assert fl.safe_mask(inside).all(), f"{role} left the safe state during the partition"
@@ -196,7 +201,7 @@ def test_partition_2s_then_heal(tmp_path, table, require):
         live_after = float(np.mean(~fl.safe_mask(after)))
         assert len(after) > 1000 and live_after > 0.9, f"{role}: live {live_after:.1%} of the time after resuming"
         gaps = [fl.watchdog_gap_ms(st, i) for i in fl.safe_onsets(st)]
-        assert all(TIMEOUT_MS < g <= TIMEOUT_MS + TICK_MS + SLACK_MS for g in gaps), gaps
+        assert all(TIMEOUT_MS - WD_TOL_MS < g <= TIMEOUT_MS + TICK_MS + SLACK_MS for g in gaps), gaps
         assert all(fl.watchdog_on_time(st, i, TIMEOUT_MS) for i in fl.safe_onsets(st))
         spike = no_spike(st, role, int(t[0]), t0, resume, onset)
         kinds = [e["kind"] for e in log.events if t0 <= e.get("t_ns", 0)]

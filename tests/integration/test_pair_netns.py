@@ -96,9 +96,16 @@ def test_watchdog_fires_when_the_master_is_killed(tmp_path, table, require):
     last_rx = np.nonzero(np.diff(seq[: first_safe].astype(np.int64)) != 0)[0][-1] + 1
     gap_ms = (int(st["t_ns"][first_safe]) - int(st["t_ns"][last_rx])) / 1e6
     prev_ms = (int(st["t_ns"][first_safe - 1]) - int(st["t_ns"][last_rx])) / 1e6
-    # the watchdog fires at the first tick past the timeout ("timeout plus one tick", in ticks: a tick
-    # the VM ran late shows up as a longer wall-clock gap, measured 100.0-102.4 ms)
-    assert prev_ms <= 100.0 < gap_ms, f"safe at {gap_ms:.2f} ms, previous tick at {prev_ms:.2f} ms (timeout 100 ms)"
+    # the watchdog fires at the first tick at which the held packet is older than the timeout beyond the
+    # path delay (issue 8: packet age, not arrival; with 2 ms of jitter the last packet may have queued a
+    # little, so the gap after its arrival can be a little under 100 ms: measured 98-100 ms)
+    from tests.integration.faultlib import held_age_ms, watchdog_on_time
+
+    assert watchdog_on_time(st, first_safe, 100.0, tol_ms=3.0), \
+        f"safe at {gap_ms:.2f} ms (age {held_age_ms(st, first_safe):.2f} ms), previous tick at {prev_ms:.2f} ms"
+    # never early: the gap after its arrival plus what it had already queued beyond the fastest path
+    queued_ms = held_age_ms(st, last_rx)
+    assert gap_ms + queued_ms > 100.0 - 1.5, f"safe {gap_ms:.2f} ms after a packet that had queued {queued_ms:.2f} ms"
     assert gap_ms < 150.0, f"safe state only {gap_ms:.2f} ms after the last packet"
     assert any(e["kind"] == "safe" for e in s.events)
     # brought to rest
