@@ -51,6 +51,11 @@ class ClockSync:
         self.samples += 1
         return True
 
+    def reset(self) -> None:
+        """Forget every sample (a new peer incarnation: its clock may be another one, e.g. after a reboot)."""
+        self._samples.clear()
+        self._best = None
+
     @property
     def valid(self) -> bool:
         return self._best is not None

@@ -243,6 +243,7 @@ class Link:
         self._codec.window = ReplayWindow(self._codec.window.size)
         self._newest_seq = -1
         self.peer = None
+        self.clock.reset()  # a new incarnation may run on another clock (a rebooted host's starts near 0)
         self.peer_changed = True
         self.epoch_changes += 1
         self._events.append(("peer_epoch", {"epoch": epoch_hex(e), "previous": epoch_hex(old),

@@ -86,7 +86,8 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
     ``proto`` is the Zenoh link scheme in netns mode (``udp``, ``tcp``, ``tls``); ``before_start(lab)``
     (netns mode) runs once the namespaces exist and returns ``(extra_master, extra_slave)`` argument lists
     to append (e.g. a TOML config with TLS certificates made for the hosts' addresses).
-    ``ctx.restart(role)`` (from ``during``) starts that daemon again with the same arguments but its own
+    ``ctx.restart(role, wrap=None)`` (from ``during``) starts that daemon again with the same arguments (run
+    under the ``wrap`` command if given, e.g. ``unshare --time --monotonic=-N``) but its own
     log ``<role>-<n>.mcap`` (after a kill: tests of resumption); later ``ctx.master``/``ctx.slave`` and
     the run's end refer to the new process.
     The result's ``t_up_ns`` is the link-up moment on the monotonic clock (comparable with log stamps)."""
@@ -162,7 +163,7 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
         logs = {"master": str(mlog), "slave": str(slog)}
         procs = [master, slave]
 
-        def restart(role: str) -> subprocess.Popen:
+        def restart(role: str, wrap: list[str] | None = None) -> subprocess.Popen:
             old = getattr(ctx, role)
             if old.poll() is None:
                 raise RuntimeError(f"restart({role!r}): the old {role} is still running")
@@ -170,6 +171,9 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
             n = 1 + sum(1 for r in res.restarts if r[0] == role)
             new_log = out / f"{role}-{n}.mcap"
             cmd = [str(new_log) if a == logs[role] else a for a in cmds[role]]
+            if wrap:  # e.g. ["unshare", "--time", "--monotonic=-N"]: a "rebooted" host's clock
+                at = 4 if cmd[:3] == ["ip", "netns", "exec"] else 0
+                cmd = cmd[:at] + list(wrap) + cmd[at:]
             p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
             procs.append(p)
             t = threading.Thread(target=_reader, args=(p.stderr, role, lines[role], {}), daemon=True)

@@ -35,6 +35,7 @@ class Net:
 
     def __init__(self, m: Link | None, s: Link | None, delay_ns: int = 20 * MS):
         self.m, self.s = m, s
+        self.m_clock_ns = 0  # the master's monotonic clock minus the slave's (a rebooted host: far below)
         self.m2s, self.s2m = Wire(delay_ns), Wire(delay_ns)
         self.got_m: list[tuple[int, Packet]] = []
         self.got_s: list[tuple[int, Packet]] = []
@@ -51,10 +52,10 @@ class Net:
                 if (p := self.s.receive(self.inject_s.pop(0), now)) is not None:
                     self.got_s.append((now, p))
             for d in self.s2m.due(now):
-                if self.m is not None and (p := self.m.receive(d, now)) is not None:
+                if self.m is not None and (p := self.m.receive(d, now + self.m_clock_ns)) is not None:
                     self.got_m.append((now, p))
             if self.m is not None:
-                self.m2s.send(now, self.m.encode(now, 1.0, 0.0, 0.0))
+                self.m2s.send(now, self.m.encode(now + self.m_clock_ns, 1.0, 0.0, 0.0))
             if self.s is not None:
                 self.s2m.send(now, self.s.encode(now, -1.0, 0.0, 0.0))
         return now + MS
@@ -90,7 +91,7 @@ def run_restart(slave_restarts: bool, replay_after: bool):
     """Master A runs 300 ms and is captured; A dies; after 1 s a new master B starts with *lower* seqs (a
     rebooted host's monotonic clock); the capture of A is replayed into the slave (while B comes up, or
     after B is up). Returns what the slave accepted from each."""
-    s = Link(7, KEY, "slave")
+    s = Link(7, KEY, "slave", max_age_ns=100 * MS)  # the age gate on, as PeerPort sets it
     a = Link(7, KEY, "master", first_seq=1_000_000)
     net = Net(a, s)
     t = net.run(10 * MS, 300)
@@ -100,8 +101,9 @@ def run_restart(slave_restarts: bool, replay_after: bool):
     net.m = None  # A dies (no BYE)
     t = net.run(t, 1000)
     if slave_restarts:
-        s = net.s = Link(7, KEY, "slave")
+        s = net.s = Link(7, KEY, "slave", max_age_ns=100 * MS)
     b = net.m = Link(7, KEY, "master", first_seq=10)
+    net.m_clock_ns = -t + 5 * MS  # B's host rebooted: its monotonic clock starts near 0
     net.got_s, tap_start = [], len(net.m2s.tap)
     if not replay_after:
         net.inject_s = list(capture)

@@ -2,6 +2,7 @@
 
     python -m tests.integration.attacker raw HOST --zenoh-port 7447 --echo-port 7450 --replay FILE --n N
     python -m tests.integration.attacker zenoh HOST --zenoh-port 7447 --replay FILE --n N [--session NAME]
+        [--kinds replay]
     python -m tests.integration.attacker tls HOST --zenoh-port 7447 --ca CA --cert CERT --key KEY
 
 ``raw``: plain UDP datagrams straight at the slave's Zenoh port and its echo port (truncated, oversized,
@@ -112,7 +113,11 @@ def _wait_peer(session, timeout: float) -> bool:
     return False
 
 
-def zenoh_attack(host: str, zport: int, replay: list[bytes], n: int, rate: float, session_name: str) -> dict:
+ZENOH_KINDS = ("wrong_key", "no_key", "truncated", "oversized", "random", "replay")
+
+
+def zenoh_attack(host: str, zport: int, replay: list[bytes], n: int, rate: float, session_name: str,
+                 kinds: tuple[str, ...] = ZENOH_KINDS) -> dict:
     import zenoh
 
     from common.daemon import session_id
@@ -129,7 +134,7 @@ def zenoh_attack(host: str, zport: int, replay: list[bytes], n: int, rate: float
         sent: dict = {}
         t0 = time.monotonic()
         i = 0
-        for kind in ("wrong_key", "no_key", "truncated", "oversized", "random", "replay"):
+        for kind in kinds:
             for j in range(n):
                 if time.monotonic() - t0 > MAX_S:
                     break
@@ -204,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--rate", type=float, default=5000.0)
     ap.add_argument("--session", default="default")
+    ap.add_argument("--kinds", default=",".join(ZENOH_KINDS), help="zenoh mode: what to publish, in order")
     ap.add_argument("--ca")
     ap.add_argument("--cert")
     ap.add_argument("--key")
@@ -212,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.mode == "raw":
         out = raw(a.host, a.zenoh_port, a.echo_port, pkts, frames, a.n, a.rate)
     elif a.mode == "zenoh":
-        out = zenoh_attack(a.host, a.zenoh_port, pkts, a.n, a.rate, a.session)
+        out = zenoh_attack(a.host, a.zenoh_port, pkts, a.n, a.rate, a.session, tuple(a.kinds.split(",")))
     else:
         out = tls_try(a.host, a.zenoh_port, a.ca, a.cert, a.key)
     out["replay_packets"], out["replay_frames"] = len(pkts), len(frames)
