@@ -126,3 +126,55 @@ def test_replay_of_a_captured_stream_after_a_master_restart_is_never_accepted(tm
         "m2_seq_max": int(m2["seq"].max()), "m1_seq_min": int(m1["seq"].min()),
         "resume_ms_after_epoch_accepted": resume_after_epoch_ms, "live_during_replay": live_b,
         "genuine_ticks_b": int(len(held))}, default=float))
+
+
+def test_sigstop_3s_of_either_side_no_stale_command_reaches_the_plant(tmp_path, table, require):
+    """Issue 8, item 2: SIGSTOP the slave for 3 s, then later the master. The peer's packets queue in the
+    stopped daemon's sockets meanwhile; when it continues, nothing older than the 100 ms timeout may
+    drive its plant (on main: commands 2992-3010 ms old, force to 9.6 N within 20 ms)."""
+    require("iptables", "ip")
+    marks: dict = {}
+
+    def stops(ctx):
+        time.sleep(2.5)
+        for role in ("slave", "master"):
+            p = getattr(ctx, role)
+            marks[f"{role}_stop"] = time.monotonic_ns()
+            p.send_signal(signal.SIGSTOP)
+            time.sleep(3.0)
+            p.send_signal(signal.SIGCONT)
+            marks[f"{role}_cont"] = time.monotonic_ns()
+            time.sleep(3.0)
+
+    res = run_pair(tmp_path / "run", table, 15.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
+                   during=stops, extra_master=["--sigma-fixed", str(fl.SIGMA_HI)])
+    assert res.t_up_ns is not None, res.stderr
+    assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
+    out = {}
+    for role in ("slave", "master"):
+        log = read_log(res.slave_log if role == "slave" else res.master_log)
+        st = log.channels[f"/{role}/state"]
+        t = fl.t_ns(st)
+        stop, cont = marks[f"{role}_stop"], marks[f"{role}_cont"]
+        after = (t >= cont) & (t < cont + 2_500_000_000)
+        live = ~fl.safe_mask(st)
+        acted = after & live
+        assert acted.any(), f"{role} never resumed after SIGCONT"
+        ages_ms = (t - st["peer_send_ns"].astype(np.int64)) / 1e6
+        oldest = float(ages_ms[acted].max())
+        first = int(np.nonzero(acted)[0][0])
+        stalls = [e for e in log.events if e["kind"] == "stall" and e["t_ns"] >= stop]
+        assert stalls and stalls[0]["gap_ms"] > 2500, f"{role}: self-stall not detected: {stalls}"
+        first_tick = int(np.nonzero(t >= stop + 2_000_000_000)[0][0])  # the first tick after the stop
+        assert fl.safe_mask(st)[first_tick], f"{role}: the first tick after the stall was not safe"
+        pre = fl.window(st, res.t_up_ns, marks["slave_stop"])  # the live run before any fault (start-up included)
+        pre = pre[~fl.safe_mask(pre)]
+        post = fl.window(st, int(t[first]), int(t[first]) + 500_000_000)
+        f_pre, f_post = float(np.max(np.abs(pre["F"]))), float(np.max(np.abs(post["F"])))
+        out[role] = {"oldest_command_after_resume_ms": oldest, "resume_ms_after_cont": (int(t[first]) - cont) / 1e6,
+                     "stall_gap_ms": stalls[0]["gap_ms"], "F_pre": f_pre, "F_post_500ms": f_post,
+                     "late_refused": fl.counters_at(log, cont + 2_500_000_000)["late"]
+                     - fl.counters_at(log, stop)["late"]}
+        assert oldest <= 100.0, f"{role} acted on a command {oldest:.0f} ms old after SIGCONT"
+        assert f_post <= 2.0 * f_pre + 0.5, f"{role}: |F| {f_post:.2f} N after resume vs {f_pre:.2f} N before"
+    print("MEASURED sigstop_3s " + json.dumps(out, default=float))
