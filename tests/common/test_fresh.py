@@ -229,3 +229,64 @@ def test_packet_age_gate_refuses_queued_packets():
     # 90 ms of extra queueing: still within the timeout
     ok = m.encode(t + 200 * MS, 9.0, 0.0, 0.0)
     assert s.receive(ok, t + 310 * MS) is not None and s.last_age_ns == 90 * MS
+
+
+def test_two_slave_cores_on_one_master_only_the_first_follows_and_both_report():
+    """Issue 8, item 3, with the real cores: a second slave started on the session (it gets the master's
+    packets too) never leaves its safe state; the master refuses it (second_peer) and the second slave
+    reports that the master answers another slave (foreign_session)."""
+    from collections import deque
+
+    from common.sim import default_scenario
+    from master.core import MasterCore, MasterParams
+    from master.scheduler import SchedulerParams, SigmaScheduler
+    from slave.core import SlaveCore, SlaveParams
+
+    sc = default_scenario()
+    m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator), Link(7, KEY, "master"),
+                   SigmaScheduler(None, SchedulerParams(fixed=0.0, rate=1e9)))
+    s1 = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall), Link(7, KEY, "slave"))
+    s2 = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall), Link(7, KEY, "slave"))
+    to_m, to_s1, to_s2 = deque(), deque(), deque()
+    ev = {"m": [], "s1": [], "s2": []}
+    safe2 = []
+    for k in range(4000):
+        now = k * MS
+        for q, core in ((to_m, m), (to_s1, s1), (to_s2, s2)):
+            while q and q[0][0] <= k:
+                core.receive(q.popleft()[1], now)
+        om = m.tick(k, now)
+        to_s1.append((k + 20, om.datagram))
+        to_s2.append((k + 20, om.datagram))  # the master's publication reaches both slaves
+        o1 = s1.tick(k, now)
+        to_m.append((k + 20, o1.datagram))
+        if k >= 1000:  # the second slave starts 1 s in
+            o2 = s2.tick(k, now)
+            to_m.append((k + 20, o2.datagram))
+            safe2.append(o2.state[-1])
+            ev["s2"] += [kind for kind, _ in o2.events]
+        ev["m"] += [kind for kind, _ in om.events]
+        ev["s1"] += [kind for kind, _ in o1.events]
+    assert all(safe2), "the second slave followed the master"
+    assert m.link.peer_epoch == s1.link.epoch and m.link.counters["second_peer"] > 2000
+    assert "second_peer" in ev["m"] and "foreign_session" in ev["s2"]
+    assert "safe" not in ev["s1"] and "safe" not in ev["m"]  # the genuine pair was not disturbed
+
+
+def test_each_link_event_has_its_one_stderr_line():
+    from common.daemon import SECURITY_EVENTS, security_line
+
+    m, s = Link(7, KEY, "master"), Link(7, KEY, "slave")
+    s.receive(b"junk", 1)
+    net = Net(m, s)
+    net.run(10 * MS, 100)
+    samples = dict(s.take_events(10**12))
+    samples.update({"second_peer": {"total": 3, "counts": {"second_peer": 3}, "since_ms": 1000.0},
+                    "foreign_session": {"peer_epoch": "ab", "echoes": "cd"},
+                    "replay": {"total": 2, "counts": {"old_epoch": 2}, "since_ms": None},
+                    "stall": {"gap_ms": 3000.0, "timeout_ms": 100.0}})
+    assert set(samples) == set(SECURITY_EVENTS)
+    for kind, fields in samples.items():
+        line = security_line(kind, fields)
+        assert line and "\n" not in line and line != kind, (kind, line)
+    assert "unauthenticated" in security_line("auth_fail", samples["auth_fail"])
