@@ -45,10 +45,10 @@ class RunConfig:
     log: Path | None = None
     duration_s: float | None = field(default=None, metadata={"min": 0.001})
     realtime: bool = False
-    rt_priority: int = 50
-    cpu: int | None = None
-    spin_us: int = 250
-    stats_every: int = 100
+    rt_priority: int = field(default=50, metadata={"min": 1, "max": 99})  # SCHED_FIFO's range on Linux
+    cpu: int | None = field(default=None, metadata={"min": 0})  # and < os.cpu_count(): check_bounds
+    spin_us: int = field(default=250, metadata={"min": 0, "max": 100_000})  # and < one tick: check_bounds
+    stats_every: int = field(default=100, metadata={"min": 1})
     switch_interval_us: float = field(default=100.0, metadata={"min": 10.0})
     max_catch_up: int = field(default=50, metadata={"min": 0})
 
@@ -75,6 +75,35 @@ def check_finite(cfg, prefix: str = "") -> None:
                     for j, y in enumerate(x):
                         if isinstance(y, float) and not math.isfinite(y):
                             raise UserError(f"{key}[{i}][{j}]: {y} is not a finite number")
+
+
+# The longest watchdog timeout accepted (ms): the watchdog is what stops a plant when its peer is gone;
+# control.timeout_ms = 1e300 used to switch it off.
+MAX_TIMEOUT_MS = 10_000.0
+
+
+def check_bounds(cfg) -> None:
+    """Cross-field and host-dependent bounds on the values that affect safety or timing (issue 8), each
+    refused with one line naming the dotted key. Per-field ranges live in the dataclasses' metadata."""
+    ctl, run = getattr(cfg, "control", None), getattr(cfg, "run", None)
+    if ctl is not None:
+        t = getattr(ctl, "timeout_ms", None)
+        if t is not None and t > MAX_TIMEOUT_MS:
+            raise UserError(f"control.timeout_ms: {t:g} is above the maximum {MAX_TIMEOUT_MS:g} (the watchdog "
+                            "that puts the plant safe when the peer is gone)")
+    if run is not None:
+        n = os.cpu_count() or 1
+        try:
+            allowed = sorted(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            allowed = list(range(n))
+        if run.cpu is not None and run.cpu not in allowed:
+            raise UserError(f"run.cpu: {run.cpu} is not a CPU this process may use (allowed: "
+                            f"{', '.join(map(str, allowed))}; os.cpu_count() = {n})")
+        rate = getattr(ctl, "rate_hz", None) if ctl is not None else None
+        if rate and run.spin_us * 1e-6 >= 1.0 / rate:
+            raise UserError(f"run.spin_us: {run.spin_us} us is not shorter than one tick ({1e6 / rate:g} us at "
+                            f"control.rate_hz = {rate:g})")
 
 
 def session_id(name: str) -> int:
@@ -364,6 +393,7 @@ def load_daemon_config(cls, args, overrides: dict):
           "transport.listen": args.listen, "transport.connect": args.connect, **overrides}
     cfg = load_config(cls, args.config, ov)
     check_finite(cfg)
+    check_bounds(cfg)
     if cfg.session != cfg.transport.session:
         try:
             cfg = replace(cfg, transport=replace(cfg.transport, session=cfg.session))

@@ -53,6 +53,8 @@ _KNOWN_FLAGS = FLAG_SAFE | FLAG_BYE | FLAG_ECHO | FLAG_S2M
 
 U64_MAX = (1 << 64) - 1
 MIN_KEY_LEN = 16
+# a random 16-byte key has < 8 distinct byte values with probability ~1e-9; all zeros or "abab..." has 1-2
+MIN_KEY_DISTINCT = 8
 
 REASONS = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
            "bad_gain", "duplicate", "too_old", "stale",
@@ -261,13 +263,16 @@ class Codec:
 def load_key(path: str | os.PathLike | None = None, env: str = "TELEOP_KEY") -> bytes:
     """The HMAC key from ``path`` (file holding hex, e.g. ``openssl rand -hex 32``) or else env ``env`` (hex).
 
-    Raises ``common.cli.UserError`` naming the source when the key is missing, not hex, or too short.
+    Raises ``common.cli.UserError`` naming the source when the key is missing, not hex, too short, weak
+    (fewer than ``MIN_KEY_DISTINCT`` distinct byte values: all zeros, one repeated byte), or when the key
+    file can be read by others or written by anyone but its owner (``chmod 600``).
     """
     from common.cli import UserError
 
     if path is not None:
         p = Path(path)
         try:
+            st = p.stat()
             text = p.read_text(encoding="ascii").strip()
         except (OSError, UnicodeDecodeError) as e:
             raise UserError(f"cannot read key file {p}: {e}") from None
@@ -283,4 +288,13 @@ def load_key(path: str | os.PathLike | None = None, env: str = "TELEOP_KEY") -> 
         raise UserError(f"{src} must hold the key as hex") from None
     if len(key) < MIN_KEY_LEN:
         raise UserError(f"{src}: key too short ({len(key)} bytes, need >= {MIN_KEY_LEN})")
+    if len(set(key)) < MIN_KEY_DISTINCT:
+        raise UserError(f"{src}: weak key ({len(set(key))} distinct byte values, e.g. all zeros): make one with "
+                        "`openssl rand -hex 32`")
+    if path is not None:
+        import stat as _stat
+
+        if _stat.S_ISREG(st.st_mode) and st.st_mode & (_stat.S_IROTH | _stat.S_IWOTH | _stat.S_IWGRP):
+            who = "readable by others" if st.st_mode & _stat.S_IROTH else "writable by others than its owner"
+            raise UserError(f"{src} is {who} (mode {_stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}")
     return key

@@ -46,10 +46,12 @@ class TransportConfig:
     session: str = "default"  # key expressions teleop/<session>/...
     listen: tuple[str, ...] = ()  # e.g. ("udp/0.0.0.0:7447",)
     connect: tuple[str, ...] = ()  # e.g. ("udp/192.168.1.10:7447",)
-    lease_ms: int = field(default=1000, metadata={"min": 100})
-    keep_alive: int = field(default=4, metadata={"min": 1})
+    # upper bounds (issue 8): a lease of 2^63-1 ms meant a dead peer's session was never closed; a ring
+    # of 2e9 aborted inside Zenoh's Rust allocator with a 69-line backtrace
+    lease_ms: int = field(default=1000, metadata={"min": 100, "max": 600_000})
+    keep_alive: int = field(default=4, metadata={"min": 1, "max": 100})
     rt_queue: int = field(default=16, metadata={"min": 1, "max": 256})
-    ring: int = field(default=64, metadata={"min": 1})
+    ring: int = field(default=64, metadata={"min": 1, "max": 65_536})
     zenoh_config: Path | None = None  # the user's JSON5 file, passed through
     tls_cert: Path | None = None  # our certificate (used both when listening and connecting)
     tls_key: Path | None = None
@@ -62,7 +64,7 @@ class TransportConfig:
     tcp_control: bool = True
     # how long one connection attempt may take (ms): > 3 RTTs of the path, short enough to re-dial a
     # restarted peer quickly (Zenoh's default is 10 s)
-    open_timeout_ms: int = field(default=2500, metadata={"min": 100})
+    open_timeout_ms: int = field(default=2500, metadata={"min": 100, "max": 600_000})
 
     def __post_init__(self):
         if not self.session or any(c in self.session for c in "/*$?#"):

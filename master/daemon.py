@@ -50,7 +50,7 @@ class ProbeConfig:
 
     kind: str = field(default="inband", metadata={"choices": ("udp", "icmp", "inband", "none")})
     target: str = ""
-    port: int = 7450
+    port: int = field(default=7450, metadata={"min": 1, "max": 65535})
     rate_hz: float = field(default=20.0, metadata={"min": 0.1, "max": 1000.0})
     timeout_s: float = 1.0
     predictor: str = "jump-ar"

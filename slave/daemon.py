@@ -39,11 +39,12 @@ from slave.core import SlaveCore, SlaveParams
 
 @dataclass(frozen=True)
 class EchoConfig:
-    """The embedded UDP echo responder the master's prober talks to. bind: host:port ("" = off)."""
+    """The embedded UDP echo responder the master's prober talks to. bind: host:port ("" = off);
+    rate_limit: requests/s per source address (0 = unlimited)."""
 
     bind: str = "0.0.0.0:7450"
     key_file: Path | None = None
-    rate_limit: float = 2000.0
+    rate_limit: float = field(default=2000.0, metadata={"min": 0.0})
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,26 @@ def files(tmp_path_factory):
     (d / "c.pem").write_text("bogus\n")
     (d / "tls.toml").write_text(f'[transport]\nlisten = ["tls/127.0.0.1:1"]\ntls_cert = "{d}/c.pem"\n'
                                 f'tls_key = "{d}/c.pem"\ntls_ca = "{d}/c.pem"\n')
+    # issue 8: values that disabled safety or made no sense, each a one-line refusal
+    for name, text in {"huge_timeout": "[control]\ntimeout_ms = 1e300\n",
+                       "big_timeout": '[control]\ntimeout_ms = "1min"\n',
+                       "huge_lease": "[transport]\nlease_ms = 9223372036854775807\n",
+                       "neg_spin": "[run]\nspin_us = -1000\n",
+                       "long_spin": "[run]\nspin_us = 1000\n",
+                       "rt_prio": "[run]\nrt_priority = 1000\n",
+                       "cpu": "[run]\ncpu = 99\n",
+                       "neg_duration": "[run]\nduration_s = -5\n",
+                       "neg_rate": "[echo]\nrate_limit = -5\n",
+                       "ring": "[transport]\nring = 2000000000\n",
+                       "port": "[probe]\nport = 70000\n"}.items():
+        (d / f"{name}.toml").write_text(text)
+    (d / "zero.hex").write_text("00" * 16 + "\n")
+    (d / "zero.hex").chmod(0o600)
+    (d / "open.hex").write_text(os.urandom(32).hex() + "\n")
+    (d / "open.hex").chmod(0o644)
+    (d / "gw.hex").write_text(os.urandom(32).hex() + "\n")
+    (d / "gw.hex").chmod(0o620)
+    (d / "logdir").mkdir()
     nompl = d / "nompl" / "matplotlib"
     nompl.mkdir(parents=True)
     (nompl / "__init__.py").write_text("raise ImportError('matplotlib hidden by the test')\n")
@@ -76,6 +96,22 @@ CASES = [
     (["slave", "--insecure", "--config", "{d}/tls.toml", "--duration", "1s", "--log", "{d}/tls.mcap"], "TLS"),
     (["slave", "--insecure", "--listen", "bogus", "--duration", "1s", "--log", "{d}/b.mcap"], "bogus"),
     (["slave", "--session", "a/b", "--insecure"], "session"),
+    # safety and timing bounds (issue 8)
+    (["slave", "--insecure", "--config", "{d}/huge_timeout.toml"], "control.timeout_ms: 1e+300 is above the maximum"),
+    (["slave", "--insecure", "--config", "{d}/big_timeout.toml"], "control.timeout_ms: 60000 is above the maximum"),
+    (["slave", "--insecure", "--config", "{d}/huge_lease.toml"], "transport.lease_ms"),
+    (["slave", "--insecure", "--config", "{d}/neg_spin.toml"], "run.spin_us: -1000 is below the minimum 0"),
+    (["slave", "--insecure", "--config", "{d}/long_spin.toml"], "run.spin_us: 1000 us is not shorter than one tick"),
+    (["slave", "--insecure", "--config", "{d}/rt_prio.toml"], "run.rt_priority: 1000 is above the maximum 99"),
+    (["slave", "--insecure", "--config", "{d}/cpu.toml"], "run.cpu: 99 is not a CPU this process may use"),
+    (["slave", "--insecure", "--config", "{d}/neg_duration.toml"], "run.duration_s"),
+    (["slave", "--insecure", "--config", "{d}/neg_rate.toml"], "echo.rate_limit: -5.0 is below the minimum"),
+    (["slave", "--insecure", "--config", "{d}/ring.toml"], "transport.ring: 2000000000 is above the maximum"),
+    (["master", "--insecure", "--config", "{d}/port.toml", "--table", "{t}"], "probe.port: 70000 is above the maximum"),
+    (["slave", "--key-file", "{d}/zero.hex", "--duration", "1s"], "weak key"),
+    (["slave", "--key-file", "{d}/open.hex", "--duration", "1s"], "readable by others (mode 0644): chmod 600"),
+    (["slave", "--key-file", "{d}/gw.hex", "--duration", "1s"], "writable by others than its owner"),
+    (["slave", "--insecure", "--log", "{d}/logdir", "--duration", "1s", "--echo-bind", ""], "is a directory"),
     # specs and values
     (["sim", "--delay", "bogus:1"], "bad delay spec"),
     (["sim", "--delay", "steps:20ms@-1s"], "negative duration"),

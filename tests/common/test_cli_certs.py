@@ -67,6 +67,7 @@ def test_daemons_link_up_over_mutual_tls_with_these_certs(tmp_path, require):
     port = 20000 + secrets.randbelow(20000)
     key = tmp_path / "key.hex"
     key.write_text(secrets.token_hex(32))
+    key.chmod(0o600)
 
     def toml(role, d):
         p = tmp_path / f"{role}-{d}.toml"

@@ -138,9 +138,11 @@ def test_encode_rejects_out_of_range_fields():
 def test_load_key(tmp_path, monkeypatch):
     kf = tmp_path / "k"
     kf.write_text(KEY.hex() + "\n")
+    kf.chmod(0o600)
     assert P.load_key(kf) == KEY
-    monkeypatch.setenv("TELEOP_KEY", "ab" * 20)
-    assert P.load_key() == bytes([0xAB] * 20)
+    env_key = bytes(range(0xA0, 0xB4))
+    monkeypatch.setenv("TELEOP_KEY", env_key.hex())
+    assert P.load_key() == env_key
     assert P.load_key(kf) == KEY  # the file wins over the env var
     monkeypatch.delenv("TELEOP_KEY")
     with pytest.raises(UserError, match="TELEOP_KEY"):
@@ -153,6 +155,31 @@ def test_load_key(tmp_path, monkeypatch):
     kf.write_text("abcd")
     with pytest.raises(UserError, match="too short"):
         P.load_key(kf)
+
+
+@pytest.mark.parametrize("hexkey", ["00" * 16, "ab" * 20, "0102" * 16, "00" * 15 + "01"])
+def test_weak_keys_refused(tmp_path, monkeypatch, hexkey):
+    kf = tmp_path / "k"
+    kf.write_text(hexkey)
+    kf.chmod(0o600)
+    with pytest.raises(UserError, match="weak key"):
+        P.load_key(kf)
+    monkeypatch.setenv("TELEOP_KEY", hexkey)
+    with pytest.raises(UserError, match="weak key"):
+        P.load_key()
+
+
+@pytest.mark.parametrize("mode,ok", [(0o600, True), (0o400, True), (0o640, True), (0o644, False),
+                                     (0o604, False), (0o602, False), (0o620, False), (0o666, False)])
+def test_key_file_permissions(tmp_path, mode, ok):
+    kf = tmp_path / "k"
+    kf.write_text(KEY.hex())
+    kf.chmod(mode)
+    if ok:
+        assert P.load_key(kf) == KEY
+    else:
+        with pytest.raises(UserError, match=r"(readable|writable) by others.*chmod 600"):
+            P.load_key(kf)
 
 
 FUZZ = settings(max_examples=10_000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
