@@ -65,6 +65,14 @@ class TransportConfig:
     # how long one connection attempt may take (ms): > 3 RTTs of the path, short enough to re-dial a
     # restarted peer quickly (Zenoh's default is 10 s)
     open_timeout_ms: int = field(default=2500, metadata={"min": 100, "max": 600_000})
+    # The listener's side (issue 8, TCP listener exhaustion): an accepted link that has not finished the
+    # Zenoh handshake within accept_timeout_ms is dropped (Zenoh's default is 10 s), and at most
+    # accept_pending such links are held; beyond that new connections -- a restarted genuine peer's
+    # included -- are refused. Idle connections renewed faster than the timeout still fill the slots:
+    # the firewall rules in deploy/README.md limit connections per source; mTLS keeps strangers out.
+    accept_timeout_ms: int = field(default=2500, metadata={"min": 100, "max": 600_000})
+    accept_pending: int = field(default=100, metadata={"min": 1, "max": 10_000})
+    max_sessions: int = field(default=1000, metadata={"min": 1, "max": 10_000})
 
     def __post_init__(self):
         if not self.session or any(c in self.session for c in "/*$?#"):
@@ -146,6 +154,9 @@ def build_zenoh_config(cfg: TransportConfig):
     # 2 s after a SIGKILL was not reconnected within 4.6 s). The handshake itself takes ~3 RTTs (TCP +
     # Init/Open), so the bound must stay above that: 500 ms never connected over a 300 ms RTT.
     put("transport/unicast/open_timeout", cfg.open_timeout_ms)
+    put("transport/unicast/accept_timeout", cfg.accept_timeout_ms)
+    put("transport/unicast/accept_pending", cfg.accept_pending)
+    put("transport/unicast/max_sessions", cfg.max_sessions)
     tls = {}
     if cfg.tls_ca is not None:
         tls["root_ca_certificate"] = str(cfg.tls_ca)

@@ -4,6 +4,7 @@
     python -m tests.integration.attacker zenoh HOST --zenoh-port 7447 --replay FILE --n N [--session NAME]
         [--kinds replay]
     python -m tests.integration.attacker tls HOST --zenoh-port 7447 --ca CA --cert CERT --key KEY
+    python -m tests.integration.attacker tcphold HOST --zenoh-port 7447 --n 150 --renew 7 --duration 20
 
 ``raw``: plain UDP datagrams straight at the slave's Zenoh port and its echo port (truncated, oversized,
 random, replayed whole captured Zenoh frames; for the echo port also well-formed requests at a high
@@ -173,6 +174,37 @@ def tls_try(host: str, zport: int, ca: str, cert: str, key: str) -> dict:
     return {"joined": joined}
 
 
+def tcp_hold(host: str, port: int, n: int, renew_s: float, duration_s: float) -> dict:
+    """Open ``n`` idle TCP connections to host:port and hold them, closing and reopening all of them every
+    ``renew_s`` (the issue's listener exhaustion: the listener holds each until its accept timeout)."""
+    t0 = time.monotonic()
+    opened = failed = rounds = 0
+    socks: list[socket.socket] = []
+    try:
+        while time.monotonic() - t0 < min(duration_s, 60.0):
+            for s in socks:
+                s.close()
+            socks = []
+            for _ in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                s.settimeout(0.5)
+                try:
+                    s.connect((host, port))
+                    socks.append(s)
+                    opened += 1
+                except OSError:
+                    s.close()
+                    failed += 1
+            rounds += 1
+            end = time.monotonic() + renew_s
+            while time.monotonic() < end and time.monotonic() - t0 < duration_s:
+                time.sleep(0.05)
+    finally:
+        for s in socks:
+            s.close()
+    return {"opened": opened, "failed": failed, "rounds": rounds, "elapsed_s": time.monotonic() - t0}
+
+
 def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
     """(our packets, common.packet.SIZE bytes each, and whole UDP payloads) from a pcap of the master's traffic."""
     from common.packet import SIZE
@@ -201,7 +233,7 @@ def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=("raw", "zenoh", "tls"))
+    ap.add_argument("mode", choices=("raw", "zenoh", "tls", "tcphold"))
     ap.add_argument("host")
     ap.add_argument("--zenoh-port", type=int, default=7447)
     ap.add_argument("--echo-port", type=int, default=7450)
@@ -209,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--rate", type=float, default=5000.0)
     ap.add_argument("--session", default="default")
+    ap.add_argument("--renew", type=float, default=7.0, help="tcphold: seconds between renewals")
+    ap.add_argument("--duration", type=float, default=20.0, help="tcphold: seconds in all")
     ap.add_argument("--kinds", default=",".join(ZENOH_KINDS), help="zenoh mode: what to publish, in order")
     ap.add_argument("--ca")
     ap.add_argument("--cert")
@@ -219,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         out = raw(a.host, a.zenoh_port, a.echo_port, pkts, frames, a.n, a.rate)
     elif a.mode == "zenoh":
         out = zenoh_attack(a.host, a.zenoh_port, pkts, a.n, a.rate, a.session, tuple(a.kinds.split(",")))
+    elif a.mode == "tcphold":
+        out = tcp_hold(a.host, a.zenoh_port, a.n, a.renew, a.duration)
     else:
         out = tls_try(a.host, a.zenoh_port, a.ca, a.cert, a.key)
     out["replay_packets"], out["replay_frames"] = len(pkts), len(frames)

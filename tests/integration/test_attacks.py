@@ -8,6 +8,7 @@ namespaces works while a peer with a certificate from another CA cannot join."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -261,3 +262,55 @@ def test_zenoh_mutual_tls_between_namespaces(tmp_path, table, require):
     assert not marks["rogue"]["joined"], "a peer with a certificate from another CA joined the session"
     assert marks["genuine"]["joined"], "a peer with a genuine certificate could not join: the check tests nothing"
     _report("tls", ticks_per_ms=rate, rogue=marks["rogue"], genuine=marks["genuine"])
+
+
+@pytest.mark.parametrize("accept_timeout_ms", [None, 10_000], ids=["ours-2.5s", "zenoh-default-10s"])
+def test_tcp_listener_exhaustion_does_not_lock_out_a_restarted_master(tmp_path, table, require, accept_timeout_ms):
+    """Issue 8, item 4: 150 idle TCP connections to the slave's Zenoh TCP control listener, renewed every
+    7 s, while the master is killed and restarted. With Zenoh's 10 s accept timeout the pending slots
+    (100) stay full and the restarted master cannot connect; with transport.accept_timeout_ms = 2500 each
+    idle connection is dropped after 2.5 s, so slots free up within every renewal period."""
+    require("iptables", "ip")
+    marks: dict = {}
+    extra = []
+    if accept_timeout_ms is not None:
+        cfg = tmp_path / "slave.toml"
+        cfg.write_text(f"[transport]\naccept_timeout_ms = {accept_timeout_ms}\n")
+        extra = ["--config", str(cfg)]
+
+    def attack(ctx):
+        lab = ctx.lab
+        a, b, c = lab.a, lab.b, lab.c
+        c.run(["ip", "route", "add", a.addr.rsplit(".", 1)[0] + ".0/24", "via", b.addr_to("c")])
+        time.sleep(0.5)
+        p = c.popen(["env", f"PYTHONPATH={fl.REPO}", sys.executable, "-m", "tests.integration.attacker", "tcphold",
+                     b.addr, "--zenoh-port", "7447", "--n", "150", "--renew", "7", "--duration", "16"],
+                    stdout=subprocess.PIPE, text=True)
+        try:
+            time.sleep(1.5)  # the connections are open and pending
+            marks["kill_ns"] = time.monotonic_ns()
+            ctx.master.send_signal(signal.SIGKILL)
+            ctx.master.wait(timeout=5)
+            time.sleep(1.5)
+            ctx.restart("master")
+            marks["restart_ns"] = time.monotonic_ns()
+            out, _ = p.communicate(timeout=40)
+            marks["hold"] = json.loads(out.strip().splitlines()[-1])
+        finally:
+            if p.poll() is None:  # the test failed before the attacker ended: leave nothing behind
+                p.kill()
+                p.wait(timeout=5)
+
+    res = run_pair(tmp_path / "run", table, 20.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
+                   attacker=True, during=attack, extra_slave=extra)
+    assert res.t_up_ns is not None, res.stderr
+    hold = marks["hold"]
+    assert hold["opened"] >= 150, hold
+    s = read_log(res.slave_log)
+    ss = s.channels["/slave/state"]
+    back = [i for i in fl.resumes(ss) if int(ss["t_ns"][i]) > marks["restart_ns"]]
+    reconnect_s = (int(ss["t_ns"][back[0]]) - marks["restart_ns"]) / 1e9 if back else None
+    _report("tcp_exhaustion", accept_timeout_ms=accept_timeout_ms or 2500, hold=hold, reconnect_s=reconnect_s)
+    if accept_timeout_ms is None:
+        # the master's process start-up and Zenoh open take 0.9-4.4 s under load; the renewal period is 7 s
+        assert reconnect_s is not None and reconnect_s < 7.0, f"restarted master reconnected after {reconnect_s} s"
