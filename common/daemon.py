@@ -314,7 +314,8 @@ class Loop:
                         self.say.say(kind, security_line(kind, fields), level=6 if kind == "peer_epoch" else 4,
                                      t_ns=now, **fields)
                     elif kind == "safe":
-                        self.say.say("safe", f"safe state: no valid packet for {self.core.rx.timeout_ns / 1e6:g} ms"
+                        self.say.say("safe", "safe state: no valid packet younger than "
+                                     f"{self.core.rx.timeout_ns / 1e6:g} ms"
                                      if hasattr(self.core, "rx") and hasattr(self.core.rx, "timeout_ns")
                                      else "safe state: no valid packet", level=4, t_ns=now)
                         self.say.status(f"{self.role}: safe state (no valid packet)")
