@@ -290,3 +290,16 @@ def test_each_link_event_has_its_one_stderr_line():
         line = security_line(kind, fields)
         assert line and "\n" not in line and line != kind, (kind, line)
     assert "unauthenticated" in security_line("auth_fail", samples["auth_fail"])
+
+
+def test_after_a_stall_without_a_clock_estimate_only_answers_to_post_stall_packets_are_taken():
+    m, s = Link(7, KEY, "master"), Link(7, KEY, "slave", max_age_ns=100 * MS)
+    m.candidate_epoch = s.epoch
+    assert s.receive(m.encode(10 * MS, 1.0, 0.0, 0.0), 30 * MS) is not None  # accepted; no echo: no clock
+    assert not s.clock.valid
+    s.resync_after(3030 * MS)  # our loop was stopped 3 s
+    queued = m.encode(1000 * MS, 1.0, 0.0, 0.0)  # sent during the stall, no echo of ours after it
+    assert s.receive(queued, 3031 * MS) is None and s.counters["late"] == 1
+    m.receive(s.encode(3031 * MS, 0.0, 0.0, 0.0), 3051 * MS)  # the master hears our post-stall packet
+    answer = m.encode(3052 * MS, 1.0, 0.0, 0.0)
+    assert s.receive(answer, 3072 * MS) is not None and s.clock.valid

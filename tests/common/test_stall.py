@@ -81,3 +81,42 @@ def test_without_stall_the_pair_runs_live_and_ages_stay_at_the_path_delay():
         ages = (st[100:, 0] - st[100:, SEND_COL]) / 1e6
         assert ages.max() == pytest.approx(20.0)  # the held command is exactly one path delay old
     assert s.link.counters["late"] == 0 and m.link.counters["late"] == 0
+
+
+def test_both_sides_stalled_while_the_link_was_down_resume_when_it_returns():
+    """Found by the netns SIGSTOP test (1 run in 9): the slave stopped 3 s, Zenoh dropped the session for
+    6 s, the master stopped 3 s meanwhile. Each side then took only packets echoing one it sent after its
+    stall, but each still echoed the other's pre-stall packets: neither ever resumed. Both must resume
+    within a few round trips of the link's return, still taking nothing older than the timeout."""
+    sc = default_scenario()
+    m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator, timeout_ms=TIMEOUT_MS),
+                   Link(7, KEY, "master"), SigmaScheduler(None, SchedulerParams(fixed=2.0, rate=1e9)))
+    s = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall, timeout_ms=TIMEOUT_MS), Link(7, KEY, "slave"))
+    q = {"m": deque(), "s": deque()}
+    rows = {"m": [], "s": []}
+    stalled = {"s": range(1000, 4000), "m": range(5000, 8000)}
+    down = range(2000, 9000)  # nothing crosses the link (the Zenoh session is gone)
+    for k in range(12000):
+        now = k * MS
+        for name, core in (("m", m), ("s", s)):
+            if k in stalled[name]:
+                continue
+            while q[name] and q[name][0][0] <= k:
+                core.receive(q[name].popleft()[1], now)
+            out = core.tick(k, now)
+            rows[name].append(out.state)
+            if k not in down:
+                (q["s"] if name == "m" else q["m"]).append((k + 20, out.datagram))
+    for name in ("m", "s"):
+        st = np.array(rows[name], dtype=float)
+        t = st[:, 0]
+        live = (st[:, SAFE_COL].astype(int) & 1) == 0
+        back = live & (t >= 9000 * MS)
+        assert back.any(), f"{name} never resumed after the link returned"
+        assert (t[np.nonzero(back)[0][0]] - 9000 * MS) / 1e6 <= 100, "resumed too late"
+        ages = (t - st[:, SEND_COL]) / 1e6
+        # throughout: never older than the timeout beyond the 20 ms path (the watchdog's rule; the last live
+        # tick before a side goes safe holds a packet 100 + 20 ms old)
+        assert ages[live].max() - 20.0 <= TIMEOUT_MS
+        # after the return: what is acted on is fresh
+        assert ages[back].max() <= TIMEOUT_MS, ages[back].max()
