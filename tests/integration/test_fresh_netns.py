@@ -146,8 +146,14 @@ def test_sigstop_3s_of_either_side_no_stale_command_reaches_the_plant(tmp_path, 
             marks[f"{role}_cont"] = time.monotonic_ns()
             time.sleep(3.0)
 
+    # a 5 s Zenoh lease: the session outlives the 3 s stop, so the peer's packets really queue up in the
+    # stopped daemon (with the default 1 s lease Zenoh sometimes dropped the session, and once took 6 s to
+    # re-link after SIGCONT: nothing queued then, and nothing of ours to test)
+    lease = tmp_path / "lease.toml"
+    lease.write_text("[transport]\nlease_ms = 5000\n")
     res = run_pair(tmp_path / "run", table, 15.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
-                   during=stops, extra_master=["--sigma-fixed", str(fl.SIGMA_HI)])
+                   during=stops, extra_master=["--sigma-fixed", str(fl.SIGMA_HI), "--config", str(lease)],
+                   extra_slave=["--config", str(lease)])
     assert res.t_up_ns is not None, res.stderr
     assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
     out = {}
