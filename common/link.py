@@ -36,11 +36,12 @@ recent round trip: ``to_local(send_ns) + rtt_min / 2``, which is exact whatever 
 round trip. ``age = now - arrival`` is what a queue (ours, the network's, a stalled loop) added on top of
 the path's delay; with ``max_age_ns`` set, a packet older than that is refused (``late``). After a stall
 of our own loop (``resync_after(t)``), samples whose round trip spans the stall are kept out of the clock
-estimate (the estimate from before the stall stays valid: the clocks ran on), and if there is no estimate
-to date packets by, a packet is taken only if it echoes one we sent at or after ``t`` (the peer has heard
-us since, so it cannot have sat in a queue through the stall). That echo rule is not applied when the age
-can be judged: when both sides had stalled while the link was down, each waited for the other to echo a
-post-stall packet and neither ever resumed (netns SIGSTOP test, 1 run in 9).
+estimate (the estimate from before the stall stays valid: the clocks ran on), and a packet is taken only
+if it would have arrived at or after ``t`` over the fastest path, i.e. it was sent after we were back,
+however little it queued (a packet queued 86 ms through the stall used to pass the age gate). With no
+estimate to date it by, it must echo a packet we sent at or after ``t`` instead (the peer has heard us
+since). That echo rule once applied always: when both sides had stalled while the link was down, each
+waited for the other to echo a post-stall packet and neither ever resumed (netns SIGSTOP test, 1 run in 9).
 
 Events (``take_events``): ``peer_epoch`` (a new peer incarnation accepted), ``second_peer``,
 ``foreign_session``, ``auth_fail`` (datagrams that fail framing or the tag: a wrong key or a foreign
@@ -205,11 +206,16 @@ class Link:
         has_echo = bool(res.flags & FLAG_ECHO) and res.echo_seq < self.next_seq and res.echo_send_ns <= now_ns
         if has_echo and res.echo_send_ns >= self.echo_floor_ns:
             self.clock.update(res.echo_send_ns, res.send_ns, res.echo_dwell_ns, now_ns)
-        if self.echo_floor_ns and not self.clock.valid and not (has_echo and res.echo_send_ns >= self.echo_floor_ns):
-            # after a stall of ours with no clock estimate to date it by: it may have queued through the stall
-            self.counters.inc("late")
-            return None
-        age = now_ns - self.arrival_ns(res, now_ns) if self.clock.valid else None
+        arrival = self.arrival_ns(res, now_ns)
+        if self.echo_floor_ns:  # our loop stalled: resync to what the peer sent after we were back
+            if self.clock.valid:
+                fresh = arrival >= self.echo_floor_ns  # would have arrived after we resumed: sent after
+            else:  # nothing to date it by: only an answer to one of our post-stall packets will do
+                fresh = has_echo and res.echo_send_ns >= self.echo_floor_ns
+            if not fresh:
+                self.counters.inc("late")
+                return None
+        age = now_ns - arrival if self.clock.valid else None
         if age is not None and self.max_age_ns is not None and age > self.max_age_ns:
             self.counters.inc("late")
             return None

@@ -61,6 +61,9 @@ def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(st
     print(f"MEASURED stall_{stalled} oldest_command_after_resume_ms={oldest:.1f} "
           f"resume_after_ms={(t[np.nonzero(acted)[0][0]] - t[k_resume]) / 1e6:.1f}")
     assert oldest <= TIMEOUT_MS, f"acted on a command {oldest:.0f} ms old after the stall"
+    # resync: nothing sent while we were stopped is taken, however little it queued -- only what would
+    # have arrived after we were back: the oldest command is one path delay old (20 ms)
+    assert oldest <= 20.0 + 1.0, oldest
     # resumed within a couple of round trips (the peer must hear us again first)
     first_live = int(np.nonzero(acted)[0][0])
     assert (t[first_live] - t[k_resume]) / 1e6 <= 2 * 40 + 5
