@@ -96,7 +96,7 @@ class WaveReceiver:
             self.safe = True
             self._resync = True
             return RxSample(self.wave, 0.0, self.integral, self.used, 0.0, self.seq, self.send_ns, True, event,
-                            age, stall)
+                            age_ns=age, stall=stall)
         if self.safe:
             event = "resume" if self.seq >= 0 else None
             self.safe = False
@@ -106,4 +106,4 @@ class WaveReceiver:
             self._resync = False
         used, self.used, delta = balance_step(self.wave, self.integral, self.used, sigma, self.dt)
         return RxSample(self.wave, float(used), self.integral, float(self.used), float(delta), self.seq,
-                        self.send_ns, False, event, age)
+                        self.send_ns, False, event, age_ns=age)
