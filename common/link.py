@@ -23,9 +23,10 @@ round trip: the newer side echoes its candidate, the older side sees its own epo
 
 One peer at a time: a proven *different* epoch while the current peer is still live (a packet accepted
 less than ``hold_ns`` ago) is a second master or slave on the session; it is refused (``second_peer``),
-and reported. A side whose packets are answered with another incarnation's epoch reports it too
-(``foreign_session``). Liveliness plays no part here: peer presence and death come from authenticated
-traffic only (the watchdog, a proven new epoch, a BYE).
+reported, and retired: it is never accepted later (it must restart), so a recording of its packets
+cannot take the session over when ours falls silent. A side whose packets are answered with another
+incarnation's epoch reports it too (``foreign_session``). Liveliness plays no part here: peer presence
+and death come from authenticated traffic only (the watchdog, a proven new epoch, a BYE).
 
 Without a key (``insecure``) nothing can be proven (anyone can forge any field), so a new epoch is
 accepted at once; retired epochs and the one-peer rule still apply.
@@ -116,7 +117,8 @@ class Link:
         self.peer_epoch: int | None = None  # accepted peer incarnation
         self.candidate_epoch = 0  # newest authentic peer epoch seen while none is accepted (echoed)
         self._candidate_since: int | None = None
-        self._retired: OrderedDict[int, None] = OrderedDict()
+        self._retired: OrderedDict[int, None] = OrderedDict()  # our earlier peers' epochs
+        self._second: OrderedDict[int, None] = OrderedDict()  # epochs refused as a second peer
         self._retired_keep = retired_keep
         self.hold_ns = hold_ns
         self.peer_changed = False  # set when a new peer epoch was accepted; the owner clears it
@@ -181,6 +183,9 @@ class Link:
         if e in self._retired:
             self._refuse("old_epoch", now_ns)
             return None
+        if e in self._second:
+            self._refuse("second_peer", now_ns)  # refused once as a second peer: for good
+            return None
         if e != self.peer_epoch:
             proven = res.echo_epoch == self.epoch or not self.prove
             if not proven:
@@ -188,7 +193,10 @@ class Link:
                 return None
             if self.peer_epoch is not None and self.last_rx_ns is not None \
                     and now_ns - self.last_rx_ns <= self.hold_ns:
-                self._refuse("second_peer", now_ns)  # another incarnation while ours is live: refused
+                # another incarnation while ours is live: refused, and for good (retired): else a recording
+                # of its packets, which echo our epoch, could take the session over whenever ours falls silent
+                self._retire(e, self._second)
+                self._refuse("second_peer", now_ns)
                 return None
             self._switch(e, now_ns)
         elif self.prove and res.echo_epoch != self.epoch:
@@ -259,10 +267,11 @@ class Link:
         self._events.append(("peer_epoch", {"epoch": epoch_hex(e), "previous": epoch_hex(old),
                                             "ours": epoch_hex(self.epoch)}))
 
-    def _retire(self, e: int) -> None:
-        self._retired[e] = None
-        while len(self._retired) > self._retired_keep:
-            self._retired.popitem(last=False)
+    def _retire(self, e: int, into: OrderedDict | None = None) -> None:
+        into = self._retired if into is None else into
+        into[e] = None
+        while len(into) > self._retired_keep:
+            into.popitem(last=False)
 
     def retire_peer(self) -> None:
         """The peer's incarnation is over (it said BYE): refuse its epoch from now on; a restarted peer

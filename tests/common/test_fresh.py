@@ -154,7 +154,7 @@ def test_bye_retires_the_epoch_and_replayed_bye_cannot_stop_the_next_session():
     assert s.peer_epoch == m2.epoch
 
 
-def test_second_master_on_the_session_is_refused_and_reported_then_takes_over_when_the_first_dies():
+def test_second_master_on_the_session_is_refused_for_good_and_reported_a_restart_is_accepted():
     m1, s = Link(7, KEY, "master"), Link(7, KEY, "slave")
     net = Net(m1, s)
     t = net.run(10 * MS, 200)
@@ -176,17 +176,21 @@ def test_second_master_on_the_session_is_refused_and_reported_then_takes_over_wh
             net.m2s.send(now, m1.encode(now, 1.0, 0.0, 0.0))
         w.send(now, m2.encode(now, 2.0, 0.0, 0.0))
         net.s2m.send(now, s.encode(now, -1.0, 0.0, 0.0))
-    from_m2 = [p for p in got2 if p.epoch == m2.epoch]
-    assert from_m2 and all(p.send_ns >= t + 2500 * MS for p in from_m2), "m2 drove the slave while m1 was live"
-    assert s.counters["second_peer"] > 2000
-    assert s.peer_epoch == m2.epoch  # m1 silent > hold: m2 takes over
+    assert not [p for p in got2 if p.epoch == m2.epoch], "m2 drove the slave"
+    # refused once as a second peer, then as a retired epoch -- also after m1 died at 2.5 s: m2 never takes
+    # over (a recording of its packets, which echo the slave's epoch, could otherwise)
+    assert s.counters["second_peer"] > 2900 and s.counters["old_epoch"] == 0
+    assert s.peer_epoch == m1.epoch
     ev_s = dict(s.take_events(t + 10_000 * MS))
     assert ev_s["second_peer"]["total"] >= 1
-    # m2 saw the slave answer another master for > 2 s before that: it reports a foreign session
+    # m2 saw the slave answer another master for > 2 s: it reports a foreign session
     assert any(k == "foreign_session" for k, _ in m2.take_events(t + 10_000 * MS))
-    # m1's epoch is retired: if it came back it would be refused
-    assert s.receive(m1.encode(t + 3100 * MS, 0.0, 0.0, 0.0), t + 3101 * MS) is None
-    assert s.counters["old_epoch"] == 1
+    # a restarted m2 (new epoch) is accepted now that m1 is silent; m1's epoch is then retired
+    m3 = Link(7, KEY, "master")
+    m3.receive(s.encode(t + 3100 * MS, 0.0, 0.0, 0.0), t + 3120 * MS)
+    assert s.receive(m3.encode(t + 3121 * MS, 0.0, 0.0, 0.0), t + 3141 * MS) is not None
+    assert s.peer_epoch == m3.epoch
+    assert s.receive(m1.encode(t + 3150 * MS, 0.0, 0.0, 0.0), t + 3151 * MS) is None
 
 
 def test_wrong_key_traffic_is_reported_at_once_then_rate_limited():
