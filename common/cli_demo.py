@@ -4,8 +4,9 @@ As root it makes two network namespaces joined by a veth pair and injects the de
 (netem, or the NFQUEUE fallback); otherwise both daemons run on loopback with the delay emulated
 in-process at each receiver. Both daemons run the ``free`` motion task (common.tasks) and the master
 follows the shipped gain table's path tuned for it, so the delay step (20 -> 500 ms) visibly switches the
-gains (b 10 -> 4 N s/m ramped in log b, sigma 0 -> 1 1/s). It writes ``DIR/master.mcap`` and ``DIR/slave.mcap``, prints the log summaries, the
-gain switches and the eq. (6)-(7) metrics, and plots both logs.
+gains (b 10 -> 4 N s/m ramped in log b, sigma 0 -> 1 1/s). It writes ``DIR/master.mcap`` and
+``DIR/slave.mcap``, prints the log summaries, the gain switches and the eq. (6)-(7) metrics, and plots
+both logs.
 """
 
 from __future__ import annotations

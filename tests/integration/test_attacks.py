@@ -8,6 +8,7 @@ namespaces works while a peer with a certificate from another CA cannot join."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -91,8 +92,11 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     #    reaches our decoder, and the link is not disturbed
     c0, c1 = fl.counters_at(s, marks["raw0"]), fl.counters_at(s, marks["raw1"] + 150_000_000)
     refusals = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-                "bad_gain", "duplicate", "too_old", "stale")
-    raw_reached = {k: c1[k] - c0[k] for k in refusals if c1[k] != c0[k]}
+                "bad_gain", "duplicate", "too_old", "stale", "epoch", "old_epoch", "unproven", "second_peer", "late")
+    # ("late" is left out: it counts *genuine* packets the network or the loaded machine held longer than
+    # the watchdog timeout -- refused since issue 8, where they used to reach the plant -- not the attacker's)
+    raw_reached = {k: c1[k] - c0[k] for k in refusals if c1[k] != c0[k] and k != "late"}
+    late_during_raw = c1["late"] - c0["late"]
     assert raw_reached == {}, f"raw junk reached the decoder: {raw_reached}"
     sent_raw_zenoh = sum(v for k, v in raw["sent"].items() if k.startswith("zenoh/") and "error" not in k)
     sent_raw_echo = sum(v for k, v in raw["sent"].items() if k.startswith("echo/") and "error" not in k)
@@ -113,8 +117,22 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
         assert 0.8 * n_sent <= got[reason] <= n_sent, (reason, got[reason], n_sent, got)
     replay_refused = got["duplicate"] + got["too_old"] + got["stale"]
     assert 0.8 * replays <= replay_refused <= replays, (replay_refused, replays, got)
-    for reason in ("version", "reserved", "session", "direction", "non_finite"):
+    for reason in ("version", "reserved", "session", "direction", "non_finite", "epoch", "old_epoch", "second_peer"):
         assert got[reason] == 0, got
+    # visibility (issue 8): the wrong-key traffic produced an /events entry (rate-limited: one a second)
+    # and a stderr line, within 1 s of the first forged packet counted
+    nc = s.channels["/net/counters"]
+    tc = nc["t_ns"].astype(np.int64)
+    bad_rows = np.nonzero((nc["bad_tag"].astype(np.int64) > z0["bad_tag"]) & (tc >= marks["z0"]))[0]
+    assert bad_rows.size, "no bad_tag counted"
+    t_first_row = int(tc[bad_rows[0]])
+    auth = [e for e in s.events if e["kind"] == "auth_fail" and e["t_ns"] >= marks["z0"]]
+    assert auth, "no auth_fail event"
+    auth_delay_ms = (auth[0]["t_ns"] - t_first_row) / 1e6
+    assert auth_delay_ms <= 1000.0, f"auth_fail event {auth_delay_ms:.0f} ms after the first bad_tag row"
+    span_s = (marks["z1"] - marks["z0"]) / 1e9
+    assert len(auth) <= span_s + 3, f"{len(auth)} auth_fail events in {span_s:.1f} s: not rate-limited"
+    assert '"event": "auth_fail"' in res.stderr["slave"]  # the stderr line (JSON under common.pair)
 
     # 3. the slave did not move because of them: every packet it held came from the master, unchanged
     mseq = ms["seq"].astype(np.int64)
@@ -168,6 +186,8 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
             echo=echo, echo_answers_to_attacker=raw["echo_answers"], zenoh_sent=sent, zenoh_s=zen["elapsed_s"],
             slave_counted=got, ticks_per_ms_slave=rate_s, ticks_per_ms_master=rate_m, after_attack=(base_s, base_m),
             live=live_frac, echo_flood_rate=flood_rate, kernel_rcvbuf_drops=rcvbuf,
+            late_genuine_during_raw=late_during_raw, auth_fail_events=len(auth),
+            auth_fail_first_ms_vs_counter_row=auth_delay_ms,
             genuine_ticks=int(covered.sum()))
 
 
@@ -242,3 +262,55 @@ def test_zenoh_mutual_tls_between_namespaces(tmp_path, table, require):
     assert not marks["rogue"]["joined"], "a peer with a certificate from another CA joined the session"
     assert marks["genuine"]["joined"], "a peer with a genuine certificate could not join: the check tests nothing"
     _report("tls", ticks_per_ms=rate, rogue=marks["rogue"], genuine=marks["genuine"])
+
+
+@pytest.mark.parametrize("accept_timeout_ms", [None, 10_000], ids=["ours-2.5s", "zenoh-default-10s"])
+def test_tcp_listener_exhaustion_does_not_lock_out_a_restarted_master(tmp_path, table, require, accept_timeout_ms):
+    """Issue 8, item 4: 150 idle TCP connections to the slave's Zenoh TCP control listener, renewed every
+    7 s, while the master is killed and restarted. With Zenoh's 10 s accept timeout the pending slots
+    (100) stay full and the restarted master cannot connect; with transport.accept_timeout_ms = 2500 each
+    idle connection is dropped after 2.5 s, so slots free up within every renewal period."""
+    require("iptables", "ip")
+    marks: dict = {}
+    extra = []
+    if accept_timeout_ms is not None:
+        cfg = tmp_path / "slave.toml"
+        cfg.write_text(f"[transport]\naccept_timeout_ms = {accept_timeout_ms}\n")
+        extra = ["--config", str(cfg)]
+
+    def attack(ctx):
+        lab = ctx.lab
+        a, b, c = lab.a, lab.b, lab.c
+        c.run(["ip", "route", "add", a.addr.rsplit(".", 1)[0] + ".0/24", "via", b.addr_to("c")])
+        time.sleep(0.5)
+        p = c.popen(["env", f"PYTHONPATH={fl.REPO}", sys.executable, "-m", "tests.integration.attacker", "tcphold",
+                     b.addr, "--zenoh-port", "7447", "--n", "150", "--renew", "7", "--duration", "16"],
+                    stdout=subprocess.PIPE, text=True)
+        try:
+            time.sleep(1.5)  # the connections are open and pending
+            marks["kill_ns"] = time.monotonic_ns()
+            ctx.master.send_signal(signal.SIGKILL)
+            ctx.master.wait(timeout=5)
+            time.sleep(1.5)
+            ctx.restart("master")
+            marks["restart_ns"] = time.monotonic_ns()
+            out, _ = p.communicate(timeout=40)
+            marks["hold"] = json.loads(out.strip().splitlines()[-1])
+        finally:
+            if p.poll() is None:  # the test failed before the attacker ended: leave nothing behind
+                p.kill()
+                p.wait(timeout=5)
+
+    res = run_pair(tmp_path / "run", table, 20.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
+                   attacker=True, during=attack, extra_slave=extra)
+    assert res.t_up_ns is not None, res.stderr
+    hold = marks["hold"]
+    assert hold["opened"] >= 150, hold
+    s = read_log(res.slave_log)
+    ss = s.channels["/slave/state"]
+    back = [i for i in fl.resumes(ss) if int(ss["t_ns"][i]) > marks["restart_ns"]]
+    reconnect_s = (int(ss["t_ns"][back[0]]) - marks["restart_ns"]) / 1e9 if back else None
+    _report("tcp_exhaustion", accept_timeout_ms=accept_timeout_ms or 2500, hold=hold, reconnect_s=reconnect_s)
+    if accept_timeout_ms is None:
+        # the master's process start-up and Zenoh open take 0.9-4.4 s under load; the renewal period is 7 s
+        assert reconnect_s is not None and reconnect_s < 7.0, f"restarted master reconnected after {reconnect_s} s"
