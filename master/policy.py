@@ -13,8 +13,9 @@ the :class:`Gains` in force; time is always passed in.
 - **Bumpless switching**: b moves along a straight line in log b and reaches a new target in
   ``ramp_s`` + ``ramp_rtts`` x the forecast RTT per doubling (the wave channel needs about a round trip
   to settle after each change; measured: an abrupt 14 -> 4 switch gives 40-90 % force excursions). A new
-  target is taken only when it differs from the current one by more than ``retarget`` (relative), so
-  forecast noise does not chatter the gains. sigma moves at ``sigma_rate`` (1/s per s).
+  target is taken at once when it differs from the current one by more than ``retarget`` (relative), a
+  smaller difference only once it has persisted for ``retarget_hold_s``, so forecast noise does not
+  chatter the gains and the schedule still settles on the table's value. sigma moves at ``sigma_rate`` (1/s per s).
 - **Safety**: link down or the passivity observer tripped -> sigma 0 at once (held ``holdoff_s`` after
   a trip); b is held (changing it while the link is down would be unannounced to the peer).
 """
@@ -44,6 +45,7 @@ class PolicyParams:
     ramp_s: float = 0.5
     ramp_rtts: float = 2.5
     retarget: float = 0.1
+    retarget_hold_s: float = 1.0
     sigma_rate: float = 20.0
     max_age_s: float = 1.0
     holdoff_s: float = 2.0
@@ -53,7 +55,7 @@ class PolicyParams:
             raise ValueError(f"policy mode must be one of {', '.join(MODES)}, not {self.mode!r}")
         if not (self.b > 0 and math.isfinite(self.b)) or not (self.sigma >= 0 and math.isfinite(self.sigma)):
             raise ValueError("policy b must be > 0 N s/m and sigma >= 0 1/s")
-        for k in ("ramp_s", "ramp_rtts", "retarget", "sigma_rate", "max_age_s", "holdoff_s"):
+        for k in ("ramp_s", "ramp_rtts", "retarget", "retarget_hold_s", "sigma_rate", "max_age_s", "holdoff_s"):
             v = getattr(self, k)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"policy {k} must be finite and >= 0")
@@ -89,6 +91,7 @@ class GainPolicy:
         self._last_ns: int | None = None
         self._hold_until = -1
         self._ramp_rate = 0.0  # |d log b / dt| of the ramp in progress (1/s)
+        self._small_since: int | None = None  # since when a small (< retarget) b difference persists
         self.stale = False
 
     def is_fresh(self, now_ns: int, forecast_ns: int | None) -> bool:
@@ -120,8 +123,15 @@ class GainPolicy:
                observer_ok: bool = True) -> Gains:
         b_t, s_t, why = self._target(now_ns, forecast_oneway_s, forecast_ns, link_up, observer_ok)
         changed = None
-        if abs(math.log(b_t / self.b_target)) > math.log1p(self.p.retarget) or \
-                (b_t != self.b_target and why in ("link down",)):
+        diff = abs(math.log(b_t / self.b_target))
+        if diff < 1e-9 or diff > math.log1p(self.p.retarget):
+            self._small_since = None
+        elif self._small_since is None:
+            self._small_since = now_ns
+        settled = self._small_since is not None and now_ns - self._small_since >= self.p.retarget_hold_s * 1e9 \
+            and diff >= 1e-9
+        if diff > math.log1p(self.p.retarget) or settled:
+            self._small_since = None
             changed = f"b target {self.b_target:.3g} -> {b_t:.3g} N s/m: {why}"
             self.b_target = b_t
             rtt = 2 * forecast_oneway_s if math.isfinite(forecast_oneway_s) else 0.0

@@ -227,7 +227,8 @@ class GainTable:
         lo, hi = i - 1, i
         f = (math.log(max(delay_s, 1e-6)) - math.log(max(d[lo], 1e-6))) / \
             (math.log(max(d[hi], 1e-6)) - math.log(max(d[lo], 1e-6)))
-        b = math.exp(math.log(self.path[lo][0]) * (1 - f) + math.log(self.path[hi][0]) * f)
+        b0, b1 = self.path[lo][0], self.path[hi][0]
+        b = b0 if b0 == b1 else math.exp(math.log(b0) * (1 - f) + math.log(b1) * f)
         return b, min(self.path[lo][1], self.path[hi][1]), \
             f"table between {d[lo] * 1e3:.0f} and {d[hi] * 1e3:.0f} ms"
 
