@@ -3,7 +3,7 @@
 As root it makes two network namespaces joined by a veth pair and injects the delay on the link
 (netem, or the NFQUEUE fallback); otherwise both daemons run on loopback with the delay emulated
 in-process at each receiver. Both daemons run the ``free`` motion task (common.tasks) and the master
-follows the shipped gain table's path tuned for it, so the delay step (20 -> 500 ms) visibly switches the
+follows the shipped gain table's path tuned for it, so the delay step (20 -> 450 ms) visibly switches the
 gains (b 10 -> 4 N s/m ramped in log b, sigma 0 -> 1 1/s). It writes ``DIR/master.mcap`` and
 ``DIR/slave.mcap``, prints the log summaries, the gain switches and the eq. (6)-(7) metrics, and plots
 both logs.
@@ -30,9 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="netns (root: real link + injected delay) or local (loopback + emulated delay)")
     p.add_argument("--delay", type=duration_arg(unit="ms"), default=20.0,
                    help="one-way delay before the step, e.g. 20ms (default 20ms)")
-    p.add_argument("--step-to", type=duration_arg(unit="ms"), default=500.0,
-                   help="one-way delay after the step, e.g. 150ms (default 500ms: where the table's path for "
-                        "free motion moves both b and sigma)")
+    p.add_argument("--step-to", type=duration_arg(unit="ms"), default=450.0,
+                   help="one-way delay after the step, e.g. 150ms (default 450ms: where the table's path for "
+                        "free motion moves both b and sigma, with the RTT inside the 1 s probe timeout)")
     p.add_argument("--table", help="gain table JSON (default: the shipped one, master/table_default.json)")
     p.add_argument("--task", choices=("wall", "free", "cycle"), default="free",
                    help="the task both daemons simulate, and the table path the master follows (default free)")
@@ -109,11 +109,15 @@ def run(args: argparse.Namespace) -> int:
               ("b_target", "sigma_target", "reason")}} for e in dm.events if e.get("kind") == "gains"]
     used = {}
     for name, log, topic in (("master", dm, "/master/state"), ("slave", ds, "/slave/state")):
+        # of the packets that reached this side (accepted or refused), the share the plant used (held
+        # for at least one live tick); and of what the peer sent, the share that reached us
         rows = log.channels[topic]
-        live = rows["has_peer"] > 0
-        # of the packets the peer sent while the link was live, the share this side held for >= 1 tick
-        seqs = rows["peer_seq"][live].astype(np.int64)
-        used[name] = float(np.unique(seqs).size / (seqs.max() - seqs.min() + 1)) if live.any() else 0.0
+        held = np.unique(rows["peer_seq"][rows["has_peer"] > 0]).size
+        me = sm if name == "master" else ss
+        other = ss if name == "master" else sm
+        received = me["net"]["rx_ok"] + sum(me["drops"].values())
+        used[name] = {"used_of_received": held / max(received, 1),
+                      "received_of_sent": received / max(other["net"]["tx"], 1)}
     summary = {"mode": res.mode, "out": str(out), "master": sm, "slave": ss, "metrics": mt, "injector": res.injector,
                "task": args.task, "gain_switches": gains,
                "b_range": [float(st["b"].min()), float(st["b"].max())],
@@ -132,7 +136,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"gains: b {summary['b_range'][0]:.3g}..{summary['b_range'][1]:.3g} N s/m, sigma "
               f"{summary['sigma_range'][0]:g}..{summary['sigma_range'][1]:g} 1/s, {len(gains)} switches"
               + "".join(f"\n  t = {g['t_s']:.2f} s: {g['reason']}" for g in gains[:6]))
-        print("packets used (share of the peer's packets held for at least one tick): "
-              + ", ".join(f"{k} {v:.1%}" for k, v in used.items()))
+        print("packets used by the plant, of those received: "
+              + ", ".join(f"{k} {v['used_of_received']:.1%}" for k, v in used.items())
+              + "; received, of those the peer sent: "
+              + ", ".join(f"{k} {v['received_of_sent']:.1%}" for k, v in used.items()))
         print(f"logs, plots and summary.json in {out}/")
     return 0
