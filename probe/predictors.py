@@ -508,7 +508,10 @@ class JumpARSpec:
 
     order: int = 8
     window: int = 256
-    refit_every: int = 1
+    # refit every 4th sample: 18.4 vs 28.8 us per update for 78 vs 79 of 90 volatile synthetic paths
+    # beating last-value and SRTT (mean MAE/last 0.972 vs 0.971), steady and shared traces unchanged
+    # (43/48), coverage95 in [0.93, 0.97] on all (measured 2026-12-17, docs/predictor.md)
+    refit_every: int = 4
     winsor: float = 3.0
     diff_halflife: float = 32.0
     jump: float = 5.0
