@@ -46,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--pc", action="store_true", default=None, help="sweep with the passivity controller on")
     g.add_argument("--margin", type=nonneg(), help="leave the table-wide best setting only for a gain above "
                    "this fraction (default 0.03)")
+    g.add_argument("--steps", type=nonneg(), help="also run each cell with the delay stepping between d/(1+F) "
+                   "and d(1+F) every 2 s (default 0: off)")
     g.add_argument("--workers", type=nonneg(int, positive=True), default=None, help="processes (default: CPU count)")
     p.add_argument("--out", metavar="JSON", default="table.json", help="where to write the table (default table.json)")
     p.add_argument("--plot", metavar="PNG", help="draw Fig. 5 (b and sigma over the delay)")
@@ -58,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         check_output(args.plot, "--plot")
     kw = {}
-    for name in ("jitter", "seeds", "loss", "duration", "pc", "margin"):
+    for name in ("jitter", "seeds", "loss", "duration", "pc", "margin", "steps"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     if args.delays is not None:

@@ -66,7 +66,8 @@ class TableSpec:
     Bernoulli ``loss``, ``seeds`` realisations per cell of ``duration`` s; ``pc``: passivity controller
     on (as in the daemons); ``b_ref``: plain wave variables' b (the normalisation); ``smooth``: the
     path minimises the cost averaged over +-``smooth`` neighbouring delays (robust to forecast error);
-    ``margin``: it leaves the table-wide best setting only for a gain above this fraction."""
+    ``margin``: it leaves the table-wide best setting only for a gain above this fraction; ``steps``: also
+    run each cell with the delay stepping by this factor every 2 s (0: off, the shipped table)."""
 
     delays_s: tuple[float, ...] = field(default_factory=default_delays)
     bs: tuple[float, ...] = field(default_factory=default_bs)
@@ -74,6 +75,7 @@ class TableSpec:
     tasks: tuple[str, ...] = TASK_NAMES
     jitter: float = 0.1
     tau: float = 0.5
+    steps: float = 0.0
     loss: float = 0.0
     seeds: int = 1
     duration: float = 8.0
@@ -93,6 +95,8 @@ class TableSpec:
             raise ValueError("bs must be > 0 N s/m")
         for t in self.tasks:
             task(t)
+        if not (self.steps >= 0 and math.isfinite(self.steps)):
+            raise ValueError("steps must be a finite factor >= 0")
         if self.seeds < 1 or not self.duration > 0:
             raise ValueError("seeds must be >= 1 and duration > 0 s")
         if not self.b_ref > 0:
@@ -101,6 +105,22 @@ class TableSpec:
     def channel(self, d: float) -> ChannelSpec:
         return ChannelSpec(DelayModel("normal", mean=d, std=self.jitter * d, tau=self.tau), loss=self.loss)
 
+    def channels(self, d: float) -> list[ChannelSpec]:
+        """The cell's realisations: the steady channel, plus (``steps`` > 0) one whose delay steps between
+        d/(1 + steps) and d (1 + steps) every 2 s, so the table prices delay jumps too (docs/experiment.md:
+        it raises the bound a perfect forecast reaches, and the real forecast does not reach it)."""
+        out = [self.channel(d)]
+        if self.steps > 0:
+            lo, hi = d / (1 + self.steps), d * (1 + self.steps)
+            lv = tuple((t, lo if i % 2 == 0 else hi) for i, t in enumerate(np.arange(0.0, self.duration, 2.0)))
+            out.append(ChannelSpec(DelayModel("steps", mean=d, std=self.jitter * d, tau=self.tau, levels=lv),
+                                   loss=self.loss))
+        return out
+
+    @property
+    def realisations(self) -> int:
+        return self.seeds * (2 if self.steps > 0 else 1)
+
     def scenarios(self) -> tuple[list[Scenario], list[Scenario]]:
         """(grid scenarios in [T][D][B][S][seed] order, plain references in [T][D][seed] order)."""
         grid, plain = [], []
@@ -108,15 +128,17 @@ class TableSpec:
             tk = task(tn)
             base = replace(self.base, operator=tk.operator, wall=tk.wall, duration=self.duration)
             for d in self.delays_s:
-                ch = self.channel(d)
-                for k in range(self.seeds):
-                    plain.append(replace(base, m2s=ch, s2m=None, b=self.b_ref, sigma=0.0, pc=False,
-                                         seed=self.base.seed + k))
+                chs = self.channels(d)
+                for ch in chs:
+                    for k in range(self.seeds):
+                        plain.append(replace(base, m2s=ch, s2m=None, b=self.b_ref, sigma=0.0, pc=False,
+                                             seed=self.base.seed + k))
                 for b in self.bs:
                     for s in self.sigmas:
-                        for k in range(self.seeds):
-                            grid.append(replace(base, m2s=ch, s2m=None, b=b, sigma=s, pc=self.pc,
-                                                seed=self.base.seed + k))
+                        for ch in chs:
+                            for k in range(self.seeds):
+                                grid.append(replace(base, m2s=ch, s2m=None, b=b, sigma=s, pc=self.pc,
+                                                    seed=self.base.seed + k))
         return grid, plain
 
 
@@ -374,7 +396,7 @@ def build_table(spec: TableSpec, workers: int = 1, progress=None) -> GainTable:
     table."""
     grid, plain = spec.scenarios()
     res = simulate_many(grid + plain, workers=workers, progress=progress)
-    T, D, B, S, K = len(spec.tasks), len(spec.delays_s), len(spec.bs), len(spec.sigmas), spec.seeds
+    T, D, B, S, K = len(spec.tasks), len(spec.delays_s), len(spec.bs), len(spec.sigmas), spec.realisations
     ng = len(grid)
 
     def cell(k):
@@ -403,7 +425,8 @@ def build_table(spec: TableSpec, workers: int = 1, progress=None) -> GainTable:
         worst = cost.max(axis=0)
     fb_b, fb_s = np.unravel_index(int(np.argmin(worst)), worst.shape)
     scen = {"base": scenario_dict(spec.base), "delay_model": "normal (FIFO, correlated)",
-            "jitter_fraction": spec.jitter, "tau_s": spec.tau, "loss": spec.loss, "seeds": spec.seeds,
+            "jitter_fraction": spec.jitter, "tau_s": spec.tau, "step_variant": spec.steps,
+            "loss": spec.loss, "seeds": spec.seeds,
             "duration_s": spec.duration,
             "unstable_plain": int((~res.stable[ng:] & (res.metrics["conclusive"][ng:] > 0)).sum()),
             "inconclusive_cells": int((~conclusive).sum())}

@@ -37,6 +37,18 @@ def test_table_holds_every_cell_and_the_declared_objective(small_table):
     assert len(t.path) == 2 and set(t.task_paths) == {"wall", "free", "cycle"}
 
 
+def test_the_step_variant_adds_a_jumping_realisation_per_cell():
+    spec = TableSpec(delays_s=(0.1,), bs=(10.0,), sigmas=(0.0,), tasks=("free",), duration=4.0, steps=1.0)
+    grid, plain = spec.scenarios()
+    assert len(grid) == 2 and len(plain) == 2 and spec.realisations == 2
+    m = grid[1].m2s.delay
+    assert m.kind == "steps" and [lv[1] for lv in m.levels] == [0.05, 0.2]
+    t = build_table(spec, workers=1)
+    assert t.scenario["step_variant"] == 1.0 and t.metrics["pos_rms"].shape == (1, 1, 1, 1)
+    with pytest.raises(ValueError, match="steps"):
+        TableSpec(steps=-1.0)
+
+
 def test_path_rule_margin_and_smoothing():
     cost = np.ones((3, 2, 2))
     cost[:, 1, 0] = 0.9  # b index 1, sigma 0: best everywhere
