@@ -53,6 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path)
     p.add_argument("slave", type=Path, nargs="?", help="the slave's log of the same run (optional)")
     p.add_argument("--out", type=Path, required=True, metavar="PNG")
+    p = sub.add_parser("recover", help="write a valid, indexed copy of a log cut off by a crash (SIGKILL, power "
+                       "loss): every intact record, readable by the standard mcap readers and Foxglove")
+    p.add_argument("file", type=Path)
+    p.add_argument("--out", type=Path, help="where to write it (default FILE.recovered.mcap; never overwritten)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
     p = sub.add_parser("metrics", help="force/velocity errors (eqs. 6-7), clock offset and one-way delays "
                        "from a master and a slave log")
     p.add_argument("master", type=Path)
@@ -86,6 +91,18 @@ def run(args: argparse.Namespace) -> int:
         else:
             plot(d, args.out)
         print(f"wrote {args.out}")
+        return 0
+    if args.log_cmd == "recover":
+        from common.mcaplog import recover
+
+        out = args.out or args.file.with_name(args.file.stem + ".recovered.mcap")
+        r = recover(args.file, out)
+        if args.json:
+            print(json.dumps(r, indent=1))
+        else:
+            print(f"{r['out']}: {r['messages']} messages on {r['channels']} channels, {r['attachments']} "
+                  f"attachments, {r['metadata']} metadata records"
+                  + (f"; the source ended in a broken record ({r['stopped_at']})" if r["stopped_at"] else ""))
         return 0
     if args.log_cmd == "metrics":
         m = metrics(read_log(args.master), read_log(args.slave))
@@ -248,8 +265,8 @@ def format_summary(s: dict) -> str:
     lines.append(row("Compression", f"{comp} ({s['chunks']} chunks, {_size(s['uncompressed_bytes'])} "
                                     f"uncompressed -> {_size(s['compressed_bytes'])})"))
     if s["truncated"]:
-        lines.append(row("TRUNCATED", f"read up to the break ({s['error']}); `teleop log recover` or "
-                                      "mcaplog.recover() writes a finished copy"))
+        lines.append(row("TRUNCATED", f"read up to the break ({s['error']}); `teleop log recover FILE` writes "
+                                      "a finished copy the standard readers open"))
     lines.append("Topic information:")
     w = max((len(t) for t in s["channels"]), default=10)
     for topic, c in s["channels"].items():

@@ -125,6 +125,7 @@ class McapLog:
         if compression not in comp:
             raise ValueError(f"compression must be one of {sorted(comp)}")
         self.path = Path(path)
+        self.kept = keep_existing(self.path)  # never overwrite a log: the old one moves to NAME.N.mcap
         self._fh = open(self.path, "wb")  # noqa: SIM115 -- owned until close()
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp[compression])
         self._w.start(profile=profile, library=library)
@@ -345,6 +346,83 @@ def iter_records(path: str | Path):
             yield ("error", f"{type(e).__name__}: {e}")
 
 
+def keep_existing(path: Path) -> Path | None:
+    """If ``path`` exists, rename it to the first free ``STEM.N.SUFFIX`` (N = 1, 2, ...) and return that
+    name, so a restarted daemon writing to the same configured path never overwrites the last run's log."""
+    if not path.exists() or path.is_dir():
+        return None
+    n = 1
+    while True:
+        cand = path.with_name(f"{path.stem}.{n}{path.suffix}")
+        if not cand.exists():
+            path.rename(cand)
+            return cand
+        n += 1
+
+
+def recover(src: str | Path, out: str | Path) -> dict:
+    """Copy every intact record of ``src`` (e.g. a file cut off by SIGKILL: no summary, no footer, maybe a
+    half-written last chunk) into a valid, indexed MCAP file ``out`` that the standard readers open
+    (``mcap.reader.make_reader``, Foxglove). Never overwrites: ``out`` must not exist. Returns counts and
+    the last message's log_time. Raises ``common.cli.UserError`` for a missing or non-MCAP ``src``."""
+    from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+    from mcap.writer import CompressionType, Writer
+
+    from common.cli import UserError
+
+    src, out = Path(src), Path(out)
+    if not src.is_file():
+        raise UserError(f"no such log file: {src}")
+    with open(src, "rb") as fh:
+        if fh.read(8) != b"\x89MCAP0\r\n":
+            raise UserError(f"{src}: not an MCAP file")
+    if out.exists():
+        raise UserError(f"{out} exists: recover never overwrites (choose another --out)")
+    counts = {"schemas": 0, "channels": 0, "messages": 0, "metadata": 0, "attachments": 0}
+    error = None
+    last_log_time = None
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, int] = {}
+    tmp = out.with_name(out.name + ".part")
+    with open(tmp, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        started = False
+        for rec in iter_records(src):
+            if isinstance(rec, tuple):
+                error = rec[1]
+                break
+            if isinstance(rec, Header):
+                w.start(profile=rec.profile, library=rec.library or "waveteleop recover")
+                started = True
+                continue
+            if not started:
+                w.start(profile="", library="waveteleop recover")
+                started = True
+            if isinstance(rec, Schema) and rec.id not in schema_ids:
+                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                counts["schemas"] += 1
+            elif isinstance(rec, Channel) and rec.id not in channel_ids:
+                channel_ids[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                         schema_ids.get(rec.schema_id, 0), dict(rec.metadata))
+                counts["channels"] += 1
+            elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                counts["messages"] += 1
+                last_log_time = rec.log_time if last_log_time is None else max(last_log_time, rec.log_time)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+                counts["metadata"] += 1
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+                counts["attachments"] += 1
+        if not started:
+            w.start(profile="", library="waveteleop recover")
+        w.finish()
+    tmp.replace(out)
+    return {"source": str(src), "out": str(out), **counts, "last_log_time_ns": last_log_time,
+            "stopped_at": error}
+
+
 def read_log(path: str | Path) -> LogData:
     """Read every message of an MCAP file we wrote (or any CDR/ros2msg + JSON file), tolerating truncation.
 
@@ -434,40 +512,3 @@ def read_log(path: str | Path) -> LogData:
     if truncated and error is None:
         error = "file ends before the MCAP footer (writer did not finish)"
     return LogData(p, out, events, names, truncated, error, meta, ltimes, other, attachments, encs, texts, header)
-
-
-def recover(src: str | Path, dst: str | Path) -> tuple[int, str | None]:
-    """Copy every readable schema/channel/message of a (possibly truncated) MCAP into a finished file.
-
-    Returns (messages copied, error that ended the source or None).
-    """
-    from mcap.records import Attachment, Message, Metadata, Schema
-    from mcap.records import Channel as RChannel
-    from mcap.writer import CompressionType, Writer
-
-    n, err = 0, None
-    smap: dict[int, int] = {}
-    cmap: dict[int, int] = {}
-    with open(dst, "wb") as fo:
-        w = Writer(fo, compression=CompressionType.ZSTD)
-        w.start(library="waveteleop-recover")
-        for rec in iter_records(src):
-            if isinstance(rec, tuple):
-                err = rec[1]
-                break
-            if isinstance(rec, Schema) and rec.id not in smap:
-                smap[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-            elif isinstance(rec, RChannel) and rec.id not in cmap:
-                cmap[rec.id] = w.register_channel(rec.topic, rec.message_encoding, smap.get(rec.schema_id, 0),
-                                                  dict(rec.metadata))
-            elif isinstance(rec, Message) and rec.channel_id in cmap:
-                w.add_message(cmap[rec.channel_id], log_time=rec.log_time, data=rec.data,
-                              publish_time=rec.publish_time, sequence=rec.sequence)
-                n += 1
-            elif isinstance(rec, Metadata):
-                w.add_metadata(rec.name, dict(rec.metadata))
-            elif isinstance(rec, Attachment):
-                w.add_attachment(create_time=rec.create_time, log_time=rec.log_time, name=rec.name,
-                                 media_type=rec.media_type, data=rec.data)
-        w.finish()
-    return n, err

@@ -181,7 +181,8 @@ def test_sigkilled_writer_leaves_a_readable_file(tmp_path):
     assert safe > 100 and len(got) >= safe
     assert np.all(np.diff(got["seq"].astype(np.int64)) == 1) and got["seq"][0] == 1  # nothing lost in between
     assert d.events and d.events[0]["kind"] == "start"
-    n, err = recover(p, tmp_path / "fixed.mcap")
+    r = recover(p, tmp_path / "fixed.mcap")
+    n, err = r["messages"], r["stopped_at"]
     assert err is not None and n == len(got) + len(d.events)
     fixed = read_log(tmp_path / "fixed.mcap")
     assert not fixed.truncated and len(fixed["/slave/state"]) == len(got)
