@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from app.pair import run_pair
 from bench.bench_loop import bare_spin
 from common.mcaplog import read_log
-from common.pair import run_pair
 
 DURATION = float(os.environ.get("BENCH_DAEMON_S", "10"))
 

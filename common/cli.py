@@ -25,7 +25,7 @@ import sys
 # name -> (module, one-line help). Modules that do not exist yet are simply not listed.
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("master.cli_sim", "run one simulated teleoperation scenario"),
-    "table": ("master.cli_table", "sweep delay x sigma and write the sigma lookup table (Fig. 5)"),
+    "table": ("master.cli_table", "sweep delay x b x sigma over the task suite and write the gain table (Fig. 5)"),
     "sweep-b": ("master.cli_sweep_b", "sweep the wave impedance b against force/velocity error (Fig. 4)"),
     "predict": ("probe.cli_predict", "evaluate delay predictors causally on RTT traces (Figs. 2, 3)"),
     "synth": ("probe.cli_synth", "write a synthetic volatile RTT trace (cellular, handover, satellite, steady)"),
@@ -36,8 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "slave": ("slave.daemon", "run the slave (robot side) daemon"),
     "log": ("common.cli_log", "inspect MCAP logs: info, export, plot, metrics"),
     "certs": ("common.cli_certs", "make a CA and per-host TLS certificates (v3, subjectAltName) for mutual TLS"),
-    "demo": ("common.cli_demo", "run master + slave locally with a changing delay"),
-    "experiment": ("master.cli_experiment", "compare sigma policies on real delay traces"),
+    "demo": ("app.demo", "run master + slave locally with a changing delay"),
+    "experiment": ("app.experiment", "compare gain schedules with plain, best fixed and oracle on delay traces"),
 }
 
 

@@ -171,7 +171,7 @@ def _realtime_thread(thread, priority: int) -> str:
 class Reporter:
     """What a daemon tells its supervisor on stderr: one human-readable line per happening (journald shows
     them; under systemd with the syslog priority prefix ``<N>``), or with ``--json`` one JSON object per line
-    (``{"event": "link_up", ...}``, and the final ``{"role": ...}`` summary) for programs such as common.pair.
+    (``{"event": "link_up", ...}``, and the final ``{"role": ...}`` summary) for programs such as app.pair.
     Also the sd_notify(3) readiness and status (``Type=notify`` units)."""
 
     def __init__(self, role: str, as_json: bool = False):
@@ -303,7 +303,7 @@ class Loop:
                 for kind, fields in out.events:
                     log.event(now, kind, **fields)
                     if kind == "resume" and not self.announced:
-                        # one line for supervisors (and common.pair, with --json) that teleoperation is up
+                        # one line for supervisors (and app.pair, with --json) that teleoperation is up
                         self.say.say("link_up", "link up: teleoperating", t_ns=now)
                         self.say.status(f"{self.role}: teleoperating")
                         self.announced = True

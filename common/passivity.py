@@ -36,7 +36,7 @@ def passivity_step(wave_used, energy_rx, energy_used, dt, pc=False):
     Returns ``(wave_out, energy_used_new, balance)`` with ``balance = energy_rx - energy_used_new`` (J).
     """
     want = energy_used + 0.5 * wave_used * wave_used * dt
-    if np.any(pc):
+    if pc is not False and np.any(pc):  # the scalar live loop with pc off skips the numpy call
         avail = np.maximum(energy_rx - energy_used + SLACK_J, 0.0)
         # largest |w| with w^2 dt / 2 <= avail, same sign as the wanted wave
         cap = np.sqrt(2.0 * avail / dt)

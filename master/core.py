@@ -122,8 +122,8 @@ class MasterCore(PeerPort):
             op = self.p.operator
             t = (k - self.k0) * self.dt
             if op.is_track:
-                r, rd = op.reference(t)
-                F_h = float(hand_force(float(r), float(rd), self.x, self.xdot, op.kh, op.bh))
+                r, rd = op.reference(float(t))
+                F_h = float(hand_force(r, rd, self.x, self.xdot, op.kh, op.bh))
             else:
                 F_h = float(op.force(t))
         # safe state: the incoming wave is treated as zero, so the port is a damper b: no force from the

@@ -10,8 +10,8 @@ import time
 
 import pytest
 
+from app.pair import teleop_cmd
 from common.cli import main
-from common.pair import teleop_cmd
 
 
 def _killed_slave_log(tmp_path) -> tuple:

@@ -16,8 +16,8 @@ import time
 import numpy as np
 import pytest
 
+from app.pair import run_pair
 from common.mcaplog import read_log
-from common.pair import run_pair
 from tests.integration import faultlib as fl
 
 pytestmark = [pytest.mark.root, pytest.mark.slow]
@@ -132,7 +132,7 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     assert auth_delay_ms <= 1000.0, f"auth_fail event {auth_delay_ms:.0f} ms after the first bad_tag row"
     span_s = (marks["z1"] - marks["z0"]) / 1e9
     assert len(auth) <= span_s + 3, f"{len(auth)} auth_fail events in {span_s:.1f} s: not rate-limited"
-    assert '"event": "auth_fail"' in res.stderr["slave"]  # the stderr line (JSON under common.pair)
+    assert '"event": "auth_fail"' in res.stderr["slave"]  # the stderr line (JSON under app.pair)
 
     # 3. the slave did not move because of them: every packet it held came from the master, unchanged
     mseq = ms["seq"].astype(np.int64)

@@ -1,6 +1,6 @@
 """Ecosystem conformance: real daemon logs decode, message by message, with the standard readers.
 
-The daemons run for real (``common.pair``, local mode: no root needed), the master probing the slave's UDP
+The daemons run for real (``app.pair``, local mode: no root needed), the master probing the slave's UDP
 echo responder so every schema of ``common.logschema`` is written. Then every message of every channel is
 decoded with ``mcap_ros2``'s decoder (what Foxglove's ROS 2 support is built on) and with ``json`` for
 /events, and compared value by value with our own reader. Also: log_time is the wall clock, the monotonic
@@ -19,9 +19,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from app.pair import run_pair
 from common import logschema
 from common.mcaplog import read_log
-from common.pair import run_pair
 
 pytestmark = pytest.mark.slow
 

@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
+from app.pair import run_pair
 from common.mcaplog import read_log
-from common.pair import run_pair
 from probe.netem import NetemSpec, Partition
 from tests.integration import faultlib as fl
 

@@ -15,8 +15,8 @@ import time
 import numpy as np
 import pytest
 
+from app.pair import run_pair
 from common.mcaplog import read_log
-from common.pair import run_pair
 from tests.integration import faultlib as fl
 from tests.integration.test_attacks import _attacker
 

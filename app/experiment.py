@@ -204,7 +204,7 @@ def master_args(cond: str, best: dict, task: str) -> list[str]:
 def run_online(args, table: GainTable, replays, off: dict, out: Path) -> dict:
     """One daemon-pair run per trace and condition (the task of --task, or the wall task for all);
     metrics from the MCAP logs with the same definitions (common.metrics)."""
-    from common.pair import netns_possible, run_pair
+    from app.pair import netns_possible, run_pair
 
     ok, why = netns_possible()
     mode = args.mode

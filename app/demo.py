@@ -57,7 +57,7 @@ def injector_possible() -> tuple[bool, str]:
 
 def choose_mode(requested: str) -> tuple[str, str]:
     """(mode, why local) for --mode auto|netns|local."""
-    from common.pair import netns_possible
+    from app.pair import netns_possible
 
     if requested == "local":
         return "local", "asked for"
@@ -74,9 +74,9 @@ def choose_mode(requested: str) -> tuple[str, str]:
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    from app.pair import run_pair
     from common.cli_log import format_metrics, format_summary, metrics, plot, summarize
     from common.mcaplog import read_log
-    from common.pair import run_pair
 
     out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
