@@ -52,10 +52,8 @@ def netns_possible() -> tuple[bool, str]:
 
 
 def teleop_cmd() -> list[str]:
-    # Not ``-m common.cli``: run as __main__, that module's UserError is a different class from the
-    # ``common.cli.UserError`` the daemons raise, so a refused config escaped as a traceback (exit 1)
-    # instead of the clean message and exit 2.
-    return [sys.executable, "-c", "import sys; sys.argv[0] = 'teleop'; from common.cli import console; console()"]
+    # ``-c`` rather than ``-m app.cli`` so that argparse's program name (argv[0]) reads ``teleop``
+    return [sys.executable, "-c", "import sys; sys.argv[0] = 'teleop'; from app.cli import console; console()"]
 
 
 def write_key(path: Path) -> Path:

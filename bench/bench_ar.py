@@ -29,7 +29,7 @@ def _series() -> tuple[np.ndarray, str]:
     for base in (root / ".." / "shared", root / ".." / ".." / "shared"):
         f = base / "data" / "rtt" / "ripe-atlas" / "ripe-11119.csv"
         if f.is_file():
-            from common.trace import load_trace
+            from common.wire.trace import load_trace
 
             x = load_trace(f).rtt_ms
             x = x[np.isfinite(x)]

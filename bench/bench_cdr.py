@@ -15,8 +15,8 @@ import time
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
-from common import logschema
-from common.mcaplog import CDR_HEADER, cdr_layout
+from common.io import logschema
+from common.io.mcaplog import CDR_HEADER, cdr_layout
 
 N = 20_000
 ROUNDS = 5

@@ -16,7 +16,7 @@ import numpy as np
 
 from app.pair import run_pair
 from bench.bench_loop import bare_spin
-from common.mcaplog import read_log
+from common.io.mcaplog import read_log
 
 DURATION = float(os.environ.get("BENCH_DAEMON_S", "10"))
 

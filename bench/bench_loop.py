@@ -57,13 +57,13 @@ def bare_spin() -> dict:
 
 
 def ticker(with_log: bool = False) -> dict:
-    from common.rtloop import Ticker
+    from common.io.rtloop import Ticker
 
     log = chs = None
     tmp = None
     if with_log:
-        from common import logschema
-        from common.mcaplog import McapLog
+        from common.io import logschema
+        from common.io.mcaplog import McapLog
 
         tmp = tempfile.TemporaryDirectory()
         log = McapLog(os.path.join(tmp.name, "b.mcap"))

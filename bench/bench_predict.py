@@ -24,7 +24,7 @@ def _traces() -> list[tuple[str, np.ndarray]]:
     for base in (root / ".." / "shared", root / ".." / ".." / "shared"):
         f = base / "data" / "rtt" / "5g-mmwave" / "mmWave_delay__ping-cloud-cmWave.txt"
         if f.is_file():
-            from common.trace import load_trace
+            from common.wire.trace import load_trace
 
             out.append(("5G cloud-cmWave", load_trace(f).rtt_ms))
             break

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import time
 
-from common.sim import simulate_batch, simulate_many
+from common.science.sim import simulate_batch, simulate_many
 from master.table import TableSpec, build_table
 
 

@@ -29,7 +29,7 @@ def _free_port(kind: int) -> int:
 
 
 def _receiver(kind: str, ep: str, total: int, ready, done, out) -> None:
-    from common.link import Link
+    from common.proto.link import Link
 
     link = Link(1, KEY, "slave")
     lat = np.zeros(total, np.int64)
@@ -53,7 +53,7 @@ def _receiver(kind: str, ep: str, total: int, ready, done, out) -> None:
 
         close = s.close
     else:
-        from common.transport import TransportConfig, ZenohTransport
+        from common.io.transport import TransportConfig, ZenohTransport
 
         t = ZenohTransport(TransportConfig(session="bench", listen=(ep,)), "slave")
         poll, close = t.poll, t.close
@@ -74,7 +74,7 @@ def _receiver(kind: str, ep: str, total: int, ready, done, out) -> None:
 
 
 def _sender(kind: str, ep: str, total: int, rt_queue: int = 16) -> None:
-    from common.link import Link
+    from common.proto.link import Link
 
     link = Link(1, KEY, "master")
     clock = time.monotonic_ns
@@ -85,7 +85,7 @@ def _sender(kind: str, ep: str, total: int, rt_queue: int = 16) -> None:
         send, close = s.send, s.close
         time.sleep(0.2)
     else:
-        from common.transport import TransportConfig, ZenohTransport
+        from common.io.transport import TransportConfig, ZenohTransport
 
         t = ZenohTransport(TransportConfig(session="bench", connect=(ep,), rt_queue=rt_queue), "master")
         t0 = time.monotonic()

@@ -13,12 +13,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common import logschema
-from common.channel import ChannelSpec, DelayLine, DelayModel
-from common.cli import UserError
-from common.clocksync import ClockSync
-from common.mcaplog import McapLog
-from common.rtloop import Ticker, try_realtime
+from common.errors import UserError
+from common.io import logschema
+from common.io.mcaplog import McapLog
+from common.io.rtloop import Ticker, try_realtime
+from common.proto.clocksync import ClockSync
+from common.science.channel import ChannelSpec, DelayLine, DelayModel
 from common.units import duration_arg
 
 
@@ -114,7 +114,7 @@ def session_id(name: str) -> int:
 def packet_key(link: LinkConfig) -> bytes | None:
     if link.insecure:
         return None
-    from common.packet import load_key
+    from common.wire.packet import load_key
 
     return load_key(link.key_file)
 
@@ -122,8 +122,8 @@ def packet_key(link: LinkConfig) -> bytes | None:
 def attach_run_files(log: McapLog, role: str, cfg, table: Path | None = None) -> None:
     """Store what the run used inside its log: the effective config (JSON) and the σ table file as MCAP
     attachments, and a ``run`` metadata record (role, version, session, table digest)."""
-    from common.cli import version
-    from common.config import to_dict
+    from app.cli import version
+    from common.io.config import to_dict
 
     log.attach("config.json", json.dumps(to_dict(cfg), indent=1, default=str).encode(), "application/json")
     meta = {"role": role, "version": version(), "session": getattr(cfg, "session", "")}
@@ -186,7 +186,7 @@ class Reporter:
         print(line, file=sys.stderr, flush=True)
 
     def status(self, text: str, ready: bool = False) -> None:
-        from common.sdnotify import notify
+        from common.io.sdnotify import notify
 
         notify(("READY=1\n" if ready else "") + f"STATUS={text}")
 
@@ -195,7 +195,7 @@ SECURITY_EVENTS = ("peer_epoch", "second_peer", "foreign_session", "auth_fail", 
 
 
 def security_line(kind: str, f: dict) -> str:
-    """The one stderr line for a link event (``common.link``; the events are rate-limited there)."""
+    """The one stderr line for a link event (``common.proto.link``; the events are rate-limited there)."""
     counts = ", ".join(f"{k} {v}" for k, v in sorted(f.get("counts", {}).items()))
     since = f" in {f['since_ms'] / 1e3:.1f} s" if f.get("since_ms") else ""
     if kind == "peer_epoch":
@@ -281,7 +281,7 @@ class Loop:
                     break
                 # liveliness is a hint only (anyone on the Zenoh session can hold a token): it is logged, and
                 # changes nothing. A restarted peer proves its new epoch through the authenticated echo
-                # (common.link); its death is the watchdog's business.
+                # (common.proto.link); its death is the watchdog's business.
                 for ev in tr.poll_liveliness(now):
                     log.event(now, "peer_alive" if ev.alive else "peer_gone", key=ev.key)
                     self.say.say("peer_alive" if ev.alive else "peer_gone",
@@ -336,7 +336,7 @@ class Loop:
                         "cpu_fraction": (cpu.user + cpu.system) / max(st["elapsed_s"], 1e-9)}
             log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=core.link.counters.as_dict(),
                       cpu=self.cpu)
-            from common.sdnotify import notify
+            from common.io.sdnotify import notify
 
             notify("STOPPING=1")
             if not self.say.as_json:
@@ -386,7 +386,7 @@ def load_daemon_config(cls, args, overrides: dict):
     numbers and gives the transport the session name."""
     from dataclasses import replace
 
-    from common.config import load_config
+    from common.io.config import load_config
 
     ov = {"session": args.session, "link.key_file": args.key_file, "link.insecure": args.insecure,
           "link.emulate_delay": args.emulate_delay, "control.timeout_ms": args.timeout_ms, "run.log": args.log,

@@ -12,8 +12,8 @@ Loss: a fraction ``0.02`` or a percentage ``2%``.
 
 Everything returns SI (seconds, fractions); errors are ``UnitError`` (a ``ValueError``) with one line
 naming the text and showing the grammar. For argparse use ``duration_arg(...)`` / ``loss_arg()`` as
-``type=``; ``common.cli`` makes argparse accept a leading minus (``--delay -5ms``) so that the type, not
-argparse, reports it. For config files, ``common.config`` converts a string given to a float key whose
+``type=``; ``app.cli`` makes argparse accept a leading minus (``--delay -5ms``) so that the type, not
+argparse, reports it. For config files, ``common.io.config`` converts a string given to a float key whose
 name ends in ``_s``, ``_ms``, ``_us`` or ``_ns`` with ``parse_duration`` into that key's unit, and a
 string given to a ``loss`` key with ``parse_loss``.
 """

@@ -15,11 +15,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from common.link import Link
-from common.packet import FLAG_SAFE
-from common.passivity import GenerationGuard
-from common.peer import PeerPort, TickOut
-from common.plant import MasterCoeffs, OperatorProfile, PlantParams, hand_force, master_step
+from common.proto.link import Link
+from common.proto.peer import PeerPort, TickOut
+from common.science.passivity import GenerationGuard
+from common.science.plant import MasterCoeffs, OperatorProfile, PlantParams, hand_force, master_step
+from common.wire.packet import FLAG_SAFE
 from master.policy import GainPolicy
 
 
@@ -28,7 +28,7 @@ class MasterParams:
     """rate_hz: loop rate; b: the plant coefficients' initial wave impedance (N s/m; the policy's b is in
     force from the first tick, and every packet tells the slave which b it carries); timeout_ms:
     watchdog; sigma_master: apply eq. (5) to v here too; oneway_factor: one-way delay = factor x RTT
-    forecast; pc: passivity controller on the incoming wave (common.passivity); observer_trip_j: a
+    forecast; pc: passivity controller on the incoming wave (common.science.passivity); observer_trip_j: a
     deficit of the passivity observer above this (J) counts as a trip (sigma forced to 0 by the
     policy). The forecast's staleness rule belongs to the policy (policy.max_age_s)."""
 

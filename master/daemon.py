@@ -19,9 +19,6 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from common import logschema
-from common.cli import UserError
-from common.config import to_dict
 from common.daemon import (
     LinkConfig,
     Loop,
@@ -35,9 +32,12 @@ from common.daemon import (
     packet_key,
     session_id,
 )
-from common.link import Link
-from common.mcaplog import McapLog
-from common.transport import TransportConfig
+from common.errors import UserError
+from common.io import logschema
+from common.io.config import to_dict
+from common.io.mcaplog import McapLog
+from common.io.transport import TransportConfig
+from common.proto.link import Link
 from master.core import MasterCore, MasterParams
 from master.policy import GainPolicy, PolicyParams
 
@@ -82,7 +82,7 @@ class ProbeThread:
         self.stop_event = threading.Event()
         key = None
         if cfg.key_file is not None:
-            from common.packet import load_key
+            from common.wire.packet import load_key
 
             key = load_key(cfg.key_file)
         try:
@@ -135,7 +135,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "implies --policy fixed")
     p.add_argument("--sigma-fixed", type=float, help="fixed sigma (1/s) at policy.b; implies --policy fixed")
     p.add_argument("--task", choices=("wall", "free", "cycle"),
-                   help="the simulated operator of this task (common.tasks) and the table's path tuned for it")
+                   help="the simulated operator of this task (common.science.tasks) and the table's path tuned for it")
     p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
     p.add_argument("--probe-target", help="slave host for udp/icmp probes")
     p.add_argument("--predictor", help="predictor name (default jump-ar; ar24 = the seed's)")
@@ -154,7 +154,7 @@ def config_from_args(args: argparse.Namespace) -> MasterConfig:
         over.update({"policy.mode": "fixed", "policy.b": b, "policy.sigma": sg})
     cfg = load_daemon_config(MasterConfig, args, over)
     if getattr(args, "task", None):
-        from common.tasks import task
+        from common.science.tasks import task
 
         cfg = replace(cfg, control=replace(cfg.control, operator=task(args.task).operator),
                       policy=replace(cfg.policy, task=args.task))
@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     log_path = Path(cfg.run.log) if cfg.run.log else default_log_path("master")
     log_path.parent.mkdir(parents=True, exist_ok=True)
     prober = ProbeThread(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
-    from common.transport import ZenohTransport
+    from common.io.transport import ZenohTransport
 
     log = McapLog(log_path, profile="waveteleop-master")
     log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})

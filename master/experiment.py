@@ -1,7 +1,7 @@
 """The headline experiment (issue 15): does scheduling the controller's gains (b, sigma) from the
 forecast delay beat plain wave variables and the best fixed setting, on volatile and steady paths?
 
-Five conditions run on identical delay sequences per trace and task (common.tasks):
+Five conditions run on identical delay sequences per trace and task (common.science.tasks):
 
 * ``plain``: plain wave variables, the table's b_ref (10 N s/m), sigma = 0, no passivity controller;
 * ``best_fixed``: the single (b, sigma) of the table's grid with the least mean cost on these same
@@ -12,9 +12,9 @@ Five conditions run on identical delay sequences per trace and task (common.task
 * ``oracle``: the same schedule fed the true future delay (at t + ``oracle_lead_s``): the bound a
   forecast can reach.
 
-All but ``plain`` run with the passivity controller the daemons run (common.passivity) when the table
+All but ``plain`` run with the passivity controller the daemons run (common.science.passivity) when the table
 was built with it. Every schedule goes through :class:`master.policy.GainPolicy`, the master's own
-pipeline (retarget hysteresis, log-b ramps, the staleness rule). Cost: common.metrics.normalised_cost
+pipeline (retarget hysteresis, log-b ramps, the staleness rule). Cost: common.science.metrics.normalised_cost
 against ``plain`` on the same trace and task (``plain`` = 1), averaged over the tasks.
 
 Delay sequence. A trace is replayed one sample per ``step_s`` (RIPE's 240 s interval compressed in
@@ -38,11 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common.channel import ChannelSpec, DelayModel
-from common.metrics import COST_KEYS, StabilityBounds, normalised_cost
-from common.sim import Scenario, default_scenario, simulate_many
-from common.tasks import tasks as task_list
-from common.trace import Trace, load_trace, write_trace
+from common.science.channel import ChannelSpec, DelayModel
+from common.science.metrics import COST_KEYS, StabilityBounds, normalised_cost
+from common.science.sim import Scenario, default_scenario, simulate_many
+from common.science.tasks import tasks as task_list
+from common.wire.trace import Trace, load_trace, write_trace
 from master.policy import GainPolicy, PolicyParams
 from master.table import GainTable
 from probe.predictors import DEFAULT_PREDICTOR
@@ -98,7 +98,7 @@ def load_replay(path: str | Path, duration_s: float, step_s: float | None = None
     step = auto_step(interval) if step_s is None else float(step_s)
     if not step > 0:
         raise ValueError("replay step must be > 0 s")
-    from common.channel import hold_nan
+    from common.science.channel import hold_nan
 
     rtt = hold_nan(np.asarray(tr.rtt_ms, float))
     n = int(math.ceil(duration_s / step)) + 1
@@ -229,7 +229,7 @@ def targets(groups: dict[str, dict]) -> dict:
 
 @dataclass(frozen=True)
 class ExperimentParams:
-    """duration_s: per run; loss/burst: per direction (common.channel.ChannelSpec); probe_hz: the
+    """duration_s: per run; loss/burst: per direction (common.science.channel.ChannelSpec); probe_hz: the
     master's probe rate; seed: channel and probe randomness; policy: the master's policy parameters
     (its mode is set per condition); predictor: the master's; oracle_lead_s: how far ahead the oracle
     looks (default: the policy's ramp time, so a ramp ends as the delay arrives); task: "all" or a
@@ -397,7 +397,7 @@ def log_energy(master_state: np.ndarray, slave_state: np.ndarray, dt: float = 0.
 
 
 def verdict(e: dict, bounds: StabilityBounds | None = None) -> tuple[bool, str]:
-    """The simulator's stability bounds (common.metrics) applied to :func:`log_energy`'s numbers."""
+    """The simulator's stability bounds (common.science.metrics) applied to :func:`log_energy`'s numbers."""
     bounds = bounds or StabilityBounds()
     lim = float(bounds.force_limit(e["F_h_max"]))
     if not e["finite"] or e["F_max"] > lim:

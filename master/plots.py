@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.cli import UserError
-from common.plotting import tick_stride
+from common.errors import UserError
+from common.io.plotting import tick_stride
 
 
 def _plt():

@@ -61,7 +61,7 @@ class PolicyParams:
                 raise ValueError(f"policy {k} must be finite and >= 0")
         if self.max_age_s <= 0:
             raise ValueError("policy max_age_s must be > 0 s")
-        from common.tasks import TASK_NAMES
+        from common.science.tasks import TASK_NAMES
 
         if self.task != "all" and self.task not in TASK_NAMES:
             raise ValueError(f"policy task must be all or one of {', '.join(TASK_NAMES)}, not {self.task!r}")

@@ -6,13 +6,13 @@ A table is computed offline by :func:`build_table` (``teleop table``) and saved 
 below, versioned and validated on load). The master loads it and calls :meth:`GainTable.lookup` with
 the forecast one-way delay (through master.policy.GainPolicy, which adds ramps and staleness).
 
-The delay axis is the delay the receiver experiences: every cell runs a FIFO channel (common.channel:
+The delay axis is the delay the receiver experiences: every cell runs a FIFO channel (common.science.channel:
 correlated jitter of std ``jitter`` x delay, no overtaking), whose held-packet age equals its nominal
 delay within a few percent, in the same units as the master's forecast (RTT/2).
 
 Objective (stored in the JSON with its version): per task and delay, the equal-weight mean of
 pos_rms, F_rms and xdot_rms, each divided by plain wave variables' (b = ``b_ref``, sigma = 0, no
-passivity controller) on the same channel (common.metrics.normalised_cost); averaged over the tasks.
+passivity controller) on the same channel (common.science.metrics.normalised_cost); averaged over the tasks.
 An unstable cell (any task) is never chosen.
 
 JSON (schema_version 2): ``delays_s`` (D), ``bs`` (B), ``sigmas`` (S), ``tasks`` (T), ``metrics``
@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.channel import ChannelSpec, DelayModel
-from common.metrics import COST_KEYS, normalised_cost
-from common.sim import Scenario, default_scenario, simulate_many
-from common.tasks import TASK_NAMES, task
+from common.science.channel import ChannelSpec, DelayModel
+from common.science.metrics import COST_KEYS, normalised_cost
+from common.science.sim import Scenario, default_scenario, simulate_many
+from common.science.tasks import TASK_NAMES, task
 
 SCHEMA_VERSION = 2
 OBJECTIVE = {"name": "equal-weight-rms", "version": 1, "keys": list(COST_KEYS)}

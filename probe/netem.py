@@ -26,7 +26,7 @@ Backends:
 
 Delay law (:class:`DelayModel`, pure): constant ``delay_ms`` plus jitter of standard deviation
 ``jitter_ms`` truncated at 0 -- by default the simulator's correlated process
-(``common.channel.SmoothJitter``, time constant ``jitter_tau_ms``), FIFO; ``reorder=True`` draws it
+(``common.science.channel.SmoothJitter``, time constant ``jitter_tau_ms``), FIFO; ``reorder=True`` draws it
 i.i.d. per packet (netem's own law); or trace replay -- the one-way delay is RTT/2 of the trace
 interpolated at the elapsed wall time since the spec was set (looping; a lost sample drops the
 packets of its interval), plus the jitter if given. Bernoulli loss and duplication on top. Real netem
@@ -134,12 +134,12 @@ class DelayModel:
         self._last_due_ns = 0
         self._jitter = None
         if spec.jitter_ms > 0 and not spec.reorder:
-            from common.channel import SmoothJitter
+            from common.science.channel import SmoothJitter
 
             self._jitter = SmoothJitter(spec.jitter_tau_ms / 1e3,
                                         np.random.default_rng(self.rng.getrandbits(64)))
         if spec.trace and trace is None:
-            from common.trace import load_trace
+            from common.wire.trace import load_trace
 
             tr = load_trace(spec.trace)
             self.trace = (np.asarray(tr.t_s, float), np.asarray(tr.rtt_ms, float))

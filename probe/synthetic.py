@@ -1,4 +1,4 @@
-"""Synthetic RTT traces of volatile paths (pure: numpy in, :class:`common.trace.Trace` out).
+"""Synthetic RTT traces of volatile paths (pure: numpy in, :class:`common.wire.trace.Trace` out).
 
 The shared real traces are steady (RIPE wide-area paths) or mildly variable (indoor 5G). The paths where
 forecasting the delay can pay are volatile, and real traces of them are not in the repo, so these
@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from common.trace import Trace
+from common.wire.trace import Trace
 
 KINDS = ("cellular", "handover", "satellite", "steady")
 VOLATILE_KINDS = ("cellular", "handover", "satellite")

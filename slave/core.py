@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from common.link import Link
-from common.packet import FLAG_SAFE
-from common.peer import PeerPort, TickOut
-from common.plant import PlantParams, SlaveCoeffs, Wall, slave_port, slave_step, wall_force
+from common.proto.link import Link
+from common.proto.peer import PeerPort, TickOut
+from common.science.plant import PlantParams, SlaveCoeffs, Wall, slave_port, slave_step, wall_force
+from common.wire.packet import FLAG_SAFE
 
 
 @dataclass(frozen=True)

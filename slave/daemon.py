@@ -16,8 +16,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.cli import UserError
-from common.config import to_dict
 from common.daemon import (
     LinkConfig,
     Loop,
@@ -31,9 +29,11 @@ from common.daemon import (
     packet_key,
     session_id,
 )
-from common.link import Link
-from common.mcaplog import McapLog
-from common.transport import TransportConfig
+from common.errors import UserError
+from common.io.config import to_dict
+from common.io.mcaplog import McapLog
+from common.io.transport import TransportConfig
+from common.proto.link import Link
 from slave.core import SlaveCore, SlaveParams
 
 
@@ -62,7 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, "slave")
     p.add_argument("--echo-bind", help="UDP echo responder host:port ('' = off)")
     p.add_argument("--task", choices=("wall", "free", "cycle"),
-                   help="the simulated environment of this task (common.tasks: the wall, or free space)")
+                   help="the simulated environment of this task (common.science.tasks: the wall, or free space)")
 
 
 def config_from_args(args: argparse.Namespace) -> SlaveConfig:
@@ -70,7 +70,7 @@ def config_from_args(args: argparse.Namespace) -> SlaveConfig:
     if getattr(args, "task", None):
         from dataclasses import replace
 
-        from common.tasks import task
+        from common.science.tasks import task
 
         cfg = replace(cfg, control=replace(cfg.control, wall=task(args.task).wall))
     return cfg
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
         ekey = None
         if cfg.echo.key_file is not None:
-            from common.packet import load_key
+            from common.wire.packet import load_key
 
             ekey = load_key(cfg.echo.key_file)
         try:
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
             raise UserError(f"echo: {e}") from None
         echo.start_thread(stop)
-    from common.transport import ZenohTransport
+    from common.io.transport import ZenohTransport
 
     log = McapLog(log_path, profile="waveteleop-slave")
     log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})

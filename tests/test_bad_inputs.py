@@ -170,8 +170,8 @@ def test_bad_input_is_one_line_and_nonzero(argv, want, files):
 
 def test_plot_without_matplotlib_names_the_extra(files, tmp_path):
     """`log plot` and `sim --plot` without matplotlib say which extra to install."""
-    from common import logschema
-    from common.mcaplog import McapLog
+    from common.io import logschema
+    from common.io.mcaplog import McapLog
 
     log = tmp_path / "m.mcap"
     with McapLog(log) as ml:
@@ -204,7 +204,8 @@ def test_probe_with_total_loss_exits_1_with_a_hint():
 
 def test_an_internal_error_is_one_line_unless_debugging(tmp_path):
     """A bug (here: a module that raises) is one line and exit 70; TELEOP_DEBUG=1 shows the traceback."""
-    code = ("import sys; from common import cli; cli.COMMANDS['boom'] = ('tests._boom', 'x'); "
+    code = ("import sys, importlib; from app import cli; cli.COMMANDS['boom'] = ('boom', 'x'); "
+            "cli.load_command = lambda name: importlib.import_module('tests._boom'); "
             "sys.argv = ['teleop', 'boom']; cli.console()")
     (tmp_path / "tests").mkdir()
     (tmp_path / "tests" / "__init__.py").write_text("")

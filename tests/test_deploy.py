@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from common import logschema
+from common.io import logschema
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"

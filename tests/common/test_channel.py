@@ -4,7 +4,7 @@ model, Bernoulli and Gilbert-Elliott loss, newest-packet hold, live delay line."
 import numpy as np
 import pytest
 
-from common.channel import ChannelSpec, DelayLine, DelayModel, newest_index, parse_duration, realise
+from common.science.channel import ChannelSpec, DelayLine, DelayModel, newest_index, parse_duration, realise
 
 
 def test_parse_duration():

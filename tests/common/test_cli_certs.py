@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.cli import main
-from common.mcaplog import read_log
+from app.cli import main
+from common.io.mcaplog import read_log
 
 ROOT = Path(__file__).resolve().parents[2]
 TELEOP = str(Path(sys.executable).parent / "teleop")

@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from common import logschema
-from common.cli import main
-from common.cli_log import metrics
-from common.mcaplog import McapLog, read_log
+from app.cli import main
+from app.commands.log import metrics
+from common.io import logschema
+from common.io.mcaplog import McapLog, read_log
 
 MS = 1_000_000
 N = 2000
@@ -188,7 +188,7 @@ def test_metrics_cli_and_errors(tmp_path, capsys):
 def test_clock_offset_with_drift_and_hours_apart():
     """Two hosts' monotonic clocks 3 h apart (different boot times), the slave's running 50 ppm fast, 5 ms
     + exponential queueing each way, 120 s: offset to a few us, drift to ~1 ppm, bound = half the min RTT."""
-    from common.cli_log import clock_offset
+    from app.commands.log import clock_offset
 
     rng = np.random.default_rng(1)
     n = 12000

@@ -9,8 +9,8 @@ from typing import Literal
 
 import pytest
 
-from common.cli import UserError
-from common.config import load_config, to_dict
+from common.errors import UserError
+from common.io.config import load_config, to_dict
 
 
 @dataclass(frozen=True)

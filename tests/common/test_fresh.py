@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from common.link import Link
-from common.packet import FLAG_BYE, Packet, encode
+from common.proto.link import Link
+from common.wire.packet import FLAG_BYE, Packet, encode
 
 KEY = b"k" * 32
 MS = 1_000_000
@@ -241,7 +241,7 @@ def test_two_slave_cores_on_one_master_only_the_first_follows_and_both_report():
     reports that the master answers another slave (foreign_session)."""
     from collections import deque
 
-    from common.sim import default_scenario
+    from common.science.sim import default_scenario
     from master.core import MasterCore, MasterParams
     from master.policy import GainPolicy, PolicyParams
     from slave.core import SlaveCore, SlaveParams

@@ -13,8 +13,8 @@ import struct
 import threading
 import time
 
-from common.link import Link
-from common.packet import REASONS, SIZE
+from common.proto.link import Link
+from common.wire.packet import REASONS, SIZE
 from probe.udpecho import KIND_REPLY, KIND_REQUEST, EchoResponder, EchoServer
 from probe.udpecho import decode as echo_decode
 from probe.udpecho import encode as echo_encode

@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.integral import balance_step, reconstruct
+from common.science.integral import balance_step, reconstruct
 
 DT = 1e-3
 

@@ -6,8 +6,8 @@ import random
 
 import pytest
 
-from common.link import Link
-from common.packet import FLAG_BYE, FLAG_SAFE, SIZE
+from common.proto.link import Link
+from common.wire.packet import FLAG_BYE, FLAG_SAFE, SIZE
 
 KEY = b"k" * 32
 MS = 1_000_000

@@ -10,8 +10,8 @@ import time
 
 import pytest
 
+from app.cli import main
 from app.pair import teleop_cmd
-from common.cli import main
 
 
 def _killed_slave_log(tmp_path) -> tuple:
@@ -65,7 +65,7 @@ def test_recover_refuses_what_is_not_mcap(tmp_path, capsys, content, match):
 
 
 def test_a_log_is_never_overwritten(tmp_path):
-    from common.mcaplog import McapLog, read_log
+    from common.io.mcaplog import McapLog, read_log
 
     p = tmp_path / "m.mcap"
     for i in range(3):

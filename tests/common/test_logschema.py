@@ -1,4 +1,4 @@
-"""common/logschema.py: every field ROS 2-valid, typed, with a unit where it has one, and the schema text
+"""common/io/logschema.py: every field ROS 2-valid, typed, with a unit where it has one, and the schema text
 parseable by mcap_ros2 (the library Foxglove's ROS 2 decoding follows)."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import re
 import pytest
 from mcap_ros2._dynamic import generate_dynamic
 
-from common import logschema
-from common.mcaplog import TYPES, cdr_layout, parse_ros2msg
+from common.io import logschema
+from common.io.mcaplog import TYPES, cdr_layout, parse_ros2msg
 
 NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from common import logschema
-from common.cli import UserError
-from common.mcaplog import McapLog, cdr_layout, read_log, recover
-from common.rtloop import Ticker
+from common.errors import UserError
+from common.io import logschema
+from common.io.mcaplog import McapLog, cdr_layout, read_log, recover
+from common.io.rtloop import Ticker
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -137,8 +137,8 @@ def test_not_mcap_and_missing(tmp_path):
 
 WRITER = textwrap.dedent("""
     import sys, time
-    from common.mcaplog import McapLog
-    from common import logschema
+    from common.io.mcaplog import McapLog
+    from common.io import logschema
     log = McapLog(sys.argv[1], flush_s=0.05)
     chs = logschema.open_channels(log)
     ch = chs["/slave/state"]

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import packet as P
-from common.cli import UserError
+from common.errors import UserError
+from common.wire import packet as P
 
 GOLDEN = Path(__file__).parent / "golden"
 KEY = bytes(range(32))

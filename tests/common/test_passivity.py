@@ -1,10 +1,10 @@
-"""The per-direction passivity observer and controller (common.passivity), against hand-made
+"""The per-direction passivity observer and controller (common.science.passivity), against hand-made
 energy accounts and in the receiver."""
 
 import numpy as np
 
-from common.passivity import SLACK_J, GenerationGuard, passivity_step
-from common.receiver import WaveReceiver
+from common.science.passivity import SLACK_J, GenerationGuard, passivity_step
+from common.science.receiver import WaveReceiver
 
 
 def test_observer_balance_is_energy_sent_minus_used():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from common.plant import (
+from common.science.plant import (
     MasterCoeffs,
     OperatorProfile,
     PlantParams,
@@ -13,7 +13,7 @@ from common.plant import (
     slave_port,
     wall_force,
 )
-from common.wave import master_transform, port_power, slave_transform
+from common.science.wave import master_transform, port_power, slave_transform
 
 
 def test_operator_profiles():

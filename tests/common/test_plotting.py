@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.plotting import robust_ylim, tick_stride
+from common.io.plotting import robust_ylim, tick_stride
 
 plt = pytest.importorskip("matplotlib.pyplot")
 
@@ -31,9 +31,9 @@ def test_tick_stride_labels_short_axes_fully():
 
 
 def test_log_plot_axes_have_units(tmp_path):
-    from common import logschema
-    from common.cli_log import plot
-    from common.mcaplog import McapLog, read_log
+    from app.commands.log import plot
+    from common.io import logschema
+    from common.io.mcaplog import McapLog, read_log
 
     p = tmp_path / "m.mcap"
     with McapLog(p) as log:

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 
-from common.rtloop import Ticker, try_realtime
+from common.io.rtloop import Ticker, try_realtime
 
 
 class FakeClock:
@@ -77,7 +77,7 @@ def test_real_clock_short_run_sanity():
 
 def test_try_realtime_reports_what_it_got():
     # in a child, so this test process keeps its normal policy
-    code = ("from common.rtloop import try_realtime; import json; "
+    code = ("from common.io.rtloop import try_realtime; import json; "
             "print(json.dumps(try_realtime(10, {0})))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     got = json.loads(out.stdout)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from common.sdnotify import notify
+from common.io.sdnotify import notify
 
 TELEOP = str(Path(sys.executable).parent / "teleop")
 

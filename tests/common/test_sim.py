@@ -9,10 +9,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.channel import ChannelSpec, DelayModel
-from common.plant import OperatorProfile, PlantParams, Wall
-from common.sim import Scenario, default_scenario, simulate, simulate_batch
-from common.tasks import TASK_NAMES, task, tasks
+from common.science.channel import ChannelSpec, DelayModel
+from common.science.plant import OperatorProfile, PlantParams, Wall
+from common.science.sim import Scenario, default_scenario, simulate, simulate_batch
+from common.science.tasks import TASK_NAMES, task, tasks
 
 
 def const(ms: float, loss: float = 0.0) -> ChannelSpec:

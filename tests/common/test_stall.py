@@ -10,8 +10,8 @@ from collections import deque
 import numpy as np
 import pytest
 
-from common.link import Link
-from common.sim import default_scenario
+from common.proto.link import Link
+from common.science.sim import default_scenario
 from master.core import MasterCore, MasterParams
 from master.policy import GainPolicy, PolicyParams
 from slave.core import SlaveCore, SlaveParams

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.trace import Trace, TraceError, TraceWarning, load_trace, parse_ping_output, parse_trace, write_trace
+from common.wire.trace import Trace, TraceError, TraceWarning, load_trace, parse_ping_output, parse_trace, write_trace
 from tests.shared_data import rtt_data
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from common.cli import UserError
-from common.link import Link
-from common.transport import TransportConfig, ZenohTransport, build_zenoh_config
+from common.errors import UserError
+from common.io.transport import TransportConfig, ZenohTransport, build_zenoh_config
+from common.proto.link import Link
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.timeout(60)
@@ -141,7 +141,7 @@ def test_user_config_precedence(tmp_path):
 
 KILLED_SLAVE = textwrap.dedent("""
     import sys, time
-    from common.transport import TransportConfig, ZenohTransport
+    from common.io.transport import TransportConfig, ZenohTransport
     cfg = TransportConfig(session="k", connect=(sys.argv[1],), lease_ms=int(sys.argv[2]))
     t = ZenohTransport(cfg, "slave")
     print("up", flush=True)
@@ -171,7 +171,7 @@ def test_sigkilled_peer_is_detected_by_its_own_lease():
 
 EXITER = textwrap.dedent("""
     import sys
-    from common.transport import TransportConfig, ZenohTransport
+    from common.io.transport import TransportConfig, ZenohTransport
     t = ZenohTransport(TransportConfig(session="e", listen=(sys.argv[1],)), "master")
     t.send(b"x"); t.poll(); t.poll_liveliness()
     if sys.argv[2] == "ctx":
@@ -257,11 +257,11 @@ def test_tls_and_quic_round_trip(tmp_path, require, proto):
 
 E2E_SLAVE = textwrap.dedent("""
     import sys, time
-    from common import logschema
-    from common.link import Link
-    from common.mcaplog import McapLog
-    from common.rtloop import Ticker
-    from common.transport import TransportConfig, ZenohTransport
+    from common.io import logschema
+    from common.proto.link import Link
+    from common.io.mcaplog import McapLog
+    from common.io.rtloop import Ticker
+    from common.io.transport import TransportConfig, ZenohTransport
     ep, path, key, ticks = sys.argv[1], sys.argv[2], bytes.fromhex(sys.argv[3]), int(sys.argv[4])
     link = Link(5, key, "slave")
     with ZenohTransport(TransportConfig(session="e2e", connect=(ep,)), "slave") as t, McapLog(path) as log:
@@ -283,10 +283,10 @@ E2E_SLAVE = textwrap.dedent("""
 @pytest.mark.slow
 def test_two_process_loops_log_and_align(tmp_path):
     """Both sides: Ticker + Link + Zenoh + McapLog; then the eq. 6-7 metric aligns them exactly by seq."""
-    from common import logschema
-    from common.cli_log import metrics
-    from common.mcaplog import McapLog, read_log
-    from common.rtloop import Ticker
+    from app.commands.log import metrics
+    from common.io import logschema
+    from common.io.mcaplog import McapLog, read_log
+    from common.io.rtloop import Ticker
 
     key = os.urandom(32)
     ep = f"udp/127.0.0.1:{free_port()}"

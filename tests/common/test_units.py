@@ -7,8 +7,9 @@ from dataclasses import dataclass
 
 import pytest
 
-from common.cli import UserError, main
-from common.config import load_config
+from app.cli import main
+from common.errors import UserError
+from common.io.config import load_config
 from common.units import (
     UnitError,
     duration_arg,
@@ -123,7 +124,7 @@ def test_negative_values_are_named_not_expected_one_argument(argv, msg, capsys):
 def test_one_grammar_across_commands(capsys):
     """The same spellings are accepted by commands that used to disagree (table: seconds only; demo: bare ms;
     netem: percent)."""
-    from common.cli import build_parser
+    from app.cli import build_parser
 
     for argv in (["table", "--delays", "20ms,0.05s", "--loss", "2%"], ["demo", "--delay", "20ms", "--step-to", "0.15s"],
                  ["netem", "--dev", "lo", "--delay", "20ms", "--loss", "0.02"], ["sim", "--loss", "2%", "--dt", "1ms"],
@@ -139,7 +140,7 @@ def test_version(capsys):
 
 
 def test_a_bare_number_is_seconds_on_every_flag_without_a_unit_in_its_name():
-    from common.cli import build_parser
+    from app.cli import build_parser
 
     for argv, dest, want in ((["demo", "--delay", "0.02"], "delay", 20.0),  # the demo keeps ms internally
                              (["netem", "--dev", "lo", "--delay", "0.05"], "delay", 50.0),

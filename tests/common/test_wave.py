@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from common.wave import decode, encode, master_transform, port_power, slave_transform
+from common.science.wave import decode, encode, master_transform, port_power, slave_transform
 
 fin = st.floats(-1e3, 1e3, allow_nan=False)
 imp = st.floats(0.01, 1e3)

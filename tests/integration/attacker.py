@@ -26,7 +26,7 @@ import struct
 import sys
 import time
 
-from common.packet import SIZE  # the wire packet's length (128 B, version 2)
+from common.wire.packet import SIZE  # the wire packet's length (128 B, version 2)
 
 MAX_S = 10.0  # no phase runs longer than this, whatever n is
 
@@ -122,7 +122,7 @@ def zenoh_attack(host: str, zport: int, replay: list[bytes], n: int, rate: float
     import zenoh
 
     from common.daemon import session_id
-    from common.packet import Packet, encode
+    from common.wire.packet import Packet, encode
 
     sess = session_id(session_name)
     z = zenoh.open(_zenoh_config(f"udp/{host}:{zport}"))
@@ -206,7 +206,7 @@ def tcp_hold(host: str, port: int, n: int, renew_s: float, duration_s: float) ->
 
 
 def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
-    """(our packets, common.packet.SIZE bytes each, and whole UDP payloads) from a pcap of the master's traffic."""
+    """(our packets, common.wire.packet.SIZE bytes each, and whole UDP payloads) from a pcap of the master's traffic."""
     if not path:
         return [], []
     data = open(path, "rb").read()

@@ -66,7 +66,7 @@ def watchdog_gap_ms(st: np.ndarray, onset: int) -> float:
 
 def held_age_ms(st: np.ndarray, k: int, window: int = 64) -> float:
     """Age at tick ``k`` of the packet held there, beyond the path's delay, as the receiver's watchdog
-    counts it (common.link: ``now - (to_local(send_ns) + rtt_min / 2)``): ``t - peer_send_ns`` minus the
+    counts it (common.proto.link: ``now - (to_local(send_ns) + rtt_min / 2)``): ``t - peer_send_ns`` minus the
     smallest one-way delay (arrival tick - send stamp) among the last ``window`` packets taken before. The
     namespaces share CLOCK_MONOTONIC, so the peer's stamps are on our clock. The receiver's own baseline is
     half its smallest round trip, so the two differ by up to the jitter plus a tick of polling."""
@@ -99,7 +99,7 @@ def window(st: np.ndarray, t0_ns: int, t1_ns: int) -> np.ndarray:
 
 def log_summary_json(path: Path) -> dict:
     """``teleop log summary --json FILE`` run as a user runs it."""
-    r = subprocess.run([sys.executable, "-m", "common.cli", "log", "summary", "--json", str(path)],
+    r = subprocess.run([sys.executable, "-m", "app.cli", "log", "summary", "--json", str(path)],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
@@ -113,7 +113,7 @@ def ticks_per_wall(st: np.ndarray, t0_ns: int, t1_ns: int) -> float:
 
 
 def channel_energy(ms: np.ndarray, ss: np.ndarray, t0_ns: int | None = None) -> dict:
-    """Energy the wave channel holds over the run, from both logs (common.metrics' definition):
+    """Energy the wave channel holds over the run, from both logs (common.science.metrics' definition):
     E(t) = integral P_m dt - integral P_s dt with P_m = (u_m^2 - v_used^2)/2 (into the channel at the
     master), P_s = (u_used^2 - v_s^2)/2 (out of it at the slave). The two hosts share CLOCK_MONOTONIC
     (namespaces of one machine), so the integrals are aligned on time directly. Returns min E, final E,

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from app.pair import run_pair
-from common.mcaplog import read_log
+from common.io.mcaplog import read_log
 from tests.integration import faultlib as fl
 
 pytestmark = [pytest.mark.root, pytest.mark.slow]

@@ -1,7 +1,7 @@
 """Ecosystem conformance: real daemon logs decode, message by message, with the standard readers.
 
 The daemons run for real (``app.pair``, local mode: no root needed), the master probing the slave's UDP
-echo responder so every schema of ``common.logschema`` is written. Then every message of every channel is
+echo responder so every schema of ``common.io.logschema`` is written. Then every message of every channel is
 decoded with ``mcap_ros2``'s decoder (what Foxglove's ROS 2 support is built on) and with ``json`` for
 /events, and compared value by value with our own reader. Also: log_time is the wall clock, the monotonic
 stamp is kept in ``t_ns``, and the σ table and config are attachments.
@@ -20,8 +20,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from app.pair import run_pair
-from common import logschema
-from common.mcaplog import read_log
+from common.io import logschema
+from common.io.mcaplog import read_log
 
 pytestmark = pytest.mark.slow
 
@@ -122,7 +122,7 @@ def test_table_and_config_are_attached(logs):
 def test_clock_estimates_agree_between_the_logs_and_the_daemons(logs):
     """On one machine the two monotonic clocks are the same clock: the offset must come out ~0, within the
     bound each estimate states, from the daemons' own /net/clock and from the packet stamps in the logs."""
-    from common.cli_log import metrics
+    from app.commands.log import metrics
 
     res, _, _ = logs
     r = metrics(read_log(res.master_log), read_log(res.slave_log))

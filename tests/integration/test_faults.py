@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from app.pair import run_pair
-from common.mcaplog import read_log
+from common.io.mcaplog import read_log
 from probe.netem import NetemSpec, Partition
 from tests.integration import faultlib as fl
 
@@ -269,7 +269,7 @@ def test_loss_reordering_duplicates(tmp_path, table, require):
     assert np.isfinite(f_max) and f_max < 20.0, f_max
     safes = [e for e in m.events + s.events if e["kind"] == "safe" and t0 <= e["t_ns"] <= t1]
     en = fl.channel_energy(win_m, win_s)
-    # common.metrics calls a run unstable beyond 10 % of the throughput; here (30 % injected loss, ~75 %
+    # common.science.metrics calls a run unstable beyond 10 % of the throughput; here (30 % injected loss, ~75 %
     # of what is left dropped by Zenoh as reordered, load average ~7) 5-11 % was measured, so the bound
     # is 20 %: far below what a diverging loop generates, and the measured value is reported
     assert en["generated_j"] <= 1e-3 + 0.20 * en["throughput_j"], en

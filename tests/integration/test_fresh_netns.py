@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from app.pair import run_pair
-from common.mcaplog import read_log
+from common.io.mcaplog import read_log
 from tests.integration import faultlib as fl
 from tests.integration.test_attacks import _attacker
 

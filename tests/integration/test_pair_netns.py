@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from app.pair import run_pair
-from common.mcaplog import read_log
+from common.io.mcaplog import read_log
 from tests.integration.faultlib import B_HI, write_table
 
 pytestmark = [pytest.mark.root, pytest.mark.slow]

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from common.cli import main
+from app.cli import main
 
 
 def test_sim_json_keys_and_plot(tmp_path, capsys):

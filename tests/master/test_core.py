@@ -9,10 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common.channel import ChannelSpec, DelayModel
-from common.link import Link
-from common.plant import OperatorProfile
-from common.sim import default_scenario, simulate
+from common.proto.link import Link
+from common.science.channel import ChannelSpec, DelayModel
+from common.science.plant import OperatorProfile
+from common.science.sim import default_scenario, simulate
 from master.core import MasterCore, MasterParams
 from master.policy import GainPolicy, PolicyParams
 from slave.core import SlaveCore, SlaveParams

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.cli import main
 from app.pair import run_pair
-from common.cli import main
-from common.config import load_config
-from common.mcaplog import read_log
+from common.io.config import load_config
+from common.io.mcaplog import read_log
 from master.daemon import MasterConfig
 from slave.daemon import SlaveConfig
 

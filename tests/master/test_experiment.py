@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.channel import DelayModel, realise
-from common.cli import main
-from common.sim import simulate
+from app.cli import main
+from common.science.channel import DelayModel, realise
+from common.science.sim import simulate
 from master import DEFAULT_TABLE
 from master.experiment import (
     CONDITIONS,

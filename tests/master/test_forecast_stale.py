@@ -4,7 +4,7 @@ policy treats a forecast no valid sample refreshed for ``max_age_s`` as missing:
 
 import math
 
-from common.link import Link
+from common.proto.link import Link
 from master.core import MasterCore, MasterParams
 from master.policy import GainPolicy, PolicyParams
 from master.table import GainTable

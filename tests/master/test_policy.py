@@ -8,9 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from common.channel import ChannelSpec, DelayModel
-from common.sim import Scenario, simulate_batch
-from common.tasks import task
+from common.science.channel import ChannelSpec, DelayModel
+from common.science.sim import Scenario, simulate_batch
+from common.science.tasks import task
 from master.experiment import offline_gains
 from master.policy import GainPolicy, PolicyParams
 from master.table import GainTable

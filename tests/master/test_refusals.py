@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from common.cli import main
+from app.cli import main
 from master.table import SCHEMA_VERSION, GainTable
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -170,6 +170,6 @@ def test_installed_teleop_exits_2_with_one_clean_line(tmp_path):
 def test_python_dash_m_common_cli_refuses_cleanly(tmp_path):
     f = tmp_path / "m.toml"
     f.write_text("[control]\nb = nan\n")
-    r = subprocess.run([sys.executable, "-m", "common.cli", "master", "--config", str(f), "--insecure",
+    r = subprocess.run([sys.executable, "-m", "app.cli", "master", "--config", str(f), "--insecure",
                         "--sigma-fixed", "0"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr

@@ -117,7 +117,7 @@ def test_the_shipped_table_is_built_from_the_default_spec():
 def test_table_axis_is_the_delay_the_receiver_experiences():
     """On a FIFO path the held packet's age (what the table's axis means) and the forecast's one-way
     delay (RTT/2) agree within 5 %."""
-    from common.channel import realise
+    from common.science.channel import realise
 
     spec = TableSpec()
     for d in (0.02, 0.1, 0.4):

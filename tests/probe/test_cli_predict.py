@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from common.cli import main
+from app.cli import main
 from tests.shared_data import rtt_data
 
 ROOT = Path(__file__).resolve().parents[2]

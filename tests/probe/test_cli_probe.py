@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.cli import main
-from common.trace import load_trace
-from probe.cli_probe import summarize, write_canonical
+from app.cli import main
+from app.commands.probe import summarize, write_canonical
+from common.wire.trace import load_trace
 from probe.prober import Sample
 from probe.udpecho import EchoServer
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.trace import load_trace
+from common.wire.trace import load_trace
 from probe.synthetic import KINDS, VOLATILE_KINDS, synthetic_trace
 
 
@@ -44,7 +44,7 @@ def test_shapes():
 
 
 def test_cli_writes_a_loadable_trace(tmp_path, capsys):
-    from common.cli import main
+    from app.cli import main
 
     out = tmp_path / "h.csv"
     assert main(["synth", "handover", "--duration", "60s", "--interval", "200ms", "--out", str(out)]) == 0

@@ -3,8 +3,8 @@ rest against the wall with the contact force relaxing."""
 
 import numpy as np
 
-from common.link import Link
-from common.sim import default_scenario
+from common.proto.link import Link
+from common.science.sim import default_scenario
 from master.core import MasterCore, MasterParams
 from master.policy import GainPolicy, PolicyParams
 from slave.core import SlaveCore, SlaveParams

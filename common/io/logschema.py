@@ -1,0 +1,196 @@
+"""The daemons' MCAP channels: every logged field is declared here once (name, ROS 2 type, unit, meaning).
+
+To add a field, add one ``F(...)`` line to its topic below, and put the value at the same place in the row
+the code writes (the cores' state tuples are in table order; ``row(topic, **kw)`` builds a tuple by name for
+code that is not on the hot path). Readers decode any layout from the schema stored in the file, so older
+logs stay readable, and ``LEGACY`` maps names older files used (``F`` -> ``f``).
+
+Rules the ecosystem enforces (``mcap_ros2``, Foxglove): names match ``^[a-z][a-z0-9_]*$`` without ``__``
+or a trailing ``_``; types are ROS 2 primitives. Each schema is written as ``ros2msg`` text with the unit and
+meaning of each field as a trailing comment, so Foxglove's schema view and ``mcap info`` users see them.
+``tests/common/test_logschema.py`` checks all of it.
+
+Time: ``t_ns`` in every message is the writer's **monotonic** clock (what the control loop runs on and the
+packets carry); the MCAP ``log_time`` of every message is the **wall clock** (UTC ns since the epoch), so
+Foxglove and ``teleop log info`` show real dates. ``/net/clock`` logs this host's estimate of the peer's
+monotonic clock, so two hosts' logs can be put on one time axis (``teleop log metrics``).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import NamedTuple
+
+from common.io.mcaplog import LEGACY_NAMES, Channel, McapLog
+
+ROS2_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+class F(NamedTuple):
+    """One field: ``name`` (ROS 2-valid), ``type`` (ROS 2 primitive), ``unit`` ("" = dimensionless or a
+    count), ``doc`` (one line)."""
+
+    name: str
+    type: str
+    unit: str = ""
+    doc: str = ""
+
+
+class Topic(NamedTuple):
+    schema: str  # ROS 2 message type name, package/msg/Type
+    fields: tuple[F, ...]
+    doc: str = ""
+
+
+_STATE = (
+    F("t_ns", "uint64", "ns", "tick time, this host's monotonic clock"),
+    F("seq", "uint64", "", "sequence number of the packet sent this tick"),
+    F("peer_seq", "uint64", "", "newest peer packet held this tick (0 before the first)"),
+    F("peer_send_ns", "uint64", "ns", "its send stamp, the peer's monotonic clock (0 before the first)"),
+    F("x", "float64", "m", "position of this side's plant"),
+    F("xdot", "float64", "m/s", "velocity of this side's plant"),
+    F("f", "float64", "N", "force the plant sees from the channel (master: reflected; slave: PD force)"),
+    F("wave_out", "float64", "sqrt(W)", "wave sent this tick (master u, slave v), eq. (1)"),
+    F("wave_in", "float64", "sqrt(W)", "wave in the held packet"),
+    F("wave_used", "float64", "sqrt(W)", "wave applied after eq. (5) (0 in the safe state)"),
+    F("int_out", "float64", "sqrt(W) s", "running integral of the wave sent"),
+    F("int_in", "float64", "sqrt(W) s", "running integral in the held packet"),
+    F("int_used", "float64", "sqrt(W) s", "running integral of the wave used"),
+    F("delta", "float64", "sqrt(W) s", "integral mismatch Delta, eq. (5)"),
+    F("sigma", "float64", "1/s", "energy-balance gain in force"),
+)
+
+TOPICS: dict[str, Topic] = {
+    "/master/state": Topic("waveteleop/msg/MasterState", (
+        *_STATE,
+        F("f_h", "float64", "N", "operator force"),
+        F("flags", "uint32", "", "packet flags sent (bit 0 SAFE)"),
+        F("has_peer", "uint8", "", "1: a live peer packet was used this tick"),
+        F("b", "float64", "N s/m", "wave impedance in force (the gain schedule's, ramped)"),
+        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used"),
+    ), "one row per master tick"),
+    "/slave/state": Topic("waveteleop/msg/SlaveState", (
+        *_STATE,
+        F("f_env", "float64", "N", "environment (wall) force on the slave"),
+        F("flags", "uint32", "", "packet flags sent (bit 0 SAFE)"),
+        F("has_peer", "uint8", "", "1: a live peer packet was used this tick"),
+        F("safe", "uint8", "", "1: watchdog safe state"),
+        F("b", "float64", "N s/m", "wave impedance of the held packet (the slave decodes with it)"),
+        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used"),
+    ), "one row per slave tick"),
+    "/master/delay": Topic("waveteleop/msg/Delay", (
+        F("t_ns", "uint64", "ns", "monotonic time of the sample"),
+        F("rtt_ms", "float64", "ms", "newest RTT sample fed to the predictor (NaN: lost)"),
+        F("inband_rtt_ms", "float64", "ms", "RTT measured by the packets' echo fields"),
+        F("forecast_oneway_ms", "float64", "ms", "forecast one-way delay the scheduler uses"),
+        F("sigma_target", "float64", "1/s", "sigma the table gives for the forecast"),
+        F("sigma", "float64", "1/s", "sigma in force (rate-limited towards the target)"),
+        F("b_target", "float64", "N s/m", "wave impedance the table gives for the forecast"),
+        F("b", "float64", "N s/m", "wave impedance in force (ramped in log b towards the target)"),
+        F("stale", "uint8", "", "1: no fresh forecast (the table's fallback gains are used)"),
+    ), "one row per RTT sample"),
+    "/probe/rtt": Topic("waveteleop/msg/ProbeRtt", (
+        F("t_ns", "uint64", "ns", "monotonic time the result arrived"),
+        F("seq", "uint64", "", "probe sequence number"),
+        F("rtt_ms", "float64", "ms", "round-trip time (NaN: lost)"),
+    ), "UDP/ICMP probe results"),
+    "/loop/timing": Topic("waveteleop/msg/LoopTiming", (
+        F("t_ns", "uint64", "ns", "monotonic time"),
+        F("ticks", "uint64", "", "ticks run so far"),
+        F("overruns", "uint64", "", "deadlines skipped"),
+        F("p50_us", "float64", "us", "median tick lateness"),
+        F("p99_us", "float64", "us", "99th percentile tick lateness"),
+        F("max_us", "float64", "us", "largest tick lateness"),
+        F("mean_us", "float64", "us", "mean tick lateness"),
+        F("late", "uint64", "", "ticks late by more than a period"),
+    ), "every stats_every ticks"),
+    "/net/counters": Topic("waveteleop/msg/NetCounters", (
+        F("t_ns", "uint64", "ns", "monotonic time"),
+        F("rx_ok", "uint64", "", "packets accepted"),
+        F("tx", "uint64", "", "packets sent"),
+        *(F(r, "uint64", "", f"packets refused: {r}") for r in (
+            "length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
+            "bad_gain", "duplicate", "too_old", "stale",
+            # common.proto.link (issue 8): authentic but not fresh
+            "epoch", "old_epoch", "unproven", "second_peer", "late")),
+        F("log_dropped", "uint64", "", "log records dropped (writer queue full)"),
+    ), "every stats_every ticks; counters are totals since start"),
+    "/net/clock": Topic("waveteleop/msg/ClockOffset", (
+        F("t_ns", "uint64", "ns", "monotonic time of the estimate"),
+        F("wall_ns", "uint64", "ns", "this host's wall clock (UTC since the epoch) at t_ns"),
+        F("offset_ns", "int64", "ns", "peer monotonic clock minus ours (NTP on-wire, min-RTT sample)"),
+        F("rtt_ns", "int64", "ns", "round trip of the sample the offset comes from"),
+        F("uncertainty_ns", "int64", "ns", "half that RTT: the offset's error bound"),
+        F("valid", "uint8", "", "1: an estimate exists"),
+    ), "this host's estimate of the peer's clock, every stats_every ticks"),
+}
+# /events is the JSON channel McapLog always has (kind + free fields).
+
+# Names older files used -> today's name (readers accept both; see mcaplog.read_log; row() too).
+LEGACY: dict[str, str] = LEGACY_NAMES
+
+LOOP_TIMING = "/loop/timing"
+NET_COUNTERS = "/net/counters"
+NET_CLOCK = "/net/clock"
+
+# topic -> (schema name, [(field, ros2 type)]): the form McapLog.channel takes
+SCHEMAS: dict[str, tuple[str, list[tuple[str, str]]]] = {
+    t: (tp.schema, [(f.name, f.type) for f in tp.fields]) for t, tp in TOPICS.items()}
+UNITS: dict[str, dict[str, str]] = {t: {f.name: f.unit for f in tp.fields} for t, tp in TOPICS.items()}
+
+
+def fields(topic: str) -> list[tuple[str, str]]:
+    return SCHEMAS[topic][1]
+
+
+def unit(topic: str, name: str) -> str:
+    """The unit of ``topic``'s field ``name`` (legacy names too); "" if unknown or dimensionless."""
+    return UNITS.get(topic, {}).get(LEGACY.get(name, name), "")
+
+
+def ros2msg(topic: str) -> str:
+    """The schema text: one ``type name  # [unit] meaning`` line per field."""
+    lines = []
+    for f in TOPICS[topic].fields:
+        note = " ".join(x for x in (f"[{f.unit}]" if f.unit else "", f.doc) if x)
+        lines.append(f"{f.type} {f.name}" + (f"  # {note}" if note else ""))
+    return "\n".join(lines) + "\n"
+
+
+def open_channels(log: McapLog, topics: list[str] | None = None) -> dict[str, Channel]:
+    """Register ``topics`` (default: all) on ``log``; returns topic -> Channel."""
+    return {t: log.channel(t, SCHEMAS[t][0], SCHEMAS[t][1], text=ros2msg(t)) for t in (topics or list(SCHEMAS))}
+
+
+def row(topic: str, **values: float) -> tuple:
+    """Values by field name (legacy names accepted) -> tuple in table order; unknown names raise, missing
+    ones are 0."""
+    values = {LEGACY.get(k, k): v for k, v in values.items()}
+    names = [n for n, _ in SCHEMAS[topic][1]]
+    unknown = set(values) - set(names)
+    if unknown:
+        raise KeyError(f"{topic}: unknown fields {sorted(unknown)}")
+    return tuple(values.get(n, 0) for n in names)
+
+
+def counters_row(t_ns: int, counters: dict[str, int], log_dropped: int = 0) -> tuple:
+    """A ``/net/counters`` row from ``Link.counters.as_dict()`` (``ok`` -> rx_ok)."""
+    c = dict(counters)
+    c["rx_ok"] = c.pop("ok", 0)
+    names = [n for n, _ in SCHEMAS[NET_COUNTERS][1]]
+    c = {k: v for k, v in c.items() if k in names}
+    return row(NET_COUNTERS, **c, t_ns=t_ns, log_dropped=log_dropped)
+
+
+def timing_row(t_ns: int, stats) -> tuple:
+    """A ``/loop/timing`` row from ``rtloop.Ticker.stats()`` (a ``LoopStats``)."""
+    return row(LOOP_TIMING, t_ns=t_ns, ticks=stats.ticks, overruns=stats.overruns, p50_us=stats.p50_us,
+               p99_us=stats.p99_us, max_us=stats.max_us, mean_us=stats.mean_us, late=stats.late)
+
+
+def clock_row(t_ns: int, wall_ns: int, clock) -> tuple:
+    """A ``/net/clock`` row from a ``common.proto.clocksync.ClockSync``."""
+    ok = bool(clock.valid)
+    return row(NET_CLOCK, t_ns=t_ns, wall_ns=wall_ns, offset_ns=int(clock.offset_ns) if ok else 0,
+               rtt_ns=int(clock.rtt_ns) if ok else 0, uncertainty_ns=int(clock.uncertainty_ns) if ok else 0,
+               valid=int(ok))

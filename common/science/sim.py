@@ -1,0 +1,530 @@
+"""The batch simulator: master + channel + slave loop of Fig. 1, many configurations at once.
+
+Every configuration of a sweep (delay model, sigma, b, seed, plant...) advances together in one
+vectorised time loop over arrays of shape (C,). The step functions are the same ones the live daemons
+call with scalars (``common.science``: wave, integral, plant). Channel realisations depend only on
+(seed, direction, delay model), are drawn up front (``channel.realise``) and shared between
+configurations that differ only in the controller, so a configuration run alone and the same
+configuration inside a batch see the same packets and give bit-identical results.
+
+Tick order: at tick j each side reads the newest peer packet that has arrived (a packet sent at tick
+k is usable from tick k+1 on: the loop's own one-sample transport), applies eq. (5), steps its plant
+and sends packet j.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from common.science.channel import ChannelSpec, DelayModel, realise
+from common.science.integral import balance_step, reconstruct_step
+from common.science.metrics import StabilityBounds, VerdictRule
+from common.science.passivity import passivity_step
+from common.science.plant import (
+    MasterCoeffs,
+    OperatorProfile,
+    PlantParams,
+    SlaveCoeffs,
+    Wall,
+    hand_force,
+    master_step,
+    slave_port,
+    slave_step,
+    wall_force,
+)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One teleoperation run.
+
+    b: wave impedance (N s/m). sigma: energy-balance feedback gain of eq. (5) (1/s), applied to u at
+    the slave and, when ``sigma_master``, to v at the master. m2s/s2m: channel per direction (s2m
+    defaults to the m2s spec, with its own random stream). reconstruction: "hold" (newest packet held,
+    plus eq. 5) or "integral" (eq. 4 passive reconstruction from the transmitted integral and energy,
+    noise margin ``eps``). duration/dt in s. seed: channel randomness. pc: the passivity controller
+    (common.science.passivity) clips each port's used wave so neither direction generates energy.
+
+    gains: the gain schedule ((t_s, b, sigma), ...) with increasing t_s, step-hold (``b``/``sigma``
+    before the first step). The master applies it; the packet carries the master's b and sigma, and
+    the slave decodes with the b and sigma of the packet it holds -- as the daemons do. It is computed
+    before the run from delay measurements only (master.experiment via master.policy), never from
+    the loop state, so it can be applied to a whole batch.
+    """
+
+    b: float = 10.0
+    sigma: float = 0.0
+    sigma_master: bool = True
+    operator: OperatorProfile = field(default_factory=OperatorProfile)
+    plant: PlantParams = field(default_factory=PlantParams)
+    wall: Wall = field(default_factory=Wall)
+    m2s: ChannelSpec = field(default_factory=lambda: ChannelSpec(DelayModel("normal", mean=0.1, std=0.02)))
+    s2m: ChannelSpec | None = None
+    duration: float = 10.0
+    dt: float = 0.001
+    seed: int = 0
+    reconstruction: str = "hold"
+    eps: float = 1e-9
+    gains: tuple[tuple[float, float, float], ...] = ()
+    pc: bool = False
+
+    def __post_init__(self) -> None:
+        if not (self.b > 0 and math.isfinite(self.b)):
+            raise ValueError("b must be > 0 (N s/m)")
+        if not (self.sigma >= 0 and math.isfinite(self.sigma)):
+            raise ValueError("sigma must be finite and >= 0 (1/s)")
+        if not (self.dt > 0 and self.duration > 0 and self.duration / self.dt < 1e8):
+            raise ValueError("dt and duration must be > 0 s (and duration/dt < 1e8)")
+        if self.reconstruction not in ("hold", "integral"):
+            raise ValueError("reconstruction must be 'hold' or 'integral'")
+        if self.gains:
+            try:
+                g = np.asarray(self.gains, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError("gains must be ((t_s, b, sigma), ...)") from None
+            if g.ndim != 2 or g.shape[1] != 3:
+                raise ValueError("gains must be ((t_s, b, sigma), ...)")
+            if not np.all(np.isfinite(g)) or np.any(g[:, 1] <= 0) or np.any(g[:, 2] < 0):
+                raise ValueError("gains: times finite, b > 0 N s/m, sigma >= 0 1/s")
+            if np.any(np.diff(g[:, 0]) <= 0):
+                raise ValueError("gains: times must be strictly increasing")
+
+    def gains_at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(b, sigma) in force at times ``t`` (s): the schedule's step-hold, (``b``, ``sigma``) before it."""
+        t = np.asarray(t, dtype=float)
+        if not self.gains:
+            return np.full(t.shape, self.b), np.full(t.shape, self.sigma)
+        g = np.asarray(self.gains, dtype=float)
+        # a step at t_s is in force from the tick whose time is t_s on (tolerance for k*dt rounding)
+        i = np.searchsorted(g[:, 0], t + 1e-12, side="right") - 1
+        ok = i >= 0
+        j = np.maximum(i, 0)
+        return np.where(ok, g[j, 1], self.b), np.where(ok, g[j, 2], self.sigma)
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    @property
+    def channel_s2m(self) -> ChannelSpec:
+        return self.m2s if self.s2m is None else self.s2m
+
+    def with_(self, **kw) -> Scenario:
+        return replace(self, **kw)
+
+
+@dataclass
+class RunResult:
+    """Metrics of one configuration (see common.science.metrics for definitions)."""
+
+    F_err: float
+    xdot_err: float
+    F_rms: float
+    xdot_rms: float
+    pos_rms: float
+    drift: float
+    x_m_final: float
+    x_s_final: float
+    F_m_final: float
+    F_s_final: float
+    energy_min: float
+    energy_through: float
+    generated_u: float
+    generated_v: float
+    gen_power_max: float
+    gen_power_mean: float
+    conclusive: float
+    delta_u_final: float
+    delta_v_final: float
+    stable: bool
+    verdict: str
+
+    @property
+    def energy_generated(self) -> float:
+        return self.generated_u + self.generated_v
+
+    def as_dict(self) -> dict:
+        return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class BatchResult:
+    """Per-configuration metric arrays (C,) and, if recorded, time series (N, C)."""
+
+    metrics: dict[str, np.ndarray]
+    stable: np.ndarray
+    verdict: list[str]
+    t: np.ndarray
+    series: dict[str, np.ndarray] | None = None
+
+    def run(self, i: int) -> RunResult:
+        m = {k: float(v[i]) for k, v in self.metrics.items()}
+        return RunResult(**m, stable=bool(self.stable[i]), verdict=self.verdict[i])
+
+
+_SERIES = ("F_h", "F_m", "F_s", "F_env", "xdot_m", "xdot_s", "x_m", "x_s", "u_m", "v_s",
+           "delta_u", "delta_v", "energy", "sigma", "b_m", "b_s", "balance_u", "balance_v",
+           "delay_m2s", "delay_s2m")
+
+
+def simulate(sc: Scenario, record: bool = True, bounds: StabilityBounds | None = None,
+             rule: VerdictRule | None = None) -> tuple[RunResult, BatchResult]:
+    """Run one scenario; returns its metrics and the (recorded) batch of one."""
+    res = simulate_batch([sc], record=record, bounds=bounds, rule=rule)
+    return res.run(0), res
+
+
+def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: StabilityBounds | None = None,
+                   progress=None, rule: VerdictRule | None = None) -> BatchResult:
+    """Advance all scenarios together. They must share ``dt`` and ``duration``."""
+    if not scs:
+        raise ValueError("no scenarios")
+    dt, n = scs[0].dt, scs[0].steps
+    if any(s.dt != dt or s.steps != n for s in scs):
+        raise ValueError("all scenarios in a batch must share dt and duration")
+    if any(s.reconstruction != scs[0].reconstruction for s in scs):
+        raise ValueError("all scenarios in a batch must share the reconstruction mode")
+    bounds = bounds or StabilityBounds()
+    rule = rule or VerdictRule()
+    C = len(scs)
+    col = np.arange(C)
+    t = np.arange(n) * dt
+
+    def arr(f):
+        return np.array([f(s) for s in scs], dtype=float)
+
+    smask = arr(lambda s: 1.0 if s.sigma_master else 0.0)
+    # Scheduled gains: (n, C) tables built only when some configuration has a schedule, so plain
+    # sweeps keep their constant coefficients (and their exact arithmetic).
+    scheduled = any(s.gains for s in scs)
+    b0, sig0 = arr(lambda s: s.b), arr(lambda s: s.sigma)
+    if scheduled:
+        tabs = [s.gains_at(t) for s in scs]
+        b_tab = np.stack([g[0] for g in tabs], axis=1)
+        s_tab = np.stack([g[1] for g in tabs], axis=1)
+    pc = np.array([s.pc for s in scs], bool)
+    any_pc = bool(pc.any())
+    mm, cm, km = arr(lambda s: s.plant.m_master), arr(lambda s: s.plant.b_master), arr(lambda s: s.plant.k_master)
+    ms, cs = arr(lambda s: s.plant.m_slave), arr(lambda s: s.plant.b_slave)
+    kp, kd = arr(lambda s: s.plant.kp), arr(lambda s: s.plant.kd)
+    mcoef = MasterCoeffs.make(b0, dt, mm, cm, km)
+    scoef = SlaveCoeffs.make(b0, dt, ms, kp, kd, cs)
+    wk, wc, wp = arr(lambda s: s.wall.stiffness), arr(lambda s: s.wall.damping), arr(lambda s: s.wall.position)
+
+    # Operator forces: one row per distinct profile.
+    profiles: dict[OperatorProfile, int] = {}
+    pidx = np.array([profiles.setdefault(s.operator, len(profiles)) for s in scs])
+    F_h_tab = np.stack([p.force(t) for p in profiles]).astype(float)
+    # "track" operators (a hand impedance): F_h depends on the master's state; tabulate r, r'
+    track = np.array([s.operator.is_track for s in scs])
+    any_track = bool(track.any())
+    if any_track:
+        refs = [p.reference(t) if p.is_track else (np.zeros(n), np.zeros(n)) for p in profiles]
+        R_tab = np.stack([r[0] for r in refs])
+        Rd_tab = np.stack([r[1] for r in refs])
+        kh_op = arr(lambda s: s.operator.kh if s.operator.is_track else 0.0)
+        bh_op = arr(lambda s: s.operator.bh if s.operator.is_track else 0.0)
+
+    # Channel realisations, shared between configurations with the same (spec, seed, direction).
+    real: dict[tuple, int] = {}
+    rows: list[np.ndarray] = []
+
+    def ridx(spec: ChannelSpec, seed: int, direction: int) -> int:
+        key = (spec, seed, direction)
+        if key not in real:
+            real[key] = len(rows)
+            rows.append(realise(spec, n, dt, seed, direction))
+        return real[key]
+
+    r_m2s = np.array([ridx(s.m2s, s.seed, 0) for s in scs])
+    r_s2m = np.array([ridx(s.channel_s2m, s.seed, 1) for s in scs])
+    newest = np.stack(rows)  # (R, n) packet index held at each tick, -1 = none
+    # Packet histories are rings of L rows (L > the oldest packet ever held) plus a zero row for
+    # "no packet yet", small enough to stay in cache; gathers use flat indices, one np.take each.
+    ages = np.arange(n)[None, :] - newest
+    L = int(ages[newest >= 0].max()) + 1 if (newest >= 0).any() else 1
+    win = max(1, int(round(rule.window_s / dt)))
+    # the RTT the verdict's horizon scales with: mean age of the held packets, both ways
+    rtt = np.zeros(C)
+    for i in range(C):
+        a, b_ = newest[r_m2s[i]], newest[r_s2m[i]]
+        if (a >= 0).any() and (b_ >= 0).any():
+            rtt[i] = (ages[r_m2s[i]][a >= 0].mean() + ages[r_s2m[i]][b_ >= 0].mean()) * dt
+
+    def ring(held: np.ndarray) -> np.ndarray:
+        return np.where(held < 0, L, held % L).astype(np.int64) * C + col
+
+    held_m2s = ring(newest[r_m2s].T)  # (n, C)
+    held_s2m = ring(newest[r_s2m].T)
+    has_m2s = (newest[r_m2s].T >= 0).astype(float)
+    has_s2m = (newest[r_s2m].T >= 0).astype(float)
+
+    integral_mode = scs[0].reconstruction == "integral"
+    eps = np.array([s.eps for s in scs])
+
+    shape = (L + 1, C)
+    u_hist, U_hist = np.zeros(shape), np.zeros(shape)
+    v_hist, V_hist = np.zeros(shape), np.zeros(shape)
+    Fs_hist, xdm_hist, xm_hist = np.zeros(shape), np.zeros(shape), np.zeros(shape)
+    Eu_hist, Ev_hist = np.zeros(shape), np.zeros(shape)  # running wave energy sent (packet field)
+    # b and sigma carried by the master's packets; the zero row ("no packet yet") holds the initial gains
+    bh, sh = np.empty(shape), np.empty(shape)
+    bh[:] = b0
+    sh[:] = sig0
+    if integral_mode:
+        Ue_hist, Ve_hist = np.zeros(shape), np.zeros(shape)
+
+    z = np.zeros(C)
+    x_m, xd_m, x_s, xd_s, x_sd = z.copy(), z.copy(), z.copy(), z.copy(), z.copy()
+    U_m, V_s, Iu, Iv = z.copy(), z.copy(), z.copy(), z.copy()
+    Ue_m, Ve_s, Iue, Ive = z.copy(), z.copy(), z.copy(), z.copy()
+    Eu_m, Ev_s, Eu_used, Ev_used = z.copy(), z.copy(), z.copy(), z.copy()
+    gen_u, gen_v = z.copy(), z.copy()
+    W_win: list[np.ndarray] = [z.copy()]
+    E_ch, E_thru = z.copy(), z.copy()
+    e_min = z.copy()
+    ferr_max, xerr_max, ferr_ss, xerr_ss, perr_ss = z.copy(), z.copy(), z.copy(), z.copy(), z.copy()
+    ferr_n, xerr_n = z.copy(), z.copy()
+    diverged_at = np.full(C, -1.0)
+    F_lim = bounds.force_limit(np.abs(F_h_tab).max(axis=1)[pidx])
+    if any_track:  # a hand's force is bounded by its stiffness times the reach (+ its damping)
+        reach = np.abs(R_tab).max(axis=1)[pidx] + np.abs(Rd_tab).max(axis=1)[pidx] * 0.1
+        F_lim = np.where(track, bounds.force_limit(kh_op * reach + 1.0), F_lim)
+    du = dv = z
+    F_m = F_s = z
+    b_m, sig_m_raw = b0, sig0
+    b_s = b0
+
+    if record:
+        ser = {k: np.zeros((n, C)) for k in _SERIES}
+
+    for j in range(n):
+        w = j % L
+        ks = held_s2m[j]
+        km_ = held_m2s[j]
+        if scheduled:
+            b_m, sig_m_raw = b_tab[j], s_tab[j]
+            mcoef = MasterCoeffs.make(b_m, dt, mm, cm, km)
+        sig_m = sig_m_raw * smask
+        # --- master tick: v from the newest slave packet, eq. (5), passivity, plant, send u ---
+        v_hat = v_hist.take(ks)
+        V_rx = V_hist.take(ks)
+        if integral_mode:
+            v_used, Iv, Ive, dv = reconstruct_step(V_rx, Ve_hist.take(ks), Iv, Ive, dt, eps)
+        else:
+            v_used, Iv, dv = balance_step(v_hat, V_rx, Iv, sig_m, dt)
+        if any_pc:
+            v_pc, Ev_used, bal_v = passivity_step(v_used, Ev_hist.take(ks), Ev_used, dt, pc)
+            Iv = Iv + (v_pc - v_used) * dt  # the used-integral account follows what was really applied
+            v_used = v_pc
+        else:
+            v_used, Ev_used, bal_v = passivity_step(v_used, Ev_hist.take(ks), Ev_used, dt)
+        np.maximum(gen_v, -bal_v, out=gen_v)
+        F_hj = F_h_tab[:, j][pidx]
+        if any_track:
+            F_hj = np.where(track, hand_force(R_tab[:, j][pidx], Rd_tab[:, j][pidx], x_m, xd_m, kh_op, bh_op), F_hj)
+        x_m, xd_m, F_m, u_m = master_step(x_m, xd_m, F_hj, v_used, mcoef)
+        U_m = U_m + u_m * dt
+        Eu_m = Eu_m + 0.5 * u_m * u_m * dt
+        u_hist[w] = u_m
+        U_hist[w] = U_m
+        Eu_hist[w] = Eu_m
+        xdm_hist[w] = xd_m
+        xm_hist[w] = x_m
+        if scheduled:
+            bh[w] = b_m
+            sh[w] = sig_m_raw
+        # --- slave tick: u from the newest master packet (decoded with its b), eq. (5) with its sigma,
+        #     passivity, PD + wall, send v ---
+        if scheduled:
+            b_s = bh.take(km_)
+            sig_s = sh.take(km_)
+            scoef = SlaveCoeffs.make(b_s, dt, ms, kp, kd, cs)
+        else:
+            sig_s = sig0
+        u_hat = u_hist.take(km_)
+        U_rx = U_hist.take(km_)
+        if integral_mode:
+            Ue_m = Ue_m + u_m * u_m * dt
+            Ue_hist[w] = Ue_m
+            u_used, Iu, Iue, du = reconstruct_step(U_rx, Ue_hist.take(km_), Iu, Iue, dt, eps)
+        else:
+            u_used, Iu, du = balance_step(u_hat, U_rx, Iu, sig_s, dt)
+        if any_pc:
+            u_pc, Eu_used, bal_u = passivity_step(u_used, Eu_hist.take(km_), Eu_used, dt, pc)
+            Iu = Iu + (u_pc - u_used) * dt
+            u_used = u_pc
+        else:
+            u_used, Eu_used, bal_u = passivity_step(u_used, Eu_hist.take(km_), Eu_used, dt)
+        np.maximum(gen_u, -bal_u, out=gen_u)
+        F_s, xd_sd, v_s = slave_port(u_used, x_sd, x_s, xd_s, scoef)
+        F_env = wall_force(x_s, xd_s, stiffness=wk, damping=wc, position=wp)
+        x_s, xd_s, x_sd = slave_step(x_s, xd_s, x_sd, F_s, xd_sd, F_env, scoef)
+        V_s = V_s + v_s * dt
+        Ev_s = Ev_s + 0.5 * v_s * v_s * dt
+        v_hist[w] = v_s
+        V_hist[w] = V_s
+        Ev_hist[w] = Ev_s
+        Fs_hist[w] = F_s
+        if integral_mode:
+            Ve_s = Ve_s + v_s * v_s * dt
+            Ve_hist[w] = Ve_s
+        # --- energy stored in the channel (eq. 1 sign convention, common.science.wave) ---
+        P_m = F_m * xd_m
+        P_s = F_s * xd_sd
+        E_ch += (P_m - P_s) * dt
+        E_thru += (np.abs(P_m) + np.abs(P_s)) * dt
+        np.minimum(e_min, E_ch, out=e_min)
+        # --- eqs. (6)-(7) and position tracking: each side against the peer sample it is using ---
+        hs, hm = has_s2m[j], has_m2s[j]
+        fe = np.abs(F_m - Fs_hist.take(ks)) * hs
+        xe = np.abs(xd_s - xdm_hist.take(km_)) * hm
+        pe = (x_s - xm_hist.take(km_)) * hm
+        np.maximum(ferr_max, fe, out=ferr_max)
+        np.maximum(xerr_max, xe, out=xerr_max)
+        ferr_ss += fe * fe
+        xerr_ss += xe * xe
+        perr_ss += pe * pe
+        ferr_n += hs
+        xerr_n += hm
+        if j % 10 == 0 or j == n - 1:
+            # NaN compares False, so a non-finite force counts as diverged too
+            bad = ~(np.maximum(np.abs(F_m), np.abs(F_s)) <= F_lim)
+            if bad.any():
+                diverged_at = np.where(bad & (diverged_at < 0), t[j], diverged_at)
+        if j % win == win - 1:
+            # the windowed verdict: the observers' net balance at each window end
+            W_win.append(bal_u + bal_v)
+        if record:
+            for k, val in (("F_h", F_hj), ("F_m", F_m), ("F_s", F_s), ("F_env", F_env), ("xdot_m", xd_m),
+                           ("xdot_s", xd_s), ("x_m", x_m), ("x_s", x_s), ("u_m", u_m), ("v_s", v_s),
+                           ("delta_u", du), ("delta_v", dv), ("energy", E_ch), ("sigma", sig_s),
+                           ("b_m", b_m), ("b_s", b_s), ("balance_u", bal_u), ("balance_v", bal_v)):
+                ser[k][j] = val
+        if progress is not None and j % 500 == 499:
+            progress(500 * C)
+
+    # net generated power: the observers' balance lost per second over the run after the settling
+    # windows (the contact transient), and the worst single window
+    Wa = np.stack(W_win)  # (windows + 1, C), J
+    k0 = min(int(rule.settle_s / rule.window_s), max(Wa.shape[0] - 2, 0))
+    span = max(Wa.shape[0] - 1 - k0, 1) * win * dt
+    drop = -(Wa[-1] - Wa[k0])
+    pmean = drop / span
+    # the balance's own wander about its trend (a jittered hold's W is a bounded random process whose
+    # swing grows with the delay): residual std of a straight-line fit over the windows after settling
+    Wt = Wa[k0:]
+    if Wt.shape[0] >= 3:
+        x = np.arange(Wt.shape[0], dtype=float)
+        x -= x.mean()
+        slope = (x[:, None] * (Wt - Wt.mean(axis=0))).sum(axis=0) / (x * x).sum()
+        resid = Wt - Wt.mean(axis=0) - slope * x[:, None]
+        wander = resid.std(axis=0)
+    else:
+        wander = z.copy()
+    pmax = np.max(-np.diff(Wa, axis=0), axis=0) / (win * dt) if Wa.shape[0] > 1 else z.copy()
+    allowance = rule.power_w * span + rule.fluct_j + rule.wander_k * wander
+    active = drop > allowance
+    # a slow energy exchange cannot be judged in a few round trips: below min_rtts RTTs of evaluated
+    # run the verdict is "inconclusive" (not stable), so a run judged stable stays stable when longer
+    conclusive = span >= rule.min_rtts * rtt
+    with np.errstate(invalid="ignore", divide="ignore"):
+        metrics = {
+            "F_err": ferr_max,
+            "xdot_err": xerr_max,
+            "F_rms": np.sqrt(ferr_ss / np.maximum(ferr_n, 1)),
+            "xdot_rms": np.sqrt(xerr_ss / np.maximum(xerr_n, 1)),
+            "pos_rms": np.sqrt(perr_ss / np.maximum(xerr_n, 1)),
+            "drift": np.abs(x_s - x_m),
+            "x_m_final": x_m,
+            "x_s_final": x_s,
+            "F_m_final": F_m,
+            "F_s_final": F_s,
+            "energy_min": e_min,
+            "energy_through": E_thru,
+            "generated_u": gen_u,
+            "generated_v": gen_v,
+            "gen_power_max": pmax,
+            "gen_power_mean": pmean,
+            "conclusive": conclusive.astype(float),
+            "delta_u_final": du,
+            "delta_v_final": dv,
+        }
+    stable = (diverged_at < 0) & ~active & conclusive
+    verdict = []
+    for i in range(C):
+        if diverged_at[i] >= 0:
+            verdict.append(f"unstable: state diverged by t={diverged_at[i]:.2f} s "
+                           f"(|F| > {F_lim[i]:.3g} N or non-finite)")
+        elif not conclusive[i]:
+            verdict.append(f"inconclusive: {span:g} s evaluated < {rule.min_rtts:g} RTTs ({rtt[i]:.3g} s each); "
+                           f"net generated power so far {pmean[i] * 1e3:.3g} mW")
+        elif active[i]:
+            verdict.append(f"unstable: sustained active power: the channel generated {pmean[i] * 1e3:.3g} mW on "
+                           f"average after {rule.settle_s:g} s ({drop[i]:.3g} J > {allowance[i]:.3g} J = "
+                           f"{rule.power_w * 1e3:g} mW x {span:g} s + {rule.fluct_j:g} J + {rule.wander_k:g} x "
+                           f"wander {wander[i]:.3g} J)")
+        else:
+            verdict.append(f"stable: bounded; net generated power {pmean[i] * 1e3:.3g} mW "
+                           f"(<= {rule.power_w * 1e3:g} mW), worst {rule.window_s:g} s window {pmax[i] * 1e3:.3g} mW")
+    series = None
+    if record:
+        d_m2s = np.stack([realise_delays(s.m2s, n, dt, s.seed, 0) for s in scs]).T
+        d_s2m = np.stack([realise_delays(s.channel_s2m, n, dt, s.seed, 1) for s in scs]).T
+        ser["delay_m2s"], ser["delay_s2m"] = d_m2s, d_s2m
+        series = ser
+    return BatchResult(metrics=metrics, stable=stable, verdict=verdict, t=t, series=series)
+
+
+def realise_delays(spec: ChannelSpec, n: int, dt: float, seed: int, direction: int) -> np.ndarray:
+    """Age (s) of the packet held at each receive tick (NaN before the first): the delay T(t) the
+    receiver actually experiences, as plotted and as used by eqs. (6)-(7)."""
+    held = realise(spec, n, dt, seed, direction).astype(float)
+    age = (np.arange(n) - held) * dt
+    age[held < 0] = np.nan
+    return age
+
+
+def default_scenario(**kw) -> Scenario:
+    """The scenario the table and the tests default to (see README: the default physics)."""
+    return Scenario(**kw)
+
+
+def _run_chunk(args) -> tuple[dict, np.ndarray, list[str]]:
+    scs, bounds, rule = args
+    r = simulate_batch(scs, record=False, bounds=bounds, rule=rule)
+    return r.metrics, r.stable, r.verdict
+
+
+def simulate_many(scs: Sequence[Scenario], workers: int = 1, bounds: StabilityBounds | None = None,
+                  progress=None, chunks_per_worker: int = 2, rule: VerdictRule | None = None) -> BatchResult:
+    """:func:`simulate_batch` split over ``workers`` processes (configurations are independent, so
+    the results are the same as one batch). ``progress(k)`` is called with configuration-steps done."""
+    scs = list(scs)
+    if workers <= 1 or len(scs) < 2 * workers:
+        return simulate_batch(scs, bounds=bounds, progress=progress, rule=rule)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    nchunk = min(len(scs), workers * chunks_per_worker)
+    edges = np.linspace(0, len(scs), nchunk + 1).astype(int)
+    parts = [scs[a:b] for a, b in zip(edges[:-1], edges[1:])]
+    out: list = [None] * len(parts)
+    # spawn, never fork: a forked child of a process that holds a Zenoh session hangs
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(_run_chunk, (p, bounds, rule)): i for i, p in enumerate(parts)}
+        from concurrent.futures import as_completed
+
+        for f in as_completed(futs):
+            i = futs[f]
+            out[i] = f.result()
+            if progress:
+                progress(len(parts[i]) * scs[0].steps)
+    metrics = {k: np.concatenate([o[0][k] for o in out]) for k in out[0][0]}
+    stable = np.concatenate([o[1] for o in out])
+    verdict = [v for o in out for v in o[2]]
+    return BatchResult(metrics=metrics, stable=stable, verdict=verdict, t=np.arange(scs[0].steps) * scs[0].dt)

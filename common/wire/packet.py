@@ -1,0 +1,300 @@
+"""The one wire packet between master and slave: fixed 128 bytes, little-endian, versioned, HMAC-tagged.
+
+Layout (version 2; every field naturally aligned; ``struct`` format ``<4sBBHQQQdddQQQddQQ16s``):
+
+| off | size | type    | field         | meaning                                                           |
+|-----|------|---------|---------------|-------------------------------------------------------------------|
+| 0   | 4    | bytes   | magic         | ``b"WTLP"``                                                       |
+| 4   | 1    | u8      | version       | ``1``                                                             |
+| 5   | 1    | u8      | flags         | bit 0 SAFE (sender in safe state), 1 BYE (sender shutting down),  |
+|     |      |         |               | 2 ECHO (echo fields valid), 3 S2M (sent by the slave; a packet    |
+|     |      |         |               | reflected back to its sender is refused), bits 4-7 must be 0      |
+| 6   | 2    | u16     | reserved      | must be 0                                                         |
+| 8   | 8    | u64     | session       | session id; both daemons are configured with the same one         |
+| 16  | 8    | u64     | seq           | sender's sequence number (the slave sends one per tick: its tick) |
+| 24  | 8    | u64     | send_ns       | send time, sender's monotonic clock (ns)                          |
+| 32  | 8    | f64     | wave          | wave value u (master->slave) or v (slave->master), eq. (1)        |
+| 40  | 8    | f64     | integral      | running integral of the wave up to send_ns (integral feedback)    |
+| 48  | 8    | f64     | sigma         | integral-feedback gain σ in force at the sender                   |
+| 56  | 8    | u64     | echo_seq      | seq of the newest packet the sender had accepted from its peer    |
+| 64  | 8    | u64     | echo_send_ns  | that packet's send_ns (peer's clock, echoed unchanged)            |
+| 72  | 8    | u64     | echo_dwell_ns | time between its arrival and this send (sender's clock)           |
+| 80  | 16   | bytes   | tag           | HMAC-SHA256(key, bytes 0..79)[:16]; zeros when insecure          |
+
+The peer measures the RTT in-band as ``now - echo_send_ns - echo_dwell_ns`` (both stamps on its own clock,
+the dwell on ours; no clock sync needed).
+
+Decoding never raises: each rejected datagram is counted under one reason (``REASONS``) and ``None`` is
+returned. Replay protection is a sliding window over seq (duplicates and seqs older than the window are
+rejected), as in IPsec's anti-replay window (RFC 4303 §3.4.3).
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+import os
+import struct
+from pathlib import Path
+from typing import NamedTuple
+
+MAGIC = b"WTLP"
+VERSION = 2
+_BODY = struct.Struct("<4sBBHQQQdddQQQddQQ")
+TAG_LEN = 16
+SIZE = _BODY.size + TAG_LEN
+assert _BODY.size == 112 and SIZE == 128
+
+FLAG_SAFE = 0x01
+FLAG_BYE = 0x02
+FLAG_ECHO = 0x04
+FLAG_S2M = 0x08
+_KNOWN_FLAGS = FLAG_SAFE | FLAG_BYE | FLAG_ECHO | FLAG_S2M
+
+U64_MAX = (1 << 64) - 1
+MIN_KEY_LEN = 16
+# a random 16-byte key has < 8 distinct byte values with probability ~1e-9; all zeros or "abab..." has 1-2
+MIN_KEY_DISTINCT = 8
+
+REASONS = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
+           "bad_gain", "duplicate", "too_old", "stale",
+           # refused by common.proto.link (authentic packets that are not fresh; see common/proto/link.py)
+           "epoch", "old_epoch", "unproven", "second_peer", "late")
+_ZERO_TAG = bytes(TAG_LEN)
+
+
+class Packet(NamedTuple):
+    """One decoded packet; see the module docstring for each field's meaning.
+
+    A NamedTuple rather than a frozen dataclass: building one is ~4x cheaper, and it is built per packet.
+    """
+
+    session: int
+    seq: int
+    send_ns: int
+    wave: float
+    integral: float
+    sigma: float
+    flags: int = 0
+    echo_seq: int = 0
+    echo_send_ns: int = 0
+    echo_dwell_ns: int = 0
+    b: float = 10.0
+    energy: float = 0.0
+    epoch: int = 0
+    echo_epoch: int = 0
+
+    @property
+    def safe(self) -> bool:
+        return bool(self.flags & FLAG_SAFE)
+
+    @property
+    def bye(self) -> bool:
+        return bool(self.flags & FLAG_BYE)
+
+    @property
+    def has_echo(self) -> bool:
+        return bool(self.flags & FLAG_ECHO)
+
+
+class Counters(dict):
+    """dict reason -> count of refused datagrams, plus ``ok`` (accepted) and ``tx`` (sent); all keys exist."""
+
+    def __init__(self) -> None:
+        super().__init__(dict.fromkeys(("ok", "tx", *REASONS), 0))
+
+    def inc(self, reason: str, n: int = 1) -> None:
+        self[reason] = self.get(reason, 0) + n
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self)
+
+    def drops(self) -> int:
+        """All refusals (every key but ``ok`` and ``tx``)."""
+        return sum(v for k, v in self.items() if k not in ("ok", "tx"))
+
+
+class ReplayWindow:
+    """Sliding anti-replay window over u64 sequence numbers (bitmap of the last ``size`` seqs)."""
+
+    __slots__ = ("size", "highest", "_bits")
+
+    def __init__(self, size: int = 1024) -> None:
+        if size < 1:
+            raise ValueError("replay window size must be >= 1")
+        self.size = size
+        self.highest = -1  # no packet yet
+        self._bits = 0  # bit i set <=> seq (highest - i) was seen
+
+    def check(self, seq: int) -> str | None:
+        """Reason the seq is refused (``duplicate``/``too_old``), or None; does not update."""
+        if seq > self.highest:
+            return None
+        off = self.highest - seq
+        if off >= self.size:
+            return "too_old"
+        return "duplicate" if (self._bits >> off) & 1 else None
+
+    def mark(self, seq: int) -> None:
+        """Record seq as seen (call only after ``check`` returned None and the tag verified)."""
+        if seq > self.highest:
+            shift = seq - self.highest
+            self._bits = ((self._bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size else 1
+            self.highest = seq
+        else:
+            self._bits |= 1 << (self.highest - seq)
+
+
+def _tag(key: bytes | None, body: bytes) -> bytes:
+    if key is None:
+        return _ZERO_TAG
+    return hmac.digest(key, body, "sha256")[:TAG_LEN]  # one-shot C path: cheaper than hmac.new()
+
+
+def _u64(name: str, v: int) -> int:
+    if not 0 <= v <= U64_MAX:
+        raise ValueError(f"{name}={v} does not fit in u64")
+    return v
+
+
+def encode(pkt: Packet, key: bytes | None) -> bytes:
+    """Serialise ``pkt`` and append its tag (zeros when ``key`` is None: insecure loopback only)."""
+    if pkt.flags & ~_KNOWN_FLAGS & 0xFF or not 0 <= pkt.flags <= 0xFF:
+        raise ValueError(f"unknown flag bits in {pkt.flags:#x}")
+    try:  # struct range-checks every u64 (negative or >= 2**64 raises)
+        body = _BODY.pack(MAGIC, VERSION, pkt.flags, 0, pkt.session, pkt.seq, pkt.send_ns, pkt.wave,
+                          pkt.integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
+                          pkt.b, pkt.energy, pkt.epoch, pkt.echo_epoch)
+    except struct.error as e:
+        raise ValueError(f"packet field out of range: {e} ({pkt})") from None
+    return body + _tag(key, body)
+
+
+def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | None) -> Packet | str:
+    """Packet, or the reason it was refused. Stateless (no replay check)."""
+    if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) != SIZE:
+        return "length"
+    data = bytes(data)
+    if data[:4] != MAGIC:
+        return "magic"
+    _, ver, flags, reserved, sess, seq, send_ns, wave, integ, sigma, eseq, esend, edwell, b, energy, \
+        epoch, eepoch = _BODY.unpack_from(data)
+    if ver != VERSION:
+        return "version"
+    if reserved != 0 or flags & ~_KNOWN_FLAGS:
+        return "reserved"
+    # Authenticate before trusting any field for anything but framing.
+    if not hmac.compare_digest(_tag(key, data[:_BODY.size]), data[_BODY.size:]):
+        return "bad_tag"
+    if session is not None and sess != session:
+        return "session"
+    if s2m is not None and bool(flags & FLAG_S2M) != s2m:
+        return "direction"
+    if not (math.isfinite(wave) and math.isfinite(integ) and math.isfinite(sigma) and math.isfinite(energy)
+            and math.isfinite(b)):
+        return "non_finite"
+    if not (b > 0 and sigma >= 0):
+        return "bad_gain"  # a b <= 0 would make every decoded force 0/0; a negative sigma is not a gain
+    return Packet(sess, seq, send_ns, wave, integ, sigma, flags, eseq, esend, edwell, b, energy, epoch, eepoch)
+
+
+def classify(data: object, key: bytes | None, session: int | None = None,
+             window: ReplayWindow | None = None, s2m: bool | None = None) -> Packet | str:
+    """The decoded packet, or the name of the reason (one of ``REASONS``) it is refused. Never raises.
+
+    ``key=None`` accepts only untagged (all-zero tag) packets, so a keyed and an unkeyed side never
+    talk to each other by accident. ``s2m`` (if not None) is the direction bit the receiver expects.
+    With ``window`` given, duplicates and too-old seqs are refused and accepted seqs are marked.
+    """
+    try:
+        res = _parse(data, key, session, s2m)
+        if not isinstance(res, str) and window is not None:
+            why = window.check(res.seq)
+            if why is not None:
+                return why
+            window.mark(res.seq)
+        return res
+    except Exception:  # noqa: BLE001 -- belt and braces: nothing may escape into the control loop
+        return "length"
+
+
+def decode(data: object, key: bytes | None, session: int | None = None,
+           window: ReplayWindow | None = None, counters: Counters | None = None,
+           s2m: bool | None = None) -> Packet | None:
+    """``classify`` that counts: the packet, or None with its reason counted in ``counters``."""
+    res = classify(data, key, session, window, s2m)
+    if isinstance(res, str):
+        if counters is not None:
+            counters.inc(res)
+        return None
+    if counters is not None:
+        counters.inc("ok")
+    return res
+
+
+class Codec:
+    """Encoder/decoder bound to one session, key and direction, with its replay window and counters.
+
+    ``key=None`` is refused unless ``insecure=True`` (loopback tests and demos only). ``s2m`` is the
+    direction bit this side *receives* (None: do not check).
+    """
+
+    def __init__(self, session: int, key: bytes | None, *, insecure: bool = False, window: int = 1024,
+                 s2m: bool | None = None):
+        if key is None and not insecure:
+            raise ValueError("a packet key is required (pass insecure=True to run unauthenticated)")
+        if key is not None and len(key) < MIN_KEY_LEN:
+            raise ValueError(f"packet key must be at least {MIN_KEY_LEN} bytes")
+        self.session = _u64("session", session)
+        self.key = key
+        self.s2m = s2m
+        self.window = ReplayWindow(window)
+        self.counters = Counters()
+
+    def encode(self, pkt: Packet) -> bytes:
+        out = encode(pkt, self.key)
+        self.counters.inc("tx")
+        return out
+
+    def decode(self, data: object) -> Packet | None:
+        return decode(data, self.key, self.session, self.window, self.counters, self.s2m)
+
+
+def load_key(path: str | os.PathLike | None = None, env: str = "TELEOP_KEY") -> bytes:
+    """The HMAC key from ``path`` (file holding hex, e.g. ``openssl rand -hex 32``) or else env ``env`` (hex).
+
+    Raises ``common.errors.UserError`` naming the source when the key is missing, not hex, too short, weak
+    (fewer than ``MIN_KEY_DISTINCT`` distinct byte values: all zeros, one repeated byte), or when the key
+    file can be read by others or written by anyone but its owner (``chmod 600``).
+    """
+    from common.errors import UserError
+
+    if path is not None:
+        p = Path(path)
+        try:
+            st = p.stat()
+            text = p.read_text(encoding="ascii").strip()
+        except (OSError, UnicodeDecodeError) as e:
+            raise UserError(f"cannot read key file {p}: {e}") from None
+        src = f"key file {p}"
+    else:
+        text = os.environ.get(env, "").strip()
+        if not text:
+            raise UserError(f"no packet key: give a key file or set ${env} (hex: `openssl rand -hex 32`)")
+        src = f"${env}"
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise UserError(f"{src} must hold the key as hex") from None
+    if len(key) < MIN_KEY_LEN:
+        raise UserError(f"{src}: key too short ({len(key)} bytes, need >= {MIN_KEY_LEN})")
+    if len(set(key)) < MIN_KEY_DISTINCT:
+        raise UserError(f"{src}: weak key ({len(set(key))} distinct byte values, e.g. all zeros): make one with "
+                        "`openssl rand -hex 32`")
+    if path is not None:
+        import stat as _stat
+
+        if _stat.S_ISREG(st.st_mode) and st.st_mode & (_stat.S_IROTH | _stat.S_IWOTH | _stat.S_IWGRP):
+            who = "readable by others" if st.st_mode & _stat.S_IROTH else "writable by others than its owner"
+            raise UserError(f"{src} is {who} (mode {_stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}")
+    return key
