@@ -6,8 +6,10 @@ pulling the master to an intended position) -> master plant -> wave port (eq. 1)
 corrected by eq. (5) and watched by the passivity observer (clipped by the controller when ``pc``); u,
 its running integral and energy go out in the packet together with the gains in force (b, sigma), which
 the one gain policy (master.policy.GainPolicy: forecast -> table -> ramp -> staleness) picks. The daemon owns the clock,
-the Zenoh session, the prober thread and the log; it calls :meth:`MasterCore.receive`,
-:meth:`MasterCore.rtt` and :meth:`MasterCore.tick` with monotonic nanoseconds.
+the Zenoh session, the prober and the log; it calls :meth:`MasterCore.receive`, :meth:`MasterCore.rtt`
+(prober samples) and :meth:`MasterCore.tick` with monotonic nanoseconds. The core composes the peer
+port (``core.port``: link, receiver, watchdog), reads the gains from the one policy object, and feeds
+the in-band RTT to its predictor itself (``inband_every``).
 """
 
 from __future__ import annotations
@@ -15,68 +17,89 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from common.io.logschema import DelayRow, MasterState
+from common.proto.events import transition
 from common.proto.link import Link
-from common.proto.peer import PeerPort, TickOut
+from common.proto.peer import PeerPort, PortParams, TickOut
 from common.science.passivity import GenerationGuard
-from common.science.plant import MasterCoeffs, OperatorProfile, PlantParams, hand_force, master_step
+from common.science.plant import MasterCoeffs, OperatorProfile, hand_force, master_step
 from common.wire.packet import FLAG_SAFE
+from master.events import Forecast, GainsChanged, ObserverTrip, OperatorStart
 from master.policy import GainPolicy
 
 
 @dataclass(frozen=True)
-class MasterParams:
-    """rate_hz: loop rate; b: the plant coefficients' initial wave impedance (N s/m; the policy's b is in
-    force from the first tick, and every packet tells the slave which b it carries); timeout_ms:
-    watchdog; sigma_master: apply eq. (5) to v here too; oneway_factor: one-way delay = factor x RTT
-    forecast; pc: passivity controller on the incoming wave (common.science.passivity); observer_trip_j: a
-    deficit of the passivity observer above this (J) counts as a trip (sigma forced to 0 by the
-    policy). The forecast's staleness rule belongs to the policy (policy.max_age_s)."""
+class MasterParams(PortParams):
+    """The master's ``[control]``: :class:`~common.proto.peer.PortParams` plus sigma_master: apply eq. (5)
+    to v here too; oneway_factor: one-way delay = factor x RTT forecast; observer_trip_j: a deficit of
+    the passivity observer above this (J) counts as a trip (sigma forced to 0 by the policy); operator:
+    the simulated operator. The forecast's staleness rule belongs to the policy (policy.max_age_s)."""
 
-    rate_hz: float = field(default=1000.0, metadata={"min": 1.0, "max": 100_000.0})
-    b: float = 10.0
-    timeout_ms: float = field(default=100.0, metadata={"min": 1})
     sigma_master: bool = True
     oneway_factor: float = 0.5
-    pc: bool = False
     observer_trip_j: float = 0.05
-    plant: PlantParams = field(default_factory=PlantParams)
     operator: OperatorProfile = field(default_factory=OperatorProfile)
 
-    def __post_init__(self) -> None:
-        # b = 0 ran (every wave then 0/0); rate_hz = 0 died in a ZeroDivisionError
-        if not self.b > 0:
-            raise ValueError(f"b must be > 0 N s/m, got {self.b}")
 
+class MasterCore:
+    """The master's per-tick control law, sans-I/O.
 
-class MasterCore(PeerPort):
-    def __init__(self, params: MasterParams, link: Link, policy: GainPolicy, predictor=None):
-        super().__init__(params.rate_hz, params.timeout_ms, link)
+    Parameters
+    ----------
+    params : MasterParams
+        Loop rate, plant, operator, watchdog.
+    link : Link
+        The authenticated link to the slave (composed into :attr:`port`).
+    policy : GainPolicy
+        The one owner of b and sigma (and their targets).
+    predictor : object, optional
+        An RTT predictor (``update(rtt_ms)``, ``forecast(h) -> ms``) from ``probe.predictors``.
+    inband_every : int, optional
+        Feed the RTT the packets measure themselves (``Link.last_rtt_ns``) to the predictor every this many
+        ticks (None: RTT samples come only through :meth:`rtt`, e.g. from a prober).
+    """
+
+    def __init__(self, params: MasterParams, link: Link, policy: GainPolicy, predictor=None,
+                 inband_every: int | None = None):
+        self.port = PeerPort(params.rate_hz, params.timeout_ms, link)
+        self.link = link
+        self.dt = self.port.dt
         self.p = params
         self.policy = policy
         self.predictor = predictor
-        self.b = policy.b
-        self.mc = self._coeffs(self.b)
+        self.inband_every = inband_every
+        self._coeffs_b = policy.b  # the b self.mc was made for
+        self.mc = self._coeffs(policy.b)
         self.guard = GenerationGuard()
         self._guard_base = 0.0
         self.x = self.xdot = 0.0
-        self.sigma = 0.0
-        self.b_target = self.b
         self.last_rtt_ms = math.nan
         self.forecast_ms = math.nan
         self.observer_ok = True
         self.k0: int | None = None  # tick at which the link first came up: the operator's time origin
         self.last_valid_rtt_ns: int | None = None  # arrival of the newest usable RTT sample
         self.forecast_stale = False
+        self._last_inband_ns: int | None = None
+        self._fresh_rtt = False  # an RTT sample arrived since the last tick: log a /master/delay row
 
     def _coeffs(self, b: float) -> MasterCoeffs:
         pl = self.p.plant
         return MasterCoeffs.make(b, self.dt, pl.m_master, pl.b_master, pl.k_master)
 
+    # -- the peer port -----------------------------------------------------------------------------------
+    def receive(self, datagram: bytes, now_ns: int):
+        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`)."""
+        return self.port.receive(datagram, now_ns)
+
+    def bye(self, now_ns: int) -> bytes:
+        return self.port.bye(now_ns)
+
     # -- inputs ------------------------------------------------------------------------------------------
     def rtt(self, rtt_ms: float, now_ns: int | None = None) -> None:
-        """A probe result (NaN = lost) for the predictor; ``now_ns`` (when given) dates it, so a forecast
-        that no valid sample has refreshed for the policy's ``max_age_s`` is treated as missing."""
+        """A probe result (ms; NaN = lost) for the predictor; ``now_ns`` (when given) dates it, so a
+        forecast that no valid sample has refreshed for the policy's ``max_age_s`` is treated as missing."""
         self.last_rtt_ms = rtt_ms
+        self._fresh_rtt = True
         if now_ns is not None and math.isfinite(rtt_ms) and rtt_ms >= 0:
             self.last_valid_rtt_ns = now_ns
         if self.predictor is not None:
@@ -87,33 +110,48 @@ class MasterCore(PeerPort):
     def forecast_oneway_s(self) -> float:
         return self.forecast_ms * self.p.oneway_factor / 1e3
 
+    def _inband(self, k: int, now_ns: int) -> None:
+        """The in-band RTT (the echo fields of the slave's packets) as the predictor's sample source."""
+        if self.inband_every is None or k % self.inband_every:
+            return
+        r = self.link.last_rtt_ns
+        if r is not None and r != self._last_inband_ns:
+            self._last_inband_ns = r
+            self.rtt(r / 1e6, now_ns)
+
+    def _delay_row(self, now_ns: int) -> DelayRow:
+        ib = self.link.last_rtt_ns
+        pol = self.policy
+        return DelayRow(t_ns=now_ns, rtt_ms=self.last_rtt_ms, inband_rtt_ms=ib / 1e6 if ib is not None else math.nan,
+                        forecast_oneway_ms=self.forecast_oneway_s * 1e3, sigma_target=pol.sigma_target,
+                        sigma=pol.sigma, b_target=pol.b_target, b=pol.b, stale=int(pol.stale))
+
     # -- the tick ----------------------------------------------------------------------------------------
     def tick(self, k: int, now_ns: int) -> TickOut:
-        events = self.take_events()
-        link_up = not self.rx.safe
-        if self.k0 is None and self.rx.last_rx_ns is not None:
+        self._inband(k, now_ns)
+        events = self.port.take_events()
+        link_up = not self.port.safe
+        if self.k0 is None and self.link.last_rx_ns is not None:
             self.k0 = k
-            events.append(("operator_start", {"tick": k}))
+            events.append(OperatorStart(k))
         forecast = self.forecast_oneway_s
         g = self.policy.update(now_ns, forecast, self.last_valid_rtt_ns, link_up, self.observer_ok)
         stale = self.policy.stale and self.last_valid_rtt_ns is not None
         if stale != self.forecast_stale:
             self.forecast_stale = stale
             last = self.last_valid_rtt_ns
-            events.append(("forecast_stale" if stale else "forecast_fresh",
-                           {"last_sample_age_ms": (now_ns - last) / 1e6 if last is not None else None,
-                            "forecast_oneway_ms": forecast * 1e3}))
+            age = (now_ns - last) / 1e6 if last is not None else None
+            events.append(Forecast(stale, age, forecast * 1e3))
         if g.changed:
-            events.append(("gains", {"b_target": g.b_target, "sigma_target": g.sigma_target, "reason": g.changed,
-                                     "forecast_oneway_ms": forecast * 1e3}))
-        self.sigma, self.b_target = g.sigma, g.b_target
-        if g.b != self.b:
-            self.b = g.b
+            events.append(GainsChanged(g.b_target, g.sigma_target, g.changed, forecast * 1e3))
+        if g.b != self._coeffs_b:
+            self._coeffs_b = g.b
             self.mc = self._coeffs(g.b)
         sigma = g.sigma
-        s = self.rx.step(now_ns, sigma if self.p.sigma_master else 0.0, self.p.pc)
-        if s.event:
-            events.append((s.event, {"side": "master", "peer_seq": s.seq}))
+        s = self.port.step(now_ns, sigma if self.p.sigma_master else 0.0, self.p.pc)
+        ev = transition(s.event, "master", s.seq)
+        if ev is not None:
+            events.append(ev)
             if s.event == "resume":
                 self._guard_base = self.guard.generated
         if self.k0 is None:
@@ -133,19 +171,20 @@ class MasterCore(PeerPort):
             gen = self.guard.update(s.balance)
             ok = gen - self._guard_base <= self.p.observer_trip_j
             if not ok and self.observer_ok:
-                events.append(("observer", {"generated_j": gen - self._guard_base, "balance_j": s.balance}))
+                events.append(ObserverTrip(gen - self._guard_base, s.balance))
             if not ok:
                 self._guard_base = gen  # re-arm: the policy holds sigma at 0 for its holdoff
             self.observer_ok = ok
         F_m, u = float(F_m), float(u)
-        self.int_out += u * self.dt
-        self.energy_out += 0.5 * u * u * self.dt
-        self.b_out = self.b
-        seq = self.link.next_seq
-        datagram = self.link.encode(now_ns, u, self.int_out, sigma, FLAG_SAFE if s.safe else 0, b=self.b,
-                                    energy=self.energy_out)
+        seq, datagram = self.port.send(now_ns, u, sigma, s.safe, g.b)
         has = s.seq >= 0
-        state = (now_ns, seq, max(s.seq, 0), s.send_ns if has else 0, self.x, self.xdot, F_m, u, s.wave_hat,
-                 s.wave_used, self.int_out, s.int_rx, s.int_used, s.delta, sigma, F_h,
-                 FLAG_SAFE if s.safe else 0, int(has and not s.safe), self.b, s.balance)
-        return TickOut(datagram, state, events)
+        state = MasterState(
+            t_ns=now_ns, seq=seq, peer_seq=max(s.seq, 0), peer_send_ns=s.send_ns if has else 0, x=self.x,
+            xdot=self.xdot, f=F_m, wave_out=u, wave_in=s.wave_hat, wave_used=s.wave_used, int_out=self.port.int_out,
+            int_in=s.int_rx, int_used=s.int_used, delta=s.delta, sigma=sigma, f_h=F_h,
+            flags=FLAG_SAFE if s.safe else 0, has_peer=int(has and not s.safe), b=g.b, balance=s.balance)
+        rows = ()
+        if self._fresh_rtt:
+            self._fresh_rtt = False
+            rows = (("/master/delay", self._delay_row(now_ns)),)
+        return TickOut(datagram, state, events, rows)

@@ -1,41 +1,20 @@
-"""``teleop master``: the operator-side daemon.
-
-    teleop master --config master.toml [--connect udp/10.0.0.2:7447] [--table table.json] [--duration S]
-
-Wires the monotonic clock, the Zenoh transport, the RTT prober thread + predictor and the MCAP log to
-the sans-I/O :class:`master.core.MasterCore`. SIGINT/SIGTERM stop it cleanly: the slave is told (BYE)
-and the log is closed.
+"""The master role of the daemon: its config (``MasterConfig``), how its core is built (gain table,
+policy, predictor, link) and what runs beside its loop (the RTT prober thread). ``teleop master``
+(app.commands.master) parses the flags; the skeleton every daemon shares (app.daemon.run_daemon) wires
+the clock, Zenoh, the log and the loop to the sans-I/O :class:`master.core.MasterCore`.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
-import math
-import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.daemon import (
-    LinkConfig,
-    Loop,
-    Reporter,
-    RunConfig,
-    add_common_arguments,
-    attach_run_files,
-    default_log_path,
-    emulator,
-    load_daemon_config,
-    packet_key,
-    session_id,
-)
 from common.errors import UserError
-from common.io import logschema
-from common.io.config import to_dict
-from common.io.mcaplog import McapLog
+from common.io.logschema import ProbeRttRow
+from common.io.runconfig import LinkConfig, RunConfig, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
 from master.core import MasterCore, MasterParams
@@ -124,47 +103,6 @@ class ProbeThread:
             pass
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_common_arguments(p, "master")
-    p.add_argument("--table", help="gain table JSON from `teleop table`, or `default`: the table shipped with the "
-                   "package (built for the default task suite)")
-    p.add_argument("--policy", choices=("schedule", "sigma_path", "fixed"),
-                   help="gain policy: schedule (b, sigma) from the table (default), sigma_path (the seed's "
-                        "sigma-only schedule, b fixed), fixed (policy.b and policy.sigma)")
-    p.add_argument("--gains-fixed", metavar="B,SIGMA", help="fixed gains, e.g. 14,1 (b N s/m, sigma 1/s); "
-                   "implies --policy fixed")
-    p.add_argument("--sigma-fixed", type=float, help="fixed sigma (1/s) at policy.b; implies --policy fixed")
-    p.add_argument("--task", choices=("wall", "free", "cycle"),
-                   help="the simulated operator of this task (common.science.tasks) and the table's path tuned for it")
-    p.add_argument("--probe", choices=("udp", "icmp", "inband", "none"), help="RTT source for the predictor")
-    p.add_argument("--probe-target", help="slave host for udp/icmp probes")
-    p.add_argument("--predictor", help="predictor name (default jump-ar; ar24 = the seed's)")
-
-
-def config_from_args(args: argparse.Namespace) -> MasterConfig:
-    over = {"table": args.table, "policy.mode": args.policy, "probe.kind": args.probe,
-            "probe.target": args.probe_target, "probe.predictor": args.predictor}
-    if args.sigma_fixed is not None:
-        over.update({"policy.mode": "fixed", "policy.sigma": args.sigma_fixed})
-    if args.gains_fixed is not None:
-        try:
-            b, sg = (float(x) for x in args.gains_fixed.split(","))
-        except ValueError:
-            raise UserError(f"--gains-fixed: expected B,SIGMA (e.g. 14,1), got {args.gains_fixed!r}") from None
-        over.update({"policy.mode": "fixed", "policy.b": b, "policy.sigma": sg})
-    cfg = load_daemon_config(MasterConfig, args, over)
-    if getattr(args, "task", None):
-        from common.science.tasks import task
-
-        cfg = replace(cfg, control=replace(cfg.control, operator=task(args.task).operator),
-                      policy=replace(cfg.policy, task=args.task))
-    if cfg.table is not None and str(cfg.table) == "default":  # the table shipped with the package
-        from master import DEFAULT_TABLE
-
-        cfg = replace(cfg, table=DEFAULT_TABLE)
-    return cfg
-
-
 def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
     table = None
     if cfg.table is not None:
@@ -185,70 +123,56 @@ def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
             predictor = make_predictor(cfg.probe.predictor)
         except ValueError as e:
             raise UserError(f"probe.predictor: {e}") from None
-    import time as _t
-
     link = Link(session_id(cfg.session), key, "master", insecure=key is None,
-                first_seq=_t.monotonic_ns() // 1000)
+                first_seq=time.monotonic_ns() // 1000)
     try:
         policy = GainPolicy(table, cfg.policy)
     except ValueError as e:
         raise UserError(f"policy: {e}") from None
-    return MasterCore(cfg.control, link, policy, predictor)
+    inband = max(1, int(cfg.control.rate_hz / cfg.probe.rate_hz)) if cfg.probe.kind == "inband" else None
+    return MasterCore(cfg.control, link, policy, predictor, inband_every=inband)
 
 
-def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    if args.print_config:
-        print(json.dumps(to_dict(cfg), indent=1, default=str))
-        return 0
-    key = packet_key(cfg.link)
-    core = build_core(cfg, key)
-    emu = emulator(cfg.link)
-    log_path = Path(cfg.run.log) if cfg.run.log else default_log_path("master")
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    prober = ProbeThread(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
-    from common.io.transport import ZenohTransport
+class MasterSide:
+    """What runs beside the master's loop: the prober thread (udp/icmp), whose samples feed the core."""
 
-    log = McapLog(log_path, profile="waveteleop-master")
-    log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
-    attach_run_files(log, "master", cfg, table=cfg.table)
-    delay_ch = logschema.open_channels(log, ["/master/delay", "/probe/rtt"])
-    last_inband = [None]
-    inband_every = max(1, int(cfg.control.rate_hz / cfg.probe.rate_hz))
+    topics = ("/master/delay", "/probe/rtt")
 
-    def before_tick(now: int) -> None:
-        fresh = False
-        if prober is not None:
-            while prober.samples:
-                t, seq, rtt = prober.samples.popleft()
-                core.rtt(rtt, now)
-                log.write(delay_ch["/probe/rtt"], now, (now, seq, rtt))
-                fresh = True
-        elif cfg.probe.kind == "inband" and (now // 1_000_000) % inband_every == 0:
-            r = core.link.last_rtt_ns
-            if r is not None and r != last_inband[0]:
-                last_inband[0] = r
-                core.rtt(r / 1e6, now)
-                fresh = True
-        if fresh:
-            ib = core.link.last_rtt_ns
-            log.write(delay_ch["/master/delay"], now,
-                      (now, core.last_rtt_ms, ib / 1e6 if ib is not None else math.nan, core.forecast_oneway_s * 1e3,
-                       core.policy.sigma_target, core.sigma, core.b_target, core.b, int(core.policy.stale)))
+    def __init__(self, cfg: MasterConfig, core: MasterCore):
+        self.core = core
+        self.prober = ProbeThread(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
 
-    try:
-        with ZenohTransport(cfg.transport, "master") as tr:
-            if prober is not None:
-                prober.start()
-            loop = Loop("master", core, tr, log, cfg.run, cfg.control.rate_hz, emu, before_tick,
-                        Reporter("master", args.json))
-            res = loop.run()
-    except UserError:
-        raise
-    finally:
-        if prober is not None:
-            prober.close()
-        log.close()
-    if args.json:
-        print(json.dumps({"role": "master", "log": str(log_path), **res}), file=sys.stderr)
-    return 0
+    def start(self) -> None:
+        if self.prober is not None:
+            self.prober.start()
+
+    def before_tick(self, now_ns: int) -> list[tuple[str, tuple]]:
+        rows = []
+        if self.prober is not None:
+            while self.prober.samples:
+                _t, seq, rtt = self.prober.samples.popleft()
+                self.core.rtt(rtt, now_ns)
+                rows.append(("/probe/rtt", ProbeRttRow(t_ns=now_ns, seq=seq, rtt_ms=rtt)))
+        return rows
+
+    def close(self) -> None:
+        if self.prober is not None:
+            self.prober.close()
+
+    def summary(self) -> dict:
+        return {}
+
+
+class MasterRole:
+    """The master for the daemon skeleton (``app.daemon.run_daemon``)."""
+
+    name = "master"
+
+    def build_core(self, cfg: MasterConfig, key: bytes | None) -> MasterCore:
+        return build_core(cfg, key)
+
+    def open_side(self, cfg: MasterConfig, core: MasterCore) -> MasterSide:
+        return MasterSide(cfg, core)
+
+    def table(self, cfg: MasterConfig) -> Path | None:
+        return cfg.table

@@ -182,7 +182,7 @@ def oracle_forecast(model: DelayModel, lead_s: float):
 
 # ------------------------------------------------------------------------------------- aggregation
 
-def summarise(per_trace: dict[str, dict[str, dict]], names=None) -> dict[str, dict]:
+def summarise_conditions(per_trace: dict[str, dict[str, dict]], names=None) -> dict[str, dict]:
     """Overall M per condition over ``names`` (default all traces): metrics averaged, ``unstable`` the
     count of unstable runs, ``cost`` the mean normalised cost, ``wins`` traces with the least cost."""
     names = list(per_trace) if names is None else list(names)
@@ -335,8 +335,8 @@ def run_offline(table: GainTable, replays: list[Replay], p: ExperimentParams = E
         per_trace[rp.name] = d
     volatile = [rp.name for rp in replays if is_volatile(rp)]
     steady = [rp.name for rp in replays if not is_volatile(rp)]
-    groups = {"volatile": summarise(per_trace, volatile), "steady": summarise(per_trace, steady)}
-    return {"mode": "offline", "conditions": summarise(per_trace), "per_trace": per_trace,
+    groups = {"volatile": summarise_conditions(per_trace, volatile), "steady": summarise_conditions(per_trace, steady)}
+    return {"mode": "offline", "conditions": summarise_conditions(per_trace), "per_trace": per_trace,
             "per_task_cost": per_task, "groups": groups, "group_members": {"volatile": volatile, "steady": steady},
             "targets": targets(groups), "best_fixed": {"b": best[1], "sigma": best[2]},
             "fixed_costs": {f"b={k[1]:g},sigma={k[2]:g}": v[1] for k, v in fixed_costs.items()},

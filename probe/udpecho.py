@@ -64,7 +64,7 @@ def encode(kind: int, seq: int, t0: int, t1: int = 0, t2: int = 0, key: bytes | 
 
 
 @dataclass(frozen=True, slots=True)
-class Packet:
+class EchoPacket:
     kind: int
     seq: int
     t0: int
@@ -72,8 +72,8 @@ class Packet:
     t2: int
 
 
-def decode(data: bytes, key: bytes | None) -> Packet | str:
-    """A :class:`Packet`, or the drop reason as a string (never raises)."""
+def decode(data: bytes, key: bytes | None) -> EchoPacket | str:
+    """An :class:`EchoPacket`, or the drop reason as a string (never raises)."""
     if len(data) < BODY_LEN:
         return "short"
     try:
@@ -94,7 +94,7 @@ def decode(data: bytes, key: bytes | None) -> Packet | str:
             return "untagged"
         if not hmac.compare_digest(data[BODY_LEN:], _tag(key, data[:BODY_LEN])):
             return "bad_tag"
-    return Packet(kind, seq, t0, t1, t2)
+    return EchoPacket(kind, seq, t0, t1, t2)
 
 
 @dataclass

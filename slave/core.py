@@ -13,49 +13,63 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from common.io.logschema import SlaveState
+from common.proto.events import transition
 from common.proto.link import Link
-from common.proto.peer import PeerPort, TickOut
-from common.science.plant import PlantParams, SlaveCoeffs, Wall, slave_port, slave_step, wall_force
+from common.proto.peer import PeerPort, PortParams, TickOut
+from common.science.plant import SlaveCoeffs, Wall, slave_port, slave_step, wall_force
 from common.wire.packet import FLAG_SAFE
 
 
 @dataclass(frozen=True)
-class SlaveParams:
-    """rate_hz: loop rate; b: wave impedance (N s/m, must equal the master's); timeout_ms: watchdog."""
+class SlaveParams(PortParams):
+    """The slave's ``[control]``: :class:`~common.proto.peer.PortParams` (b must equal the master's
+    starting b; the packets then carry the b to decode with) plus the environment ``wall``."""
 
-    rate_hz: float = field(default=1000.0, metadata={"min": 1.0, "max": 100_000.0})
-    b: float = 10.0
-    timeout_ms: float = field(default=100.0, metadata={"min": 1})
-    pc: bool = False
-    plant: PlantParams = field(default_factory=PlantParams)
     wall: Wall = field(default_factory=Wall)
 
-    def __post_init__(self) -> None:
-        if not self.b > 0:
-            raise ValueError(f"b must be > 0 N s/m, got {self.b}")
 
+class SlaveCore:
+    """The slave's per-tick control law, sans-I/O.
 
-class SlaveCore(PeerPort):
+    Parameters
+    ----------
+    params : SlaveParams
+        Loop rate, plant, environment (wall), watchdog.
+    link : Link
+        The authenticated link to the master (composed into :attr:`port`).
+    """
+
     def __init__(self, params: SlaveParams, link: Link):
-        super().__init__(params.rate_hz, params.timeout_ms, link)
+        self.port = PeerPort(params.rate_hz, params.timeout_ms, link)
+        self.link = link
+        self.dt = self.port.dt
         self.p = params
         pl = params.plant
         self.sc = SlaveCoeffs.make(params.b, self.dt, pl.m_slave, pl.kp, pl.kd, pl.b_slave)
         self._b = params.b  # the b self.sc was made for
         self.x = self.xdot = self.x_sd = 0.0
-        self.sigma = 0.0
+
+    @property
+    def sigma(self) -> float:
+        """The sigma (1/s) the master put in the packet held (0 before the first): the slave applies it."""
+        pkt = self.link.peer
+        return pkt.sigma if pkt is not None and pkt.sigma >= 0 else 0.0
 
     def receive(self, datagram: bytes, now_ns: int):
-        pkt = super().receive(datagram, now_ns)
-        if pkt is not None:
-            self.sigma = pkt.sigma if pkt.sigma >= 0 else 0.0  # the slave applies the master's sigma
-        return pkt
+        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`)."""
+        return self.port.receive(datagram, now_ns)
+
+    def bye(self, now_ns: int) -> bytes:
+        return self.port.bye(now_ns)
 
     def tick(self, k: int, now_ns: int) -> TickOut:
-        events = self.take_events()
-        s = self.rx.step(now_ns, self.sigma, self.p.pc)
-        if s.event:
-            events.append((s.event, {"side": "slave", "peer_seq": s.seq}))
+        events = self.port.take_events()
+        sigma = self.sigma
+        s = self.port.step(now_ns, sigma, self.p.pc)
+        ev = transition(s.event, "slave", s.seq)
+        if ev is not None:
+            events.append(ev)
         if s.seq >= 0 and s.b != self._b:
             # the master's schedule moved b: decode (and answer) with the packet's b
             pl = self.p.plant
@@ -67,14 +81,12 @@ class SlaveCore(PeerPort):
         F_env = float(wall_force(self.x, self.xdot, w))
         self.x, self.xdot, self.x_sd = slave_step(self.x, self.xdot, self.x_sd, F_s, xd_sd, F_env, self.sc)
         F_s, v = float(F_s), float(v)
-        self.int_out += v * self.dt
-        self.energy_out += 0.5 * v * v * self.dt
-        self.b_out = self._b
-        seq = self.link.next_seq
-        datagram = self.link.encode(now_ns, v, self.int_out, self.sigma, FLAG_SAFE if s.safe else 0,
-                                    b=self._b, energy=self.energy_out)
+        seq, datagram = self.port.send(now_ns, v, sigma, s.safe, self._b)
         has = s.seq >= 0
-        state = (now_ns, seq, max(s.seq, 0), s.send_ns if has else 0, self.x, self.xdot, F_s, v, s.wave_hat,
-                 u, self.int_out, s.int_rx, s.int_used, s.delta, self.sigma, F_env,
-                 FLAG_SAFE if s.safe else 0, int(has and not s.safe), int(s.safe), float(self._b), s.balance)
+        state = SlaveState(
+            t_ns=now_ns, seq=seq, peer_seq=max(s.seq, 0), peer_send_ns=s.send_ns if has else 0, x=self.x,
+            xdot=self.xdot, f=F_s, wave_out=v, wave_in=s.wave_hat, wave_used=u, int_out=self.port.int_out,
+            int_in=s.int_rx, int_used=s.int_used, delta=s.delta, sigma=sigma, f_env=F_env,
+            flags=FLAG_SAFE if s.safe else 0, has_peer=int(has and not s.safe), safe=int(s.safe),
+            b=float(self._b), balance=s.balance)
         return TickOut(datagram, state, events)

@@ -1,39 +1,21 @@
-"""``teleop slave``: the robot-side daemon.
-
-    teleop slave --config slave.toml [--listen udp/0.0.0.0:7447] [--duration S]
-
-Wires the clock, the Zenoh transport, the embedded UDP echo responder (for the master's prober) and
-the MCAP log to the sans-I/O :class:`slave.core.SlaveCore`.
+"""The slave role of the daemon: its config (``SlaveConfig``), how its core is built, and what runs
+beside its loop (the embedded UDP echo responder for the master's prober). ``teleop slave``
+(app.commands.slave) parses the flags; app.daemon.run_daemon wires the clock, Zenoh, the log and the
+loop to the sans-I/O :class:`slave.core.SlaveCore`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.daemon import (
-    LinkConfig,
-    Loop,
-    Reporter,
-    RunConfig,
-    add_common_arguments,
-    attach_run_files,
-    default_log_path,
-    emulator,
-    load_daemon_config,
-    packet_key,
-    session_id,
-)
 from common.errors import UserError
-from common.io.config import to_dict
-from common.io.mcaplog import McapLog
+from common.io.runconfig import LinkConfig, RunConfig, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
+from common.wire.packet import load_key
 from slave.core import SlaveCore, SlaveParams
 
 
@@ -58,66 +40,54 @@ class SlaveConfig:
     run: RunConfig = field(default_factory=RunConfig)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_common_arguments(p, "slave")
-    p.add_argument("--echo-bind", help="UDP echo responder host:port ('' = off)")
-    p.add_argument("--task", choices=("wall", "free", "cycle"),
-                   help="the simulated environment of this task (common.science.tasks: the wall, or free space)")
+class SlaveSide:
+    """What runs beside the slave's loop: the embedded UDP echo responder the master's prober talks to."""
+
+    topics = ()
+
+    def __init__(self, cfg: SlaveConfig):
+        self.stop = threading.Event()
+        self.echo = None
+        if cfg.echo.bind:
+            from probe.udpecho import EchoServer
+
+            ekey = load_key(cfg.echo.key_file) if cfg.echo.key_file is not None else None
+            try:
+                self.echo = EchoServer(cfg.echo.bind, ekey, cfg.echo.rate_limit)
+            except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
+                raise UserError(f"echo: {e}") from None
+            self.echo.start_thread(self.stop)
+
+    def start(self) -> None:
+        pass
+
+    def before_tick(self, now_ns: int) -> list[tuple[str, tuple]]:
+        return []
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.echo is not None:
+            self.echo.close()
+
+    def summary(self) -> dict:
+        if self.echo is None:
+            return {}
+        st = self.echo.stats
+        return {"echo": st.as_dict() if hasattr(st, "as_dict") else str(st)}
 
 
-def config_from_args(args: argparse.Namespace) -> SlaveConfig:
-    cfg = load_daemon_config(SlaveConfig, args, {"echo.bind": args.echo_bind})
-    if getattr(args, "task", None):
-        from dataclasses import replace
+class SlaveRole:
+    """The slave for the daemon skeleton (``app.daemon.run_daemon``)."""
 
-        from common.science.tasks import task
+    name = "slave"
 
-        cfg = replace(cfg, control=replace(cfg.control, wall=task(args.task).wall))
-    return cfg
+    def build_core(self, cfg: SlaveConfig, key: bytes | None) -> SlaveCore:
+        link = Link(session_id(cfg.session), key, "slave", insecure=key is None,
+                    first_seq=time.monotonic_ns() // 1000)
+        return SlaveCore(cfg.control, link)
 
+    def open_side(self, cfg: SlaveConfig, core: SlaveCore) -> SlaveSide:
+        return SlaveSide(cfg)
 
-def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    if args.print_config:
-        print(json.dumps(to_dict(cfg), indent=1, default=str))
-        return 0
-    key = packet_key(cfg.link)
-    link = Link(session_id(cfg.session), key, "slave", insecure=key is None, first_seq=time.monotonic_ns() // 1000)
-    core = SlaveCore(cfg.control, link)
-    emu = emulator(cfg.link)
-    log_path = Path(cfg.run.log) if cfg.run.log else default_log_path("slave")
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    stop = threading.Event()
-    echo = None
-    if cfg.echo.bind:
-        from probe.udpecho import EchoServer
-
-        ekey = None
-        if cfg.echo.key_file is not None:
-            from common.wire.packet import load_key
-
-            ekey = load_key(cfg.echo.key_file)
-        try:
-            echo = EchoServer(cfg.echo.bind, ekey, cfg.echo.rate_limit)
-        except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
-            raise UserError(f"echo: {e}") from None
-        echo.start_thread(stop)
-    from common.io.transport import ZenohTransport
-
-    log = McapLog(log_path, profile="waveteleop-slave")
-    log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
-    attach_run_files(log, "slave", cfg, table=None)
-    try:
-        with ZenohTransport(cfg.transport, "slave") as tr:
-            res = Loop("slave", core, tr, log, cfg.run, cfg.control.rate_hz, emu,
-                       reporter=Reporter("slave", args.json)).run()
-    finally:
-        stop.set()
-        if echo is not None:
-            echo.close()
-        log.close()
-    if echo is not None:
-        res["echo"] = echo.stats.as_dict() if hasattr(echo.stats, "as_dict") else str(echo.stats)
-    if args.json:
-        print(json.dumps({"role": "slave", "log": str(log_path), **res}, default=str), file=sys.stderr)
-    return 0
+    def table(self, cfg: SlaveConfig) -> None:
+        return None

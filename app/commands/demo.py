@@ -74,7 +74,7 @@ def choose_mode(requested: str) -> tuple[str, str]:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from app.commands.log import format_metrics, format_summary, metrics, plot, summarize
+    from app.commands.log import format_metrics, format_summary, metrics, plot, summarise_log
     from app.pair import run_pair
     from common.io.mcaplog import read_log
 
@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"a daemon failed: {res.returncodes}\n{res.stderr.get('master', '')[-2000:]}\n"
                         f"{res.stderr.get('slave', '')[-2000:]}")
     dm, ds = read_log(res.master_log), read_log(res.slave_log)
-    sm, ss, mt = summarize(dm), summarize(ds), metrics(dm, ds)
+    sm, ss, mt = summarise_log(dm), summarise_log(ds), metrics(dm, ds)
     plot(dm, out / "master.png")
     plot(ds, out / "slave.png")
     st = dm.channels["/master/state"]

@@ -41,12 +41,19 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    timer = None
     if args.duration is not None:
-        threading.Timer(args.duration, stop.set).start()
+        # a daemon thread, cancelled at the end: a pending non-daemon Timer kept the process alive for the
+        # rest of --duration after SIGTERM (found by tests/app/test_one_key_file.py)
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
     print(f"echo-server listening on {srv.address[0]}:{srv.address[1]}", file=sys.stderr, flush=True)
     try:
         stats = srv.serve(stop).as_dict()
     finally:
         srv.close()
+        if timer is not None:
+            timer.cancel()
     print(json.dumps(stats) if args.json else f"answered {stats['answered']}, dropped {stats['dropped']}")
     return 0

@@ -33,7 +33,7 @@ from master.experiment import (
     load_replay,
     replay_info,
     run_offline,
-    summarise,
+    summarise_conditions,
     targets,
 )
 from master.table import GainTable, TableError
@@ -239,14 +239,14 @@ def run_online(args, table: GainTable, replays, off: dict, out: Path) -> dict:
         per_trace[name] = conds
     vol = [rp.name for rp in replays if is_volatile(rp)]
     st = [rp.name for rp in replays if not is_volatile(rp)]
-    groups = {"volatile": summarise(per_trace, vol), "steady": summarise(per_trace, st)}
-    return {"mode": mode, "note": note, "per_trace": per_trace, "conditions": summarise(per_trace),
+    groups = {"volatile": summarise_conditions(per_trace, vol), "steady": summarise_conditions(per_trace, st)}
+    return {"mode": mode, "note": note, "per_trace": per_trace, "conditions": summarise_conditions(per_trace),
             "groups": groups, "targets": targets(groups)}
 
 
 def _one_online(d: Path, csv: Path, rp, cond: str, best: dict, task: str, mode: str, args, run_pair) -> dict:
+    from common.io.logmetrics import causal_error
     from common.io.mcaplog import read_log
-    from common.science.metrics import causal_error
     from probe.netem import NetemSpec
 
     spec = NetemSpec(trace=str(csv), loss=args.loss)

@@ -68,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.log_cmd in ("info", "summary"):
         files = expand_paths(args.paths)
-        infos = [summarize(read_log(f)) for f in files]
+        infos = [summarise_log(read_log(f)) for f in files]
         if args.json:
             print(json.dumps(infos[0] if len(infos) == 1 and not args.paths[0].is_dir() else
                              {"files": infos, "total": totals(infos)}, indent=1))
@@ -175,7 +175,7 @@ def _iso(ns: int | None) -> str | None:
     return _dt.datetime.fromtimestamp(ns / 1e9, _dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def summarize(d: LogData) -> dict:
+def summarise_log(d: LogData) -> dict:
     chans = {}
     t_min, t_max, total = None, None, 0
     for topic in sorted(set(d.channels) | ({"/events"} if "/events" in d.encodings else set())):
@@ -424,16 +424,23 @@ def plot(d: LogData, out: Path) -> None:
     panels = [p for p in panels if p[1]]
     if not panels:
         raise UserError(f"{d.path}: nothing to plot (no state, delay or probe channel)")
+    fig, axes = _panels(plt, panels, robust=("delay", "probe"))
+    _markers(axes, d.events, t_ref)
+    _finish(fig, axes, out, d.path.name + ("  [TRUNCATED]" if d.truncated else ""))
+
+
+def _panels(plt, panels: list, robust: tuple[str, ...]):
+    """One axis per (ylabel, [(t, y, label), ...]) panel on a shared time axis; panels whose label starts
+    with one of ``robust`` get a y range that ignores outliers (delay spikes)."""
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(11, 1.9 * len(panels) + 1), squeeze=False)
     axes = list(axes[:, 0])
     for ax, (ylabel, series) in zip(axes, panels, strict=True):
         for t, y, label in series:
             ax.plot(t, y, lw=0.8, label=label)
         ax.set_ylabel(ylabel, fontsize=8)
-        if ylabel.startswith(("delay", "probe")):
+        if ylabel.startswith(robust):
             robust_ylim(ax, *[y for _, y, _ in series])
-    _markers(axes, d.events, t_ref)
-    _finish(fig, axes, out, d.path.name + ("  [TRUNCATED]" if d.truncated else ""))
+    return fig, axes
 
 
 def plot_pair(master: LogData, slave: LogData, out: Path) -> None:
@@ -456,14 +463,7 @@ def plot_pair(master: LogData, slave: LogData, out: Path) -> None:
         panels.append(("one-way delay [ms]", [((ow["m2s_t"] - t_ref) / 1e9, ow["m2s_ms"], "master -> slave"),
                                               ((ow["s2m_t"] - t_ref) / 1e9, ow["s2m_ms"], "slave -> master")]))
     panels = [(t, [x for x in ser if x[1] is not None]) for t, ser in panels]
-    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(11, 1.9 * len(panels) + 1), squeeze=False)
-    axes = list(axes[:, 0])
-    for ax, (ylabel, series) in zip(axes, panels, strict=True):
-        for t, y, label in series:
-            ax.plot(t, y, lw=0.8, label=label)
-        ax.set_ylabel(ylabel, fontsize=8)
-        if ylabel.startswith("one-way"):
-            robust_ylim(ax, *[y for _, y, _ in series])
+    fig, axes = _panels(plt, panels, robust=("one-way",))
     _markers(axes, master.events, t_ref)
     if off["valid"]:
         _markers(axes, slave.events, t_ref, int(off["offset_ns"]), label=False)
@@ -564,7 +564,7 @@ def _stats_ms(x: np.ndarray) -> dict:
 
 
 # -- metrics (eqs. 6-7) -----------------------------------------------------------------------------------
-from common.science.metrics import causal_error, held_rows  # noqa: E402  (re-exported: `teleop log metrics` and tests)
+from common.io.logmetrics import causal_error, held_rows  # noqa: E402  (re-exported: `teleop log metrics` and tests)
 
 
 def _states(master: LogData, slave: LogData) -> tuple[np.ndarray, np.ndarray]:

@@ -14,6 +14,7 @@ from app.cli import check_output
 from common.errors import UserError
 from common.io.progress import Progress
 from common.units import duration_arg, nonneg, port_arg
+from common.wire.packet import load_key
 from probe.prober import ProberError, Sample
 
 
@@ -34,18 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def read_key(path: Path | None) -> bytes | None:
-    if path is None:
-        return None
-    try:
-        key = path.read_bytes().strip()
-    except OSError as e:
-        raise UserError(f"cannot read key file {path}: {e.strerror}") from None
-    if not key:
-        raise UserError(f"key file {path} is empty")
-    return key
+    """The echo key from a key file, read exactly as the daemons read theirs (``common.wire.packet.load_key``:
+    hex, owner-only permissions), so one file gives ``teleop echo-server``, ``teleop probe`` and the
+    slave's ``echo.key_file`` the same key. None: no key (unauthenticated echo)."""
+    return None if path is None else load_key(path)
 
 
-def summarize(samples: list[Sample]) -> dict:
+def summarise_rtts(samples: list[Sample]) -> dict:
     """min/median/p95/max of the answered probes (ms) and the loss fraction."""
     rtt = np.array([s.rtt_ms for s in samples if not s.lost], float)
     n = len(samples)
@@ -99,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     with prober, Progress(args.count, f"probe {args.target}") as bar:
         samples = prober.run(args.count, args.rate, on_sample=lambda s: bar.update(1))
         stats = prober.stats.as_dict()
-    summary = summarize(samples)
+    summary = summarise_rtts(samples)
     summary.update(target=args.target, method="icmp" if args.icmp else "udp", rate_hz=args.rate,
                    late=stats["late"], duplicate=stats["duplicate"], stray=stats["stray"],
                    malformed=stats["malformed"], send_errors=stats["send_errors"])

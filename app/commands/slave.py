@@ -1,5 +1,39 @@
-"""``teleop slave``: the robot-side daemon (flags and run in ``slave.daemon``)."""
+"""``teleop slave``: the robot-side daemon.
 
-from slave.daemon import add_arguments, run
+    teleop slave --config slave.toml [--listen udp/0.0.0.0:7447] [--duration S]
 
-__all__ = ["add_arguments", "run"]
+The flags and config of the slave role (slave.daemon) run by the daemon skeleton (app.daemon): the
+clock, the Zenoh transport, the embedded UDP echo responder (for the master's prober) and the MCAP log
+wired to the sans-I/O :class:`slave.core.SlaveCore`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+from app.daemon import add_common_arguments, load_daemon_config, print_config, run_daemon
+from slave.daemon import SlaveConfig, SlaveRole
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_arguments(p, "slave")
+    p.add_argument("--echo-bind", help="UDP echo responder host:port ('' = off)")
+    p.add_argument("--task", choices=("wall", "free", "cycle"),
+                   help="the simulated environment of this task (common.science.tasks: the wall, or free space)")
+
+
+def config_from_args(args: argparse.Namespace) -> SlaveConfig:
+    cfg = load_daemon_config(SlaveConfig, args, {"echo.bind": args.echo_bind})
+    if getattr(args, "task", None):
+        from common.science.tasks import task
+
+        cfg = replace(cfg, control=replace(cfg.control, wall=task(args.task).wall))
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.print_config:
+        return print_config(cfg)
+    return run_daemon(SlaveRole(), cfg, args.json)

@@ -8,7 +8,7 @@ logs stay readable, and ``LEGACY`` maps names older files used (``F`` -> ``f``).
 Rules the ecosystem enforces (``mcap_ros2``, Foxglove): names match ``^[a-z][a-z0-9_]*$`` without ``__``
 or a trailing ``_``; types are ROS 2 primitives. Each schema is written as ``ros2msg`` text with the unit and
 meaning of each field as a trailing comment, so Foxglove's schema view and ``mcap info`` users see them.
-``tests/common/test_logschema.py`` checks all of it.
+``tests/common/io/test_logschema.py`` checks all of it.
 
 Time: ``t_ns`` in every message is the writer's **monotonic** clock (what the control loop runs on and the
 packets carry); the MCAP ``log_time`` of every message is the **wall clock** (UTC ns since the epoch), so
@@ -171,6 +171,31 @@ def row(topic: str, **values: float) -> tuple:
     if unknown:
         raise KeyError(f"{topic}: unknown fields {sorted(unknown)}")
     return tuple(values.get(n, 0) for n in names)
+
+
+_PYTYPE = {"float64": float, "float32": float, "string": str, "bool": bool}
+
+
+def row_type(topic: str, name: str) -> type:
+    """A NamedTuple class whose fields are ``topic``'s, in table order, generated from :data:`TOPICS`, so a
+    row built by name cannot drift from the schema it is logged under (``tests/common/io`` checks it)."""
+    return NamedTuple(name, [(f.name, _PYTYPE.get(f.type, int)) for f in TOPICS[topic].fields])
+
+
+# The typed rows the cores and daemons build (they are tuples, so ``McapLog.write`` takes them as they are).
+MasterState = row_type("/master/state", "MasterState")
+SlaveState = row_type("/slave/state", "SlaveState")
+DelayRow = row_type("/master/delay", "DelayRow")
+ProbeRttRow = row_type("/probe/rtt", "ProbeRttRow")
+
+
+def rows_array(rows: list):
+    """Typed rows (one row type) -> a numpy record array with their field names, e.g. ``a["sigma"]``."""
+    import numpy as np
+
+    if not rows:
+        raise ValueError("no rows")
+    return np.rec.fromrecords([tuple(r) for r in rows], names=list(type(rows[0])._fields))
 
 
 def counters_row(t_ns: int, counters: dict[str, int], log_dropped: int = 0) -> tuple:

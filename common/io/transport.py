@@ -35,8 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.errors import UserError
-
-ROLES = ("master", "slave")
+from common.wire.packet import ROLES
 
 
 @dataclass(frozen=True)

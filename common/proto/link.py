@@ -56,9 +56,9 @@ import os
 from collections import OrderedDict, deque
 
 from common.proto.clocksync import ClockSync
-from common.wire.packet import FLAG_ECHO, FLAG_S2M, Codec, Counters, Packet, ReplayWindow, classify
+from common.proto.events import Event, PeerEpoch, Refused
+from common.wire.packet import FLAG_ECHO, FLAG_S2M, ROLES, Codec, Counters, Packet, ReplayWindow, classify
 
-ROLES = ("master", "slave")
 SECOND = 1_000_000_000
 FOREIGN_AFTER_NS = 2 * SECOND  # longer than any handshake (one RTT): then the peer is bound to another
 
@@ -106,11 +106,12 @@ class Link:
         self.counters: Counters = self._codec.counters
         self.next_seq = first_seq
         self.last_tx_ns: int | None = None
+        # The one owner of the newest packet: the receiver and the cores read it from here.
         self.last_rx_ns: int | None = None  # arrival time of the newest accepted packet
-        self.peer: Packet | None = None  # newest accepted packet
+        self.peer: Packet | None = None  # newest accepted packet (None: none yet, or the peer said BYE)
+        self.peer_arrival_ns: int | None = None  # when it would have arrived without queueing (arrival_ns)
         self.rtt_samples: deque[tuple[int, int]] = deque(maxlen=rtt_keep)
         self.last_rtt_ns: int | None = None
-        self._newest_seq = -1
         # fresh sessions
         self.epoch = new_epoch() if epoch is None else epoch
         self.prove = (key is not None) if prove is None else prove
@@ -130,7 +131,7 @@ class Link:
         self.last_age_ns: int | None = None  # age of the newest accepted packet (None: no clock estimate)
         # events
         self.event_every_ns = event_every_ns
-        self._events: list[tuple[str, dict]] = []
+        self._events: list[Event] = []
         self._pending: dict[str, dict[str, int]] = {}
         self._last_emit: dict[str, int] = {}
         self._now: int | None = None
@@ -208,7 +209,7 @@ class Link:
             self._refuse(why, now_ns)
             return None
         window.mark(res.seq)
-        if res.seq < self._newest_seq:
+        if self.peer is not None and res.seq < self.peer.seq:
             self.counters.inc("stale")
             return None
         has_echo = bool(res.flags & FLAG_ECHO) and res.echo_seq < self.next_seq and res.echo_send_ns <= now_ns
@@ -229,8 +230,8 @@ class Link:
             return None
         self.counters.inc("ok")
         self.last_age_ns = age
-        self._newest_seq = res.seq
         self.peer = res
+        self.peer_arrival_ns = arrival
         self.last_rx_ns = now_ns
         if has_echo:
             rtt = now_ns - res.echo_send_ns - res.echo_dwell_ns
@@ -259,13 +260,11 @@ class Link:
         self.candidate_epoch = 0
         self._candidate_since = None
         self._codec.window = ReplayWindow(self._codec.window.size)
-        self._newest_seq = -1
-        self.peer = None
+        self.peer = self.peer_arrival_ns = None
         self.clock.reset()  # a new incarnation may run on another clock (a rebooted host's starts near 0)
         self.peer_changed = True
         self.epoch_changes += 1
-        self._events.append(("peer_epoch", {"epoch": epoch_hex(e), "previous": epoch_hex(old),
-                                            "ours": epoch_hex(self.epoch)}))
+        self._events.append(PeerEpoch(epoch_hex(e), epoch_hex(old), epoch_hex(self.epoch)))
 
     def _retire(self, e: int, into: OrderedDict | None = None) -> None:
         into = self._retired if into is None else into
@@ -279,14 +278,8 @@ class Link:
         if self.peer_epoch is not None:
             self._retire(self.peer_epoch)
         self.peer_epoch = None
-        self._newest_seq = -1
-        self.peer = None
+        self.peer = self.peer_arrival_ns = None
         self.last_rx_ns = None
-
-    def reset_peer(self) -> None:
-        """Kept for callers of the old API: the same as :meth:`retire_peer`. A restarted peer no longer
-        needs a reset (its new epoch is proven by the echo); liveliness must not call this."""
-        self.retire_peer()
 
     def resync_after(self, t_ns: int) -> None:
         """Our own loop stalled and resumed at ``t_ns``: accept only packets that echo one we sent at or
@@ -299,10 +292,6 @@ class Link:
         if not self.clock.valid:
             return now_ns
         return min(now_ns, self.clock.to_local(pkt.send_ns) + self.clock.rtt_ns // 2)
-
-    def silence_ns(self, now_ns: int) -> int | None:
-        """How long since the last accepted packet (None: never received one)."""
-        return None if self.last_rx_ns is None else now_ns - self.last_rx_ns
 
     # -- events ------------------------------------------------------------------------------------------
     def _note(self, group: str, reason: str, now_ns: int, **fields) -> None:
@@ -321,11 +310,11 @@ class Link:
         last = self._last_emit.get(group)
         extra = {k[1:]: v for k, v in counts.items() if k.startswith("_")}
         counts = {k: v for k, v in counts.items() if not k.startswith("_")}
-        self._events.append((group, {"counts": counts, "total": sum(counts.values()),
-                                     "since_ms": None if last is None else (now_ns - last) / 1e6, **extra}))
+        self._events.append(Refused(group, counts, sum(counts.values()),
+                                    None if last is None else (now_ns - last) / 1e6, extra))
         self._last_emit[group] = now_ns
 
-    def take_events(self, now_ns: int | None = None) -> list[tuple[str, dict]]:
+    def take_events(self, now_ns: int | None = None) -> list[Event]:
         """The events since the last call; rate-limited groups whose interval has passed are flushed."""
         now = self._now if now_ns is None else now_ns
         if now is not None:

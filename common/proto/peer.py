@@ -1,35 +1,75 @@
 """What the master and slave cores share: one side of the link with its receiver and watchdog.
 
 Sans-I/O like the cores: :meth:`PeerPort.receive` takes ``(datagram, now_ns)``, authenticates it
-through the link, handles the peer's BYE (straight to the safe state, no waiting for the watchdog)
-and offers the packet to the :class:`~common.science.receiver.WaveReceiver`, dated by when it would have
-arrived without queueing (``Link.arrival_ns``), so the watchdog times the packet's age.
+through the link (which owns sequence numbers, the newest packet and when it arrived), and handles the
+peer's BYE (straight to the safe state, no waiting for the watchdog). :meth:`PeerPort.step` runs this
+tick's eq. (5) receiver on the packet the link holds, dated by when it would have arrived without
+queueing (``Link.peer_arrival_ns``), so the watchdog times the packet's age. :meth:`PeerPort.send`
+encodes this tick's outgoing wave and keeps its running integral and energy.
 
-A new peer incarnation (a proven new epoch, ``Link.peer_changed``) resets the receiver. A stall of our
-own loop longer than the timeout (``WaveReceiver.check_stall``) makes the link take only packets that
-answer one we sent after the stall. The link's events (``peer_epoch``, ``second_peer``, ``auth_fail``,
-...) and ``stall`` come out of :meth:`PeerPort.take_events` with the core's own.
+A new peer incarnation (a proven new epoch, ``Link.peer_changed``) resynchronises the receiver. A stall
+of our own loop longer than the timeout (``WaveReceiver.check_stall``) makes the link take only packets
+that answer one we sent after the stall. The link's events (:mod:`common.proto.events`) and ``Stall``
+come out of :meth:`PeerPort.take_events` with the core's own.
+
+The cores compose a ``PeerPort`` (``core.port``); they do not inherit from it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from common.proto.events import Event, PeerBye, Stall
 from common.proto.link import Link
-from common.science.receiver import WaveReceiver
+from common.science.plant import PlantParams
+from common.science.receiver import RxSample, WaveReceiver
 from common.wire.packet import FLAG_BYE, FLAG_SAFE, Packet
+
+
+@dataclass(frozen=True)
+class PortParams:
+    """What both cores' ``[control]`` sections share (master.core.MasterParams and slave.core.SlaveParams
+    add their own). rate_hz: loop rate (Hz); b: wave impedance the plant coefficients start from (N s/m;
+    the packets then carry the b in force); timeout_ms: the watchdog (ms); pc: the passivity controller
+    on the incoming wave (common.science.passivity); plant: both sides' plant parameters."""
+
+    rate_hz: float = field(default=1000.0, metadata={"min": 1.0, "max": 100_000.0})
+    b: float = 10.0
+    timeout_ms: float = field(default=100.0, metadata={"min": 1})
+    pc: bool = False
+    plant: PlantParams = field(default_factory=PlantParams)
+
+    def __post_init__(self) -> None:
+        # b = 0 ran (every wave then 0/0); rate_hz = 0 died in a ZeroDivisionError
+        if not self.b > 0:
+            raise ValueError(f"b must be > 0 N s/m, got {self.b}")
 
 
 @dataclass
 class TickOut:
-    """One tick's output: the datagram to send, the state log row, the events to log."""
+    """One tick's output: the datagram to send, the state log row (a ``common.io.logschema`` row type),
+    the typed events, and any other ``(topic, row)`` to log (the master's ``/master/delay`` when the
+    forecast was refreshed this tick)."""
 
     datagram: bytes
     state: tuple
-    events: list[tuple[str, dict]]
+    events: list[Event]
+    rows: tuple[tuple[str, tuple], ...] = ()
 
 
 class PeerPort:
+    """One side of the link plus its receiver.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Control loop rate (Hz).
+    timeout_ms : float
+        Watchdog timeout (ms); also the link's packet-age gate unless it has one, and its one-peer hold.
+    link : Link
+        The authenticated link (owns sequence numbers and the newest packet).
+    """
+
     def __init__(self, rate_hz: float, timeout_ms: float, link: Link):
         self.dt = 1.0 / rate_hz
         self.link = link
@@ -38,19 +78,27 @@ class PeerPort:
         if link.max_age_ns is None:
             link.max_age_ns = self.rx.timeout_ns
         link.hold_ns = self.rx.timeout_ns
-        self.int_out = 0.0  # running integral of the wave we send
+        self.int_out = 0.0  # running integral of the wave we send (sqrt(W) s)
         self.energy_out = 0.0  # running wave energy we send, 1/2 integral w^2 dt (J; in every packet)
-        self.b_out = 10.0  # the wave impedance of our last packet (N s/m; set by the core)
-        self._events: list[tuple[str, dict]] = []
+        self.b_out = 10.0  # the wave impedance of our last packet (N s/m)
+        self._events: list[Event] = []
         self._stalls_seen = 0
+
+    @property
+    def timeout_ns(self) -> int:
+        return self.rx.timeout_ns
+
+    @property
+    def safe(self) -> bool:
+        """True while the watchdog holds the safe state (and before the first packet)."""
+        return self.rx.safe
 
     def _sync_stall(self, now_ns: int) -> None:
         self.rx.check_stall(now_ns)
         if self.rx.stalls != self._stalls_seen:
             self._stalls_seen = self.rx.stalls
             self.link.resync_after(self.rx.stall_ns)
-            self._events.append(("stall", {"gap_ms": self.rx.stall_gap_ns / 1e6,
-                                           "timeout_ms": self.rx.timeout_ns / 1e6}))
+            self._events.append(Stall(self.rx.stall_gap_ns / 1e6, self.rx.timeout_ns / 1e6))
 
     def receive(self, datagram: bytes, now_ns: int) -> Packet | None:
         """The packet if it was valid, fresh and newer than the one held (and not a BYE), else None."""
@@ -58,25 +106,36 @@ class PeerPort:
         pkt = self.link.receive(datagram, now_ns)
         if self.link.peer_changed:  # a new peer incarnation proved itself: its own sequence space
             self.link.peer_changed = False
-            self.rx.reset_peer()
+            self.rx.resync()
         if pkt is None:
             return None
         if pkt.flags & FLAG_BYE:
-            self._events.append(("peer_bye", {"seq": pkt.seq}))
-            self.rx.last_rx_ns = None
+            self._events.append(PeerBye(pkt.seq))
             self.peer_restarted()
             return None
-        arrival = self.link.arrival_ns(pkt, now_ns)
-        return pkt if self.rx.accept(pkt.seq, pkt.send_ns, pkt.wave, pkt.integral, arrival, pkt.b,
-                                     pkt.energy) else None
+        return pkt
 
     def peer_restarted(self) -> None:
         """The peer said BYE: its incarnation is over (its epoch is retired; a restarted peer proves its
         new one through the epoch echo). Liveliness does not call this: it is a hint only."""
         self.link.retire_peer()
-        self.rx.reset_peer()
+        self.rx.resync()
 
-    def take_events(self) -> list[tuple[str, dict]]:
+    def step(self, now_ns: int, sigma: float, pc: bool = False) -> RxSample:
+        """This tick's incoming wave: eq. (5) with ``sigma`` (1/s) on the packet the link holds."""
+        return self.rx.step(now_ns, self.link.peer, self.link.peer_arrival_ns, sigma, pc)
+
+    def send(self, now_ns: int, wave: float, sigma: float, safe: bool, b: float) -> tuple[int, bytes]:
+        """Account this tick's outgoing ``wave`` (sqrt(W)) in the running integral and energy and encode
+        it with ``sigma`` (1/s) and ``b`` (N s/m). Returns (its sequence number, the datagram)."""
+        self.int_out += wave * self.dt
+        self.energy_out += 0.5 * wave * wave * self.dt
+        self.b_out = b
+        seq = self.link.next_seq
+        return seq, self.link.encode(now_ns, wave, self.int_out, sigma, FLAG_SAFE if safe else 0, b=b,
+                                     energy=self.energy_out)
+
+    def take_events(self) -> list[Event]:
         if self.rx.last_step_ns is not None:  # a stall seen only by the last step: report it, resync
             self._sync_stall(self.rx.last_step_ns)
         events, self._events = self._events + self.link.take_events(), []

@@ -28,13 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def parse_duration(text: str) -> float:
-    """'50ms' -> 0.05, '1.5s' -> 1.5, '200us' -> 2e-4; a bare number is seconds; negatives refused
-    (the one grammar: ``common.units.parse_duration``)."""
-    from common.units import parse_duration as _parse
-
-    return _parse(text)
+from common.units import parse_duration
 
 
 @dataclass(frozen=True)
@@ -371,9 +365,6 @@ class DelayLine:
         self._last_due = 0
         self._bad = False  # Gilbert-Elliott state
         self.dropped = 0
-        self.set_spec(spec)
-
-    def set_spec(self, spec: ChannelSpec) -> None:
         self.spec = spec
         self._jitter = SmoothJitter(spec.delay.tau, self._rng) if spec.delay.std > 0 else None
 
@@ -416,6 +407,3 @@ class DelayLine:
         while self._heap and self._heap[0][0] <= now_ns:
             out.append(heapq.heappop(self._heap)[2])
         return out
-
-    def next_deadline(self) -> int | None:
-        return self._heap[0][0] if self._heap else None

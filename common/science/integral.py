@@ -5,7 +5,7 @@ The receiver keeps the integral of the wave it actually used and compares the tw
 
 Eq. (5), energy-balance monitoring after Yokokohji et al. The paper prints
 ``u_s = u_hat - sigma*Delta``. With ``Delta = (integral sent) - (integral used)`` that sign pushes the
-used integral *away* from the sent one, so Delta grows like exp(sigma*t) (tests/common/test_integral.py
+used integral *away* from the sent one, so Delta grows like exp(sigma*t) (tests/common/science/test_integral.py
 shows it). We implement the restoring sign: ``u_s = u_hat + sigma*Delta``, under which Delta obeys
 ``dDelta/dt = -sigma*Delta + (mismatch injected by the channel)`` and decays with time constant
 1/sigma (sigma in 1/s).

@@ -21,6 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from common.science.wave import master_port, slave_port_waves
+
 
 @dataclass(frozen=True)
 class OperatorProfile:
@@ -205,7 +207,8 @@ def master_step(x, xdot, F_h, v_m, mc: MasterCoeffs):
     """
     sv = mc.s * v_m
     xdot_new = (xdot + mc.h * (F_h + sv - mc.k * x)) * mc.g
-    return x + mc.dt * xdot_new, xdot_new, mc.b * xdot_new - sv, mc.s * xdot_new - v_m
+    F_m, u_m = master_port(xdot_new, v_m, mc.b, mc.s)
+    return x + mc.dt * xdot_new, xdot_new, F_m, u_m
 
 
 class SlaveCoeffs(NamedTuple):
@@ -237,7 +240,8 @@ def slave_port(u_s, x_sd, x_s, xdot_s, sc: SlaveCoeffs):
     Returns ``(F_s, xdot_sd, v_s)``: PD force on the slave, commanded velocity and the returned wave.
     """
     F_s = sc.ku * u_s - sc.kv * xdot_s + sc.kx * (x_sd - x_s)
-    return F_s, sc.s_b * u_s - sc.inv_b * F_s, u_s - sc.two_s * F_s
+    xdot_sd, v_s = slave_port_waves(u_s, F_s, sc.s_b, sc.inv_b, sc.two_s)
+    return F_s, xdot_sd, v_s
 
 
 def slave_step(x_s, xdot_s, x_sd, F_s, xdot_sd, F_env, sc: SlaveCoeffs):

@@ -1,24 +1,26 @@
 """The receive side of one wave port, shared by the master (v) and the slave (u) daemons.
 
-Pure state machine: feed it the accepted packets (newest-by-sequence filtering and authentication
-happen in the link layer before), then call :meth:`WaveReceiver.step` once per control tick with the
-time and sigma. It holds the newest packet, applies eq. (5) (common.science.integral.balance_step), and runs
-the watchdog: the held packet older than ``timeout_ns`` -> safe state (the incoming wave is treated as
-zero, Delta frozen). When packets return it resynchronises the used integral to the received one (Delta
-restarts at 0), so the feedback does not dump the integral lost during the outage into the port as
-an energy spike.
+Pure state machine that keeps only its own wave state: the integral and energy it has *used*, whether it
+is safe, and its own tick times. The packet it works on is not stored here: the link
+(:class:`common.proto.link.Link`) owns the newest accepted packet and when it arrived, and the owner
+(:class:`common.proto.peer.PeerPort`) hands both to :meth:`WaveReceiver.step` once per control tick with
+the time and sigma. ``step`` applies eq. (5) (common.science.integral.balance_step) and runs the watchdog:
+the held packet older than ``timeout_ns`` -> safe state (the incoming wave is treated as zero, Delta
+frozen). When packets return it resynchronises the used integral to the received one (Delta restarts at
+0), so the feedback does not dump the integral lost during the outage into the port as an energy spike.
 
-The watchdog times the packet's *age*, not its arrival: ``accept`` takes the time the packet would have
-arrived over the path's fastest recent round trip (``Link.arrival_ns``: the sender's stamp mapped to our
-clock by the echoed-stamp offset estimate), so a packet that sat in a queue counts as old from the start.
-Self-stall rule: if our own ticks are more than ``timeout_ns`` apart (the process was stopped, the host
-stalled), the tick after the gap is safe whatever is held, and the integrals resynchronise; the owner
-(``PeerPort``) then tells the link to take only packets sent after the peer heard us again.
+The watchdog times the packet's *age*, not its arrival: the arrival passed in is the time the packet
+would have arrived over the path's fastest recent round trip (``Link.arrival_ns``: the sender's stamp
+mapped to our clock by the echoed-stamp offset estimate), so a packet that sat in a queue counts as old
+from the start. Self-stall rule: if our own ticks are more than ``timeout_ns`` apart (the process was
+stopped, the host stalled), the tick after the gap is safe whatever is held, and the integrals
+resynchronise; the owner then tells the link to take only packets sent after the peer heard us again.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 from common.science.integral import balance_step
 from common.science.passivity import passivity_step
@@ -43,19 +45,80 @@ class RxSample:
     stall: bool = False  # this tick follows a gap in our own ticks longer than the timeout
 
 
+def receive_step(wave, integral, used, energy_in, energy_used, sigma, dt, pc=False):
+    """One tick of a receiving wave port, scalar (the live receiver) or elementwise on arrays (the batch
+    simulator, both directions): eq. (5) with ``sigma`` (common.science.integral.balance_step), then the
+    passivity observer, and the controller where ``pc`` (a bool or a per-configuration mask) clips the
+    used wave so the direction never uses more energy than was sent; the used-integral account follows
+    what was really applied.
+
+    Parameters
+    ----------
+    wave, integral : float or ndarray
+        The held packet's wave (sqrt(W)) and running integral (sqrt(W) s).
+    used : float or ndarray
+        The integral of the wave used so far (sqrt(W) s).
+    energy_in, energy_used : float or ndarray
+        The sender's running wave energy in the held packet and the energy used so far (J).
+    sigma : float or ndarray
+        Energy-balance gain (1/s).
+    dt : float
+        Control period (s).
+    pc : bool or ndarray of bool
+        Passivity controller on/off.
+
+    Returns
+    -------
+    tuple
+        ``(wave_used, used, delta, energy_used, balance)``: the wave applied (sqrt(W)), the updated
+        integrals (sqrt(W) s), the mismatch Delta of eq. (5) (sqrt(W) s), the energy used and the
+        observer's balance, energy received - used (J).
+    """
+    out, used, delta = balance_step(wave, integral, used, sigma, dt)
+    out, used, energy_used, balance = apply_passivity(out, used, energy_in, energy_used, dt, pc)
+    return out, used, delta, energy_used, balance
+
+
+def apply_passivity(wave, used, energy_in, energy_used, dt, pc=False):
+    """The passivity observer on the wave about to be applied, and the controller where ``pc`` (bool or
+    mask): the wave is clipped and the used-integral account ``used`` follows what was really applied.
+    Returns ``(wave_applied, used, energy_used, balance)`` (sqrt(W), sqrt(W) s, J, J)."""
+    if pc is False:
+        out, energy_used, balance = passivity_step(wave, energy_in, energy_used, dt)
+        return out, used, energy_used, balance
+    out, energy_used, balance = passivity_step(wave, energy_in, energy_used, dt, pc)
+    return out, used + (out - wave) * dt, energy_used, balance
+
+
+class Held(Protocol):
+    """What the receiver reads from the held packet (a :class:`common.wire.packet.Packet`)."""
+
+    seq: int
+    send_ns: int
+    wave: float  # sqrt(W)
+    integral: float  # sqrt(W) s
+    b: float  # N s/m
+    energy: float  # J
+
+
 class WaveReceiver:
+    """One direction's eq. (5) port with its watchdog.
+
+    Parameters
+    ----------
+    dt : float
+        Control period (s).
+    timeout_ns : int
+        Watchdog timeout (ns): a held packet older than this, or a gap in our own ticks longer than
+        this, puts the port in the safe state.
+    """
+
     def __init__(self, dt: float, timeout_ns: int):
         self.dt = dt
         self.timeout_ns = timeout_ns
-        self.seq = -1
-        self.send_ns = 0
-        self.wave = 0.0
-        self.integral = 0.0
-        self.used = 0.0
-        self.b = 10.0
-        self.energy = 0.0  # sender's running wave energy carried by the held packet (J)
+        self.used = 0.0  # integral of the wave used (sqrt(W) s)
+        self.energy_in = 0.0  # sender's running wave energy in the newest packet used (J)
         self.energy_used = 0.0  # what this port has used (J)
-        self.last_rx_ns: int | None = None
         self.safe = True  # until the first packet
         self._resync = True
         self.last_step_ns: int | None = None
@@ -74,52 +137,62 @@ class WaveReceiver:
             self.stalls += 1
         return True
 
-    def accept(self, seq: int, send_ns: int, wave: float, integral: float, now_ns: int, b: float = 10.0,
-               energy: float = 0.0) -> bool:
-        """Offer a decoded packet; returns False (ignored) if not newer than the held one. ``now_ns``: its
-        arrival time, or better the time it would have arrived without queueing (``Link.arrival_ns``);
-        ``b`` (N s/m) and ``energy`` (J): the packet's wave impedance and running wave energy."""
-        if seq <= self.seq:
-            return False
-        self.seq, self.send_ns, self.wave, self.integral = seq, send_ns, wave, integral
-        self.b, self.energy = b, energy
-        self.last_rx_ns = now_ns
-        return True
-
-    def reset_peer(self) -> None:
-        """The peer restarted (new session or sequence space): forget the held packet."""
-        self.seq = -1
-        self.wave = 0.0
-        self.integral = 0.0
+    def resync(self) -> None:
+        """A new peer incarnation (its own sequence space and integrals): the next live tick starts the
+        balance afresh, Delta = 0."""
         self._resync = True
 
-    def step(self, now_ns: int, sigma: float, pc: bool = False) -> RxSample:
-        """This tick's wave: eq. (5) with ``sigma``, then the passivity observer (and controller when
-        ``pc``: the used wave is clipped so this direction never uses more energy than was sent)."""
+    def step(self, now_ns: int, held: Held | None, arrival_ns: int | None, sigma: float,
+             pc: bool = False) -> RxSample:
+        """This tick's wave.
+
+        Parameters
+        ----------
+        now_ns : int
+            Tick time (ns, our monotonic clock).
+        held : Held or None
+            The newest accepted packet (None: none, or the peer said BYE).
+        arrival_ns : int or None
+            When ``held`` would have arrived without queueing (ns, our clock; ``Link.arrival_ns``).
+        sigma : float
+            Energy-balance gain of eq. (5) (1/s).
+        pc : bool
+            Passivity controller: clip the used wave so this direction never uses more energy than
+            was sent.
+
+        Returns
+        -------
+        RxSample
+            The wave used (sqrt(W); 0 in the safe state), the integrals, Delta, the observer's balance
+            (J) and the ``safe``/``resume`` transition of this tick, if any.
+        """
         event = None
         stall = self.check_stall(now_ns)
         self.last_step_ns = now_ns
-        age = -1 if self.last_rx_ns is None else now_ns - self.last_rx_ns
-        alive = self.last_rx_ns is not None and age <= self.timeout_ns and not stall
+        if held is None:
+            seq, send_ns, wave, integral, b = -1, 0, 0.0, 0.0, 10.0
+        else:
+            seq, send_ns, wave, integral, b = held.seq, held.send_ns, held.wave, held.integral, held.b
+            self.energy_in = held.energy
+        age = -1 if held is None or arrival_ns is None else now_ns - arrival_ns
+        alive = age >= 0 and age <= self.timeout_ns and not stall
         if not alive:
             if not self.safe:
                 event = "safe"
             self.safe = True
             self._resync = True
-            return RxSample(self.wave, 0.0, self.integral, self.used, 0.0, self.seq, self.send_ns, True, event,
-                            b=self.b, balance=self.energy - self.energy_used, age_ns=age, stall=stall)
+            return RxSample(wave, 0.0, integral, self.used, 0.0, seq, send_ns, True, event,
+                            b=b, balance=self.energy_in - self.energy_used, age_ns=age, stall=stall)
         if self.safe:
-            event = "resume" if self.seq >= 0 else None
+            event = "resume"
             self.safe = False
         if self._resync:
             # start the balance from here: Delta = 0 on the first tick after (re)connection
-            self.used = self.integral - self.wave * self.dt
+            self.used = integral - wave * self.dt
             # and the energy account: what was sent before the outage is not credit to spend now
-            self.energy_used = self.energy - 0.5 * self.wave * self.wave * self.dt
+            self.energy_used = self.energy_in - 0.5 * wave * wave * self.dt
             self._resync = False
-        used, self.used, delta = balance_step(self.wave, self.integral, self.used, sigma, self.dt)
-        out, self.energy_used, balance = passivity_step(used, self.energy, self.energy_used, self.dt, pc)
-        if pc:
-            self.used += (out - used) * self.dt  # the integral account follows what was really applied
-        return RxSample(self.wave, float(out), self.integral, float(self.used), float(delta), self.seq,
-                        self.send_ns, False, event, b=self.b, balance=float(balance), age_ns=age)
+        out, self.used, delta, self.energy_used, balance = receive_step(
+            wave, integral, self.used, self.energy_in, self.energy_used, sigma, self.dt, bool(pc))
+        return RxSample(wave, float(out), integral, float(self.used), float(delta), seq,
+                        send_ns, False, event, b=b, balance=float(balance), age_ns=age)

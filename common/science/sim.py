@@ -21,9 +21,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.science.channel import ChannelSpec, DelayModel, realise
-from common.science.integral import balance_step, reconstruct_step
+from common.science.integral import reconstruct_step
 from common.science.metrics import StabilityBounds, VerdictRule
-from common.science.passivity import passivity_step
 from common.science.plant import (
     MasterCoeffs,
     OperatorProfile,
@@ -36,6 +35,7 @@ from common.science.plant import (
     slave_step,
     wall_force,
 )
+from common.science.receiver import apply_passivity, receive_step
 
 
 @dataclass(frozen=True)
@@ -208,6 +208,7 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
         s_tab = np.stack([g[1] for g in tabs], axis=1)
     pc = np.array([s.pc for s in scs], bool)
     any_pc = bool(pc.any())
+    pcm = pc if any_pc else False  # the controller's mask, or off for the whole batch
     mm, cm, km = arr(lambda s: s.plant.m_master), arr(lambda s: s.plant.b_master), arr(lambda s: s.plant.k_master)
     ms, cs = arr(lambda s: s.plant.m_slave), arr(lambda s: s.plant.b_slave)
     kp, kd = arr(lambda s: s.plant.kp), arr(lambda s: s.plant.kd)
@@ -315,14 +316,9 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
         V_rx = V_hist.take(ks)
         if integral_mode:
             v_used, Iv, Ive, dv = reconstruct_step(V_rx, Ve_hist.take(ks), Iv, Ive, dt, eps)
-        else:
-            v_used, Iv, dv = balance_step(v_hat, V_rx, Iv, sig_m, dt)
-        if any_pc:
-            v_pc, Ev_used, bal_v = passivity_step(v_used, Ev_hist.take(ks), Ev_used, dt, pc)
-            Iv = Iv + (v_pc - v_used) * dt  # the used-integral account follows what was really applied
-            v_used = v_pc
-        else:
-            v_used, Ev_used, bal_v = passivity_step(v_used, Ev_hist.take(ks), Ev_used, dt)
+            v_used, Iv, Ev_used, bal_v = apply_passivity(v_used, Iv, Ev_hist.take(ks), Ev_used, dt, pcm)
+        else:  # the live receiver's own step (common.science.receiver.receive_step)
+            v_used, Iv, dv, Ev_used, bal_v = receive_step(v_hat, V_rx, Iv, Ev_hist.take(ks), Ev_used, sig_m, dt, pcm)
         np.maximum(gen_v, -bal_v, out=gen_v)
         F_hj = F_h_tab[:, j][pidx]
         if any_track:
@@ -352,14 +348,9 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
             Ue_m = Ue_m + u_m * u_m * dt
             Ue_hist[w] = Ue_m
             u_used, Iu, Iue, du = reconstruct_step(U_rx, Ue_hist.take(km_), Iu, Iue, dt, eps)
+            u_used, Iu, Eu_used, bal_u = apply_passivity(u_used, Iu, Eu_hist.take(km_), Eu_used, dt, pcm)
         else:
-            u_used, Iu, du = balance_step(u_hat, U_rx, Iu, sig_s, dt)
-        if any_pc:
-            u_pc, Eu_used, bal_u = passivity_step(u_used, Eu_hist.take(km_), Eu_used, dt, pc)
-            Iu = Iu + (u_pc - u_used) * dt
-            u_used = u_pc
-        else:
-            u_used, Eu_used, bal_u = passivity_step(u_used, Eu_hist.take(km_), Eu_used, dt)
+            u_used, Iu, du, Eu_used, bal_u = receive_step(u_hat, U_rx, Iu, Eu_hist.take(km_), Eu_used, sig_s, dt, pcm)
         np.maximum(gen_u, -bal_u, out=gen_u)
         F_s, xd_sd, v_s = slave_port(u_used, x_sd, x_s, xd_s, scoef)
         F_env = wall_force(x_s, xd_s, stiffness=wk, damping=wc, position=wp)

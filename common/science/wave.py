@@ -25,7 +25,12 @@ def master_transform(xdot_m, v_m, b):
     Returns ``(F_m, u_m)`` with ``F_m = b*xdot_m - sqrt(2b)*v_m`` (force reflected to the operator,
     N) and ``u_m = sqrt(2b)*xdot_m - v_m`` (wave sent to the slave, sqrt(W)).
     """
-    s = np.sqrt(2.0 * b)
+    return master_port(xdot_m, v_m, b, np.sqrt(2.0 * b))
+
+
+def master_port(xdot_m, v_m, b, s):
+    """:func:`master_transform` with ``s = sqrt(2b)`` precomputed (the plants' coefficients carry it, so
+    the 1 kHz loop and the batch sweep take no square root per tick). Returns ``(F_m, u_m)``."""
     return b * xdot_m - s * v_m, s * xdot_m - v_m
 
 
@@ -36,7 +41,13 @@ def slave_transform(u_s, F_s, b):
     ``v_s = u_s - sqrt(2/b)*F_s`` (wave returned to the master).
     """
     s = np.sqrt(2.0 * b)
-    return (s * u_s - F_s) / b, u_s - (2.0 / s) * F_s
+    return slave_port_waves(u_s, F_s, s / b, 1.0 / b, 2.0 / s)
+
+
+def slave_port_waves(u_s, F_s, s_b, inv_b, two_s):
+    """:func:`slave_transform` with ``s_b = sqrt(2b)/b``, ``inv_b = 1/b`` and ``two_s = 2/sqrt(2b)``
+    precomputed (the slave plant's coefficients). Returns ``(xdot_sd, v_s)``."""
+    return s_b * u_s - inv_b * F_s, u_s - two_s * F_s
 
 
 def encode(xdot, F, b):

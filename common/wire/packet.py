@@ -63,6 +63,10 @@ REASONS = ("length", "magic", "version", "reserved", "bad_tag", "session", "dire
 _ZERO_TAG = bytes(TAG_LEN)
 
 
+# The two roles of a session; the packet's direction bit (FLAG_S2M) says which one sent it.
+ROLES = ("master", "slave")
+
+
 class Packet(NamedTuple):
     """One decoded packet; see the module docstring for each field's meaning.
 
@@ -218,20 +222,6 @@ def classify(data: object, key: bytes | None, session: int | None = None,
         return "length"
 
 
-def decode(data: object, key: bytes | None, session: int | None = None,
-           window: ReplayWindow | None = None, counters: Counters | None = None,
-           s2m: bool | None = None) -> Packet | None:
-    """``classify`` that counts: the packet, or None with its reason counted in ``counters``."""
-    res = classify(data, key, session, window, s2m)
-    if isinstance(res, str):
-        if counters is not None:
-            counters.inc(res)
-        return None
-    if counters is not None:
-        counters.inc("ok")
-    return res
-
-
 class Codec:
     """Encoder/decoder bound to one session, key and direction, with its replay window and counters.
 
@@ -255,9 +245,6 @@ class Codec:
         out = encode(pkt, self.key)
         self.counters.inc("tx")
         return out
-
-    def decode(self, data: object) -> Packet | None:
-        return decode(data, self.key, self.session, self.window, self.counters, self.s2m)
 
 
 def load_key(path: str | os.PathLike | None = None, env: str = "TELEOP_KEY") -> bytes:

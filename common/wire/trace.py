@@ -154,10 +154,21 @@ def looks_like_ping(text: str) -> bool:
     return False
 
 
-def parse_ping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
-    """Parse raw iputils ``ping`` output (``-D`` or not) into a :class:`Trace` (rules: module doc)"""
+def _check_interval(interval_s: float | None, source: str) -> None:
     if interval_s is not None and not (math.isfinite(interval_s) and interval_s > 0):
         raise TraceError(f"{source}: interval must be a positive number of seconds, got {interval_s!r}")
+
+
+def _numbered_lines(text: str) -> tuple[list[tuple[int, str, str]], int, bool]:
+    """The non-blank lines as (1-based number, line, stripped line); the number of the last of them; and
+    whether the text ends mid-line (a writer interrupted by Ctrl-C or a full disk leaves no line end)."""
+    numbered = [(n, ln, ln.strip()) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip()]
+    return numbered, numbered[-1][0] if numbered else 0, not text.endswith(("\n", "\r"))
+
+
+def parse_ping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
+    """Parse raw iputils ``ping`` output (``-D`` or not) into a :class:`Trace` (rules: module doc)"""
+    _check_interval(interval_s, source)
     seqs: list[int] = []
     rtts: list[float] = []
     stamps: list[float] = []
@@ -168,13 +179,8 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
     wrap = 0
     last_raw: int | None = None
     dropped: list[str] = []
-    lines = text.splitlines()
-    last_line = max((i for i, ln in enumerate(lines, start=1) if ln.strip()), default=0)
-    cut = not text.endswith(("\n", "\r"))  # a writer interrupted mid-line leaves no line end
-    for n, line in enumerate(lines, start=1):
-        s = line.strip()
-        if not s:
-            continue
+    numbered, last_line, cut = _numbered_lines(text)
+    for n, line, s in numbered:
         m = _REPLY.match(s)
         if m is None:
             lm = _LOST.match(s)
@@ -288,21 +294,15 @@ def looks_like_fping(text: str) -> bool:
 
 def parse_fping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
     """Parse ``fping -D -e -c N HOST`` (or without ``-D``) output into a :class:`Trace` (module doc)."""
-    if interval_s is not None and not (math.isfinite(interval_s) and interval_s > 0):
-        raise TraceError(f"{source}: interval must be a positive number of seconds, got {interval_s!r}")
+    _check_interval(interval_s, source)
     rtt_by_seq: dict[int, float] = {}
     stamp_by_seq: dict[int, float] = {}
     seen: set[int] = set()
     host: str | None = None
     transmitted: int | None = None
     dropped: list[str] = []
-    lines = text.splitlines()
-    last_line = max((i for i, ln in enumerate(lines, start=1) if ln.strip()), default=0)
-    cut = not text.endswith(("\n", "\r"))  # a writer interrupted mid-line leaves no line end
-    for n, line in enumerate(lines, start=1):
-        s = line.strip()
-        if not s:
-            continue
+    numbered, last_line, cut = _numbered_lines(text)
+    for n, line, s in numbered:
         m = _FPING.match(s)
         if m is None:
             sm = _FPING_SUMMARY.match(s)

@@ -121,7 +121,7 @@ def zenoh_attack(host: str, zport: int, replay: list[bytes], n: int, rate: float
                  kinds: tuple[str, ...] = ZENOH_KINDS) -> dict:
     import zenoh
 
-    from common.daemon import session_id
+    from common.io.runconfig import session_id
     from common.wire.packet import Packet, encode
 
     sess = session_id(session_name)

@@ -147,3 +147,15 @@ def counters_at(log, t_ns_: int) -> dict:
     i = int(np.searchsorted(nc["t_ns"].astype(np.int64), t_ns_, side="right")) - 1
     i = max(i, 0)
     return {k: int(nc[k][i]) for k in nc.dtype.names}
+
+
+def capture_master_stream(lab, pcap: Path) -> None:
+    """From the attacker's host c: route to the master's link through the slave's host, then capture
+    ~400 genuine master -> slave data packets on the master's side of the wire into ``pcap``."""
+    import time
+
+    a, b, c = lab.a, lab.b, lab.c
+    c.run(["ip", "route", "add", a.addr.rsplit(".", 1)[0] + ".0/24", "via", b.addr_to("c")])
+    time.sleep(0.8)
+    a.run(["timeout", "5", "tcpdump", "-n", "-U", "-i", a.dev, "-c", "400", "-w", str(pcap),
+           f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)

@@ -63,13 +63,10 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
 
     def attack(ctx):
         lab = ctx.lab
-        a, b, c = lab.a, lab.b, lab.c
-        # the attacker reaches the slave's address on the master link through the slave's host
-        c.run(["ip", "route", "add", a.addr.rsplit(".", 1)[0] + ".0/24", "via", b.addr_to("c")])
-        time.sleep(0.8)
-        # capture genuine master->slave traffic on the wire (the master's side of the link)
-        a.run(["timeout", "5", "tcpdump", "-n", "-U", "-i", a.dev, "-c", "400", "-w", str(pcap),
-               f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)
+        b, c = lab.b, lab.c
+        # the attacker reaches the slave's address on the master link through the slave's host, and
+        # captures genuine master->slave traffic on the wire
+        fl.capture_master_stream(lab, pcap)
         marks["snmp0"] = _udp_snmp(b)
         marks["raw0"] = time.monotonic_ns()
         marks["raw"] = _attacker(c, "raw", b.addr, "--replay", pcap, "--n", N, "--rate", 4 * RATE)

@@ -35,11 +35,8 @@ def test_replay_of_a_captured_stream_after_a_master_restart_is_never_accepted(tm
 
     def scenario(ctx):
         lab = ctx.lab
-        a, b, c = lab.a, lab.b, lab.c
-        c.run(["ip", "route", "add", a.addr.rsplit(".", 1)[0] + ".0/24", "via", b.addr_to("c")])
-        time.sleep(0.8)
-        a.run(["timeout", "5", "tcpdump", "-n", "-U", "-i", a.dev, "-c", "400", "-w", str(pcap),
-               f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)
+        b, c = lab.b, lab.c
+        fl.capture_master_stream(lab, pcap)
         marks["kill_ns"] = time.monotonic_ns()
         ctx.master.send_signal(signal.SIGKILL)
         ctx.master.wait(timeout=5)

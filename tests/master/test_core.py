@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from common.io.logschema import rows_array
 from common.proto.link import Link
 from common.science.channel import ChannelSpec, DelayModel
 from common.science.plant import OperatorProfile
@@ -45,7 +46,7 @@ def run_pair(n: int, delay_ticks: int, sigma: float = 0.0, drop=lambda k: False,
             s2m.append((k + delay_ticks, os_.datagram))
         rows_m.append(om.state)
         rows_s.append(os_.state)
-    return np.array(rows_m, dtype=float), np.array(rows_s, dtype=float), m, s
+    return rows_array(rows_m), rows_array(rows_s), m, s
 
 
 def test_cores_reproduce_the_simulator_under_constant_delay():
@@ -57,28 +58,28 @@ def test_cores_reproduce_the_simulator_under_constant_delay():
                      operator=replace(sc.operator, start=sc.operator.start + D * 1e-3))
     _, b = simulate(sim_sc)
     ser = b.series
-    assert np.allclose(rm[:, 4], ser["x_m"][:, 0], rtol=0, atol=1e-12)  # x_m
-    assert np.allclose(rm[:, 6], ser["F_m"][:, 0], rtol=0, atol=1e-10)  # F_m
-    assert np.allclose(rs[:, 4], ser["x_s"][:, 0], rtol=0, atol=1e-12)  # x_s
-    assert np.allclose(rs[:, 6], ser["F_s"][:, 0], rtol=0, atol=1e-10)  # F_s
+    assert np.allclose(rm["x"], ser["x_m"][:, 0], rtol=0, atol=1e-12)  # x_m
+    assert np.allclose(rm["f"], ser["F_m"][:, 0], rtol=0, atol=1e-10)  # F_m
+    assert np.allclose(rs["x"], ser["x_s"][:, 0], rtol=0, atol=1e-12)  # x_s
+    assert np.allclose(rs["f"], ser["F_s"][:, 0], rtol=0, atol=1e-10)  # F_s
     assert m.link.counters["ok"] == n - D and s.link.counters["ok"] == n - D
 
 
 def test_watchdog_safe_state_and_resume_without_energy_jump():
     # packets stop both ways for 300 ms (ticks 1500-1800): both sides go safe after the 100 ms timeout
     rm, rs, m, s = run_pair(4000, 20, sigma=2.0, drop=lambda k: 1500 <= k < 1800)
-    safe = rs[:, 18]
+    safe = rs["safe"]
     first_safe = int(np.argmax(safe[1000:] > 0)) + 1000
     # last packet sent at 1499 arrives at 1519; silence > 100 ms from then
     assert first_safe == pytest.approx(1519 + 101, abs=2)
     assert safe[1700:1800].all() and not safe[2000:].any()
     # in the safe state no force from the slave is shown: the master port is a damper, F_m = b*xdot_m
     k = 1750
-    assert rm[k, 6] == pytest.approx(10.0 * rm[k, 5], rel=1e-9)
+    assert rm["f"][k] == pytest.approx(10.0 * rm["xdot"][k], rel=1e-9)
     # Delta restarts at 0 on resume (no dump of the integral lost in the outage)
     resume = int(np.argmax(safe[1800:] == 0)) + 1800
-    assert abs(rs[resume, 13]) < 1e-9 and abs(rm[resume, 13]) < 1e-9
-    assert np.abs(rs[resume:resume + 500, 6]).max() < 3 * np.abs(rs[1000:1500, 6]).max() + 1.0
+    assert abs(rs["delta"][resume]) < 1e-9 and abs(rm["delta"][resume]) < 1e-9
+    assert np.abs(rs["f"][resume:resume + 500]).max() < 3 * np.abs(rs["f"][1000:1500]).max() + 1.0
 
 
 def test_bye_puts_the_peer_in_safe_state_at_once():
@@ -89,10 +90,10 @@ def test_bye_puts_the_peer_in_safe_state_at_once():
     for k in range(50):
         s.receive(m.tick(k, k * 1_000_000).datagram, k * 1_000_000 + 1)
         s.tick(k, k * 1_000_000 + 2)
-    assert not s.rx.safe
+    assert not s.port.safe
     s.receive(m.bye(50_000_000), 50_000_001)
     out = s.tick(50, 50_000_002)
-    assert s.rx.safe and out.state[18] == 1 and out.events and out.events[0][0] == "peer_bye"
+    assert s.port.safe and out.state.safe == 1 and out.events and out.events[0].kind == "peer_bye"
 
 
 def test_operator_waits_for_the_link():

@@ -31,8 +31,8 @@ def _run(core, slave, k0, n, rtt_ms=None, every=50):
         if rtt_ms is not None and k % every == 0:
             core.rtt(rtt_ms, now)
         out = core.tick(k, now)
-        sig.append((out.state[14], out.state[18]))  # (sigma, b)
-        events += [e for e, _ in out.events]
+        sig.append((out.state.sigma, out.state.b))
+        events += [e.kind for e in out.events]
     return sig, events
 
 
@@ -57,4 +57,4 @@ def test_undated_samples_are_never_fresh(tmp_path):
         if k % 50 == 0:
             core.rtt(300.0)  # no timestamp
         out = core.tick(k, k * MS)
-    assert (out.state[14], out.state[18]) == (0.0, 10.0)
+    assert (out.state.sigma, out.state.b) == (0.0, 10.0)

@@ -3,6 +3,7 @@ rest against the wall with the contact force relaxing."""
 
 import numpy as np
 
+from common.io.logschema import rows_array
 from common.proto.link import Link
 from common.science.sim import default_scenario
 from master.core import MasterCore, MasterParams
@@ -27,8 +28,8 @@ def test_sigma_from_packets_and_safe_state_rest():
         if k < 3000:
             m.receive(out.datagram, now + 3)
         rows.append(out.state)
-    st = np.array(rows, dtype=float)
-    sigma, safe, x, xdot, F = st[:, 14], st[:, 18], st[:, 4], st[:, 5], st[:, 6]
+    st = rows_array(rows)
+    sigma, safe, x, xdot, F = st["sigma"], st["safe"], st["x"], st["xdot"], st["f"]
     assert sigma[2000] == 2.0  # applied what the master sent
     assert x[2900] > sc.wall.position  # pushing into the wall while teleoperated
     assert not safe[100:3000].any() and safe[3101:].all()  # watchdog: 100 ms after the last packet

@@ -21,6 +21,14 @@ GOLDEN = Path(__file__).parent / "golden"
 KEY = bytes(range(32))
 
 
+def _decode(data, key, session=None, window=None, counters=None, s2m=None):
+    """``classify`` that counts: the packet, or None with its reason counted (as ``Link.receive`` does)."""
+    res = P.classify(data, key, session, window, s2m)
+    if counters is not None:
+        counters.inc(res if isinstance(res, str) else "ok")
+    return None if isinstance(res, str) else res
+
+
 def pkt(**kw) -> P.Packet:
     base = dict(session=99, seq=1, send_ns=1000, wave=0.5, integral=1.5, sigma=2.0)
     base.update(kw)
@@ -42,8 +50,8 @@ def test_size_and_layout_offsets():
 
 def test_round_trip_keyed_and_insecure():
     p = pkt(flags=P.FLAG_SAFE | P.FLAG_ECHO, echo_seq=5, echo_send_ns=6, echo_dwell_ns=7)
-    assert P.decode(P.encode(p, KEY), KEY) == p
-    assert P.decode(P.encode(p, None), None) == p
+    assert _decode(P.encode(p, KEY), KEY) == p
+    assert _decode(P.encode(p, None), None) == p
 
 
 def test_golden_files_decode_and_reencode_bytewise():
@@ -53,7 +61,7 @@ def test_golden_files_decode_and_reencode_bytewise():
     for name, fields in meta["packets"].items():
         raw = (GOLDEN / f"{name}.bin").read_bytes()
         k = key if fields.pop("keyed") else None
-        got = P.decode(raw, k)
+        got = _decode(raw, k)
         assert got is not None, name
         for f, v in fields.items():
             g = getattr(got, f)
@@ -62,12 +70,12 @@ def test_golden_files_decode_and_reencode_bytewise():
                 assert math.copysign(1, g) == math.copysign(1, v), (name, f)  # -0.0 survives
         assert P.encode(got, k) == raw, name
         # the other key setting refuses it
-        assert P.decode(raw, None if k else key) is None
+        assert _decode(raw, None if k else key) is None
 
 
 def reason(data, key=KEY, **kw):
     c = P.Counters()
-    assert P.decode(data, key, counters=c, **kw) is None
+    assert _decode(data, key, counters=c, **kw) is None
     bad = [r for r in P.REASONS if c[r]]
     assert len(bad) == 1 and c.drops() == 1 and c["ok"] == 0
     return bad[0]
@@ -104,7 +112,7 @@ def test_replay_window_duplicates_too_old_and_out_of_order():
     c = P.Counters()
 
     def dec(seq):
-        return P.decode(P.encode(pkt(seq=seq), KEY), KEY, window=w, counters=c)
+        return _decode(P.encode(pkt(seq=seq), KEY), KEY, window=w, counters=c)
 
     assert dec(10) and dec(12) and dec(11)  # out of order within the window is fine for the codec
     assert dec(12) is None and c["duplicate"] == 1
@@ -122,7 +130,7 @@ def test_codec_requires_key_unless_insecure():
     with pytest.raises(ValueError):
         P.Codec(1, b"short")
     c = P.Codec(1, None, insecure=True)
-    assert c.decode(c.encode(pkt(session=1))) is not None
+    assert _decode(c.encode(pkt(session=1)), c.key, c.session, c.window, c.counters) is not None
     assert c.counters["tx"] == 1 and c.counters["ok"] == 1
 
 
@@ -196,7 +204,7 @@ def test_fuzz_decode_never_raises_and_refuses_forgeries(data, raw, seed, nflips,
     """10^4 examples, each: one random datagram and one mutated genuine packet; both refused, one reason."""
     c = P.Counters()
     w = P.ReplayWindow(64)
-    assert P.decode(data, KEY, session=99, window=w, counters=c) is None  # a 128-bit tag forged by chance: no
+    assert _decode(data, KEY, session=99, window=w, counters=c) is None  # a 128-bit tag forged by chance: no
     assert c.drops() == 1
     # Mutations drawn from a seeded RNG: hypothesis explores seeds cheaply (drawing lists was much slower).
     rng = random.Random(seed)
@@ -208,7 +216,7 @@ def test_fuzz_decode_never_raises_and_refuses_forgeries(data, raw, seed, nflips,
     elif resize < 0:
         del b[resize:]
     c = P.Counters()
-    assert P.decode(bytes(b), KEY, session=99, counters=c) is None
+    assert _decode(bytes(b), KEY, session=99, counters=c) is None
     assert c.drops() == 1
 
 
@@ -218,4 +226,4 @@ def test_fuzz_decode_never_raises_and_refuses_forgeries(data, raw, seed, nflips,
        st.floats(min_value=1e-300, allow_infinity=False), st.integers(0, P.U64_MAX))
 def test_fuzz_round_trip(seq, t, wave, sigma, flags, b, epoch):
     p = pkt(seq=seq, send_ns=t, wave=wave, sigma=sigma, flags=flags, b=b, epoch=epoch, echo_epoch=epoch ^ 1)
-    assert P.decode(P.encode(p, KEY), KEY) == p
+    assert _decode(P.encode(p, KEY), KEY) == p

@@ -14,7 +14,7 @@ import pytest
 from app.cli import main
 from common.io.mcaplog import read_log
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 TELEOP = str(Path(sys.executable).parent / "teleop")
 
 

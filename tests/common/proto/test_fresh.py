@@ -83,7 +83,7 @@ def test_handshake_takes_one_round_trip_from_a_cold_start():
     assert m.peer_epoch == s.epoch and s.peer_epoch == m.epoch
     assert len(net.got_s) == 160 and len(net.got_m) == 160  # then every packet
     assert s.counters["unproven"] == 20 and m.counters["unproven"] == 20
-    kinds = [k for k, _ in s.take_events()]
+    kinds = [e.kind for e in s.take_events()]
     assert kinds == ["peer_epoch"]
 
 
@@ -134,7 +134,7 @@ def test_captured_pre_restart_stream_replayed_after_restart_is_never_accepted(sl
 def test_replayed_old_epoch_never_resets_a_window_and_is_reported():
     s, b, net, from_b, replayed, genuine_b, capture = run_restart(False, True)
     assert s.counters["old_epoch"] == len(capture)  # every replayed packet: refused as a retired epoch
-    kinds = [k for k, _ in s.take_events(10**12)]
+    kinds = [e.kind for e in s.take_events(10**12)]
     assert "replay" in kinds and kinds.count("peer_epoch") == 2  # A, then B
 
 
@@ -181,10 +181,10 @@ def test_second_master_on_the_session_is_refused_for_good_and_reported_a_restart
     # over (a recording of its packets, which echo the slave's epoch, could otherwise)
     assert s.counters["second_peer"] > 2900 and s.counters["old_epoch"] == 0
     assert s.peer_epoch == m1.epoch
-    ev_s = dict(s.take_events(t + 10_000 * MS))
+    ev_s = {e.kind: e.fields() for e in s.take_events(t + 10_000 * MS)}
     assert ev_s["second_peer"]["total"] >= 1
     # m2 saw the slave answer another master for > 2 s: it reports a foreign session
-    assert any(k == "foreign_session" for k, _ in m2.take_events(t + 10_000 * MS))
+    assert any(e.kind == "foreign_session" for e in m2.take_events(t + 10_000 * MS))
     # a restarted m2 (new epoch) is accepted now that m1 is silent; m1's epoch is then retired
     m3 = Link(7, KEY, "master")
     m3.receive(s.encode(t + 3100 * MS, 0.0, 0.0, 0.0), t + 3120 * MS)
@@ -200,13 +200,13 @@ def test_wrong_key_traffic_is_reported_at_once_then_rate_limited():
     for i in range(500):  # 500 in 0.5 s
         assert s.receive(rogue, t0 + i * MS) is None
     ev = s.take_events(t0 + 500 * MS)
-    assert [k for k, _ in ev] == ["auth_fail"] and ev[0][1]["counts"] == {"bad_tag": 1}  # the first, at once
+    assert [e.kind for e in ev] == ["auth_fail"] and ev[0].counts == {"bad_tag": 1}  # the first, at once
     assert s.take_events(t0 + 900 * MS) == []  # rate-limited: nothing more within the second
     ev = s.take_events(t0 + 1000 * MS)  # then the summary of the rest
-    assert ev[0][0] == "auth_fail" and ev[0][1]["counts"] == {"bad_tag": 499} and ev[0][1]["since_ms"] == 1000
+    assert ev[0].kind == "auth_fail" and ev[0].counts == {"bad_tag": 499} and ev[0].since_ms == 1000
     junk = s.receive(b"\x00" * 7, t0 + 1001 * MS)
     assert junk is None and s.take_events(t0 + 1500 * MS) == []
-    assert s.take_events(t0 + 2000 * MS)[0][1]["counts"] == {"length": 1}
+    assert s.take_events(t0 + 2000 * MS)[0].counts == {"length": 1}
     assert s.counters["bad_tag"] == 500 and m.counters["ok"] == 0
 
 
@@ -267,10 +267,10 @@ def test_two_slave_cores_on_one_master_only_the_first_follows_and_both_report():
         if k >= 1000:  # the second slave starts 1 s in
             o2 = s2.tick(k, now)
             to_m.append((k + 20, o2.datagram))
-            safe2.append(o2.state[18])  # the slave row's safe flag
-            ev["s2"] += [kind for kind, _ in o2.events]
-        ev["m"] += [kind for kind, _ in om.events]
-        ev["s1"] += [kind for kind, _ in o1.events]
+            safe2.append(o2.state.safe)
+            ev["s2"] += [e.kind for e in o2.events]
+        ev["m"] += [e.kind for e in om.events]
+        ev["s1"] += [e.kind for e in o1.events]
     assert all(safe2), "the second slave followed the master"
     assert m.link.peer_epoch == s1.link.epoch and m.link.counters["second_peer"] > 2000
     assert "second_peer" in ev["m"] and "foreign_session" in ev["s2"]
@@ -278,13 +278,13 @@ def test_two_slave_cores_on_one_master_only_the_first_follows_and_both_report():
 
 
 def test_each_link_event_has_its_one_stderr_line():
-    from common.daemon import SECURITY_EVENTS, security_line
+    from app.daemon import SECURITY_EVENTS, security_line
 
     m, s = Link(7, KEY, "master"), Link(7, KEY, "slave")
     s.receive(b"junk", 1)
     net = Net(m, s)
     net.run(10 * MS, 100)
-    samples = dict(s.take_events(10**12))
+    samples = {e.kind: e.fields() for e in s.take_events(10**12)}
     samples.update({"second_peer": {"total": 3, "counts": {"second_peer": 3}, "since_ms": 1000.0},
                     "foreign_session": {"peer_epoch": "ab", "echoes": "cd"},
                     "replay": {"total": 2, "counts": {"old_epoch": 2}, "since_ms": None},

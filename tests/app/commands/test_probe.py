@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from app.commands.probe import summarize, write_canonical
+from app.commands.probe import summarise_rtts, write_canonical
 from common.wire.trace import load_trace
 from probe.prober import Sample
 from probe.udpecho import EchoServer
@@ -23,10 +23,10 @@ TELEOP = str(Path(sys.executable).parent / "teleop")
 
 def test_summary_values():
     ss = [Sample(i, i * 10**7, float(v)) for i, v in enumerate([1, 2, 3, 4, math.nan])]
-    s = summarize(ss)
+    s = summarise_rtts(ss)
     assert (s["min"], s["median"], s["max"]) == (1.0, 2.5, 4.0)
     assert s["p95"] == pytest.approx(3.85) and s["loss"] == 0.2 and s["received"] == 4
-    assert summarize([Sample(0, 0, math.nan)])["median"] is None
+    assert summarise_rtts([Sample(0, 0, math.nan)])["median"] is None
 
 
 def test_trace_csv_roundtrip(tmp_path):
@@ -52,9 +52,11 @@ def test_user_errors_exit_2(argv, msg, capsys):
 
 def test_probe_udp_json_and_trace_against_keyed_server(tmp_path):
     key = tmp_path / "key"
-    key.write_text("s3cret\n")
+    secret = bytes(range(32))
+    key.write_text(secret.hex() + "\n")
+    key.chmod(0o600)
     stop = threading.Event()
-    srv = EchoServer(("127.0.0.1", 0), key=b"s3cret")
+    srv = EchoServer(("127.0.0.1", 0), key=secret)
     t = srv.start_thread(stop)
     out = tmp_path / "trace.csv"
     try:

@@ -15,7 +15,7 @@ import pytest
 from app.cli import main
 from master.table import SCHEMA_VERSION, GainTable
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _table(**over) -> dict:

@@ -10,7 +10,7 @@ import pytest
 from app.cli import main
 from tests.shared_data import rtt_data
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 REQUIRED = ("last", "moving-mean", "moving-median", "srtt", "srtt+4var", "ar24", "adaptive", "jump-ar")
 
 

@@ -15,7 +15,7 @@ MS = 1_000_000
 
 def pair(**kw):
     """A master and a slave link half-way through the epoch handshake, as if the master had heard one
-    slave packet: its first packet proves itself to the slave (tests/common/test_fresh.py runs the
+    slave packet: its first packet proves itself to the slave (tests/common/proto/test_fresh.py runs the
     handshake itself)."""
     m, s = Link(7, KEY, "master", **kw), Link(7, KEY, "slave", **kw)
     m.candidate_epoch = s.epoch
@@ -132,12 +132,12 @@ def test_flags_pass_through_and_a_restarted_peer_proves_its_new_epoch():
     assert s.receive(m.encode(905 * MS, 0.0, 0.0, 0.0), 906 * MS) is None and s.counters["old_epoch"] == 1
 
 
-def test_explicit_seq_must_increase_and_silence():
+def test_explicit_seq_must_increase():
     _, s = pair()
+    assert s.peer is None and s.last_rx_ns is None and s.peer_arrival_ns is None
     s.encode(0, 0.0, 0.0, 0.0, seq=10)
     with pytest.raises(ValueError):
         s.encode(1, 0.0, 0.0, 0.0, seq=5)
-    assert s.silence_ns(5) is None
 
 
 def test_insecure_needs_flag():

@@ -4,7 +4,8 @@ model, Bernoulli and Gilbert-Elliott loss, newest-packet hold, live delay line."
 import numpy as np
 import pytest
 
-from common.science.channel import ChannelSpec, DelayLine, DelayModel, newest_index, parse_duration, realise
+from common.science.channel import ChannelSpec, DelayLine, DelayModel, newest_index, realise
+from common.units import parse_duration
 
 
 def test_parse_duration():
@@ -119,7 +120,6 @@ def test_delay_line_orders_by_due_time_and_counts_loss():
     line.push("b", 1_000_000)
     assert line.pop(9_999_999) == []
     assert line.pop(10_000_000) == ["a"]
-    assert line.next_deadline() == 11_000_000
     assert line.pop(20_000_000) == ["b"]
     lossy = DelayLine(ChannelSpec(DelayModel("const", mean=0.0), loss=0.5), seed=1)
     for i in range(2000):

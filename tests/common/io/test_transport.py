@@ -19,7 +19,7 @@ from common.errors import UserError
 from common.io.transport import TransportConfig, ZenohTransport, build_zenoh_config
 from common.proto.link import Link
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 pytestmark = pytest.mark.timeout(60)
 
 

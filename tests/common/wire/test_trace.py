@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from common.wire.trace import Trace, TraceError, TraceWarning, load_trace, parse_ping_output, parse_trace, write_trace
 from tests.shared_data import rtt_data
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 PING_D = """\

@@ -10,6 +10,7 @@ from collections import deque
 import numpy as np
 import pytest
 
+from common.io.logschema import rows_array
 from common.proto.link import Link
 from common.science.sim import default_scenario
 from master.core import MasterCore, MasterParams
@@ -19,7 +20,6 @@ from slave.core import SlaveCore, SlaveParams
 KEY = bytes(range(32))
 MS = 1_000_000
 TIMEOUT_MS = 100.0
-SAFE_COL, SEND_COL = 16, 3  # state row: flags (FLAG_SAFE), peer_send_ns
 
 
 def run(stalled: str, stall_ticks: int = 3000, delay_ticks: int = 20, n: int = 6000, k_stall: int = 1500):
@@ -38,10 +38,10 @@ def run(stalled: str, stall_ticks: int = 3000, delay_ticks: int = 20, n: int = 6
             while q[name] and q[name][0][0] <= k:
                 core.receive(q[name].popleft()[1], now)
             out = core.tick(k, now)
-            events[name] += [(k, kind, f) for kind, f in out.events]
+            events[name] += [(k, e.kind, e.fields()) for e in out.events]
             rows[name].append(out.state)
             (q["s"] if name == "m" else q["m"]).append((k + delay_ticks, out.datagram))
-    return {n_: np.array(r, dtype=float) for n_, r in rows.items()}, events, m, s
+    return {n_: rows_array(r) for n_, r in rows.items()}, events, m, s
 
 
 @pytest.mark.parametrize("stalled", ["slave", "master"])
@@ -49,11 +49,11 @@ def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(st
     rows, events, m, s = run(stalled)
     me = stalled[0]
     st = rows[me]
-    t = st[:, 0]
+    t = st["t_ns"]
     k_resume = int(np.nonzero(t >= 4500 * MS)[0][0])  # first tick after the stall
-    live = (st[:, SAFE_COL].astype(int) & 1) == 0
+    live = (st["flags"].astype(int) & 1) == 0
     after = np.arange(len(st)) >= k_resume
-    ages_ms = (t - st[:, SEND_COL]) / 1e6  # true age of the command held (acted on) at each live tick
+    ages_ms = (t - st["peer_send_ns"]) / 1e6  # true age of the command held (acted on) at each live tick
     assert not live[k_resume], "the first tick after the stall must be safe (self-stall rule)"
     acted = live & after
     assert acted.sum() > 1000, "never resumed after the stall"
@@ -72,16 +72,16 @@ def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(st
     core = s if stalled == "slave" else m
     assert core.link.counters["late"] > 0
     # the integrals resynchronised: Delta restarts at 0 on the resume (no energy dumped into the port)
-    assert abs(st[first_live, 13]) < 1e-9
+    assert abs(st["delta"][first_live]) < 1e-9
 
 
 def test_without_stall_the_pair_runs_live_and_ages_stay_at_the_path_delay():
     rows, events, m, s = run("slave", stall_ticks=0)
     for name in ("m", "s"):
         st = rows[name]
-        live = (st[:, SAFE_COL].astype(int) & 1) == 0
+        live = (st["flags"].astype(int) & 1) == 0
         assert live[100:].all()
-        ages = (st[100:, 0] - st[100:, SEND_COL]) / 1e6
+        ages = (st["t_ns"][100:] - st["peer_send_ns"][100:]) / 1e6
         assert ages.max() == pytest.approx(20.0)  # the held command is exactly one path delay old
     assert s.link.counters["late"] == 0 and m.link.counters["late"] == 0
 
@@ -111,13 +111,13 @@ def test_both_sides_stalled_while_the_link_was_down_resume_when_it_returns():
             if k not in down:
                 (q["s"] if name == "m" else q["m"]).append((k + 20, out.datagram))
     for name in ("m", "s"):
-        st = np.array(rows[name], dtype=float)
-        t = st[:, 0]
-        live = (st[:, SAFE_COL].astype(int) & 1) == 0
+        st = rows_array(rows[name])
+        t = st["t_ns"]
+        live = (st["flags"].astype(int) & 1) == 0
         back = live & (t >= 9000 * MS)
         assert back.any(), f"{name} never resumed after the link returned"
         assert (t[np.nonzero(back)[0][0]] - 9000 * MS) / 1e6 <= 100, "resumed too late"
-        ages = (t - st[:, SEND_COL]) / 1e6
+        ages = (t - st["peer_send_ns"]) / 1e6
         # throughout: never older than the timeout beyond the 20 ms path (the watchdog's rule; the last live
         # tick before a side goes safe holds a packet 100 + 20 ms old)
         assert ages[live].max() - 20.0 <= TIMEOUT_MS

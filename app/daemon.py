@@ -1,6 +1,8 @@
-"""What the two daemons share: config sections, the session id, and the fixed-rate run loop that wires
-the monotonic clock, the Zenoh transport, the optional in-process delay emulation and the MCAP log to a
-sans-I/O core (master.core / slave.core). No control logic lives here."""
+"""The daemon skeleton both roles run, parametrised by a :class:`Role`: the key, the link and core, the
+in-process delay emulator, the MCAP log with its run metadata, the Zenoh session, the fixed-rate loop and
+the clean close. It wires the monotonic clock, the transport, the emulator and the log to a sans-I/O core
+(master.core / slave.core); no control logic lives here. Also the flags both daemons take and the
+status lines they print."""
 
 from __future__ import annotations
 
@@ -10,120 +12,34 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import replace
 from pathlib import Path
+from typing import Protocol
 
 from common.errors import UserError
 from common.io import logschema
+from common.io.config import load_config, to_dict
 from common.io.mcaplog import McapLog
 from common.io.rtloop import Ticker, try_realtime
+from common.io.runconfig import (
+    RunConfig,
+    check_bounds,
+    check_finite,
+    default_log_path,
+    emulator,
+    packet_key,
+)
+from common.io.sdnotify import notify
 from common.proto.clocksync import ClockSync
-from common.science.channel import ChannelSpec, DelayLine, DelayModel
+from common.proto.peer import PeerPort, TickOut
+from common.science.channel import DelayLine
 from common.units import duration_arg
-
-
-@dataclass(frozen=True)
-class LinkConfig:
-    """Packet security and test knobs. key_file: HMAC key (hex); else $TELEOP_KEY; insecure: no HMAC
-    (loopback only). emulate_delay: in-process one-way delay applied to *received* packets (a delay spec
-    as for `teleop sim --delay`), for trying the system without root / netem; emulate_loss likewise."""
-
-    key_file: Path | None = None
-    insecure: bool = False
-    emulate_delay: str | None = None
-    emulate_loss: float = 0.0
-    emulate_seed: int = 0
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
-    realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick;
-    switch_interval_us: the interpreter's GIL switch interval while the loop runs; max_catch_up: missed
-    deadlines run back to back (up to this many) so the simulated plants keep wall-clock time."""
-
-    log: Path | None = None
-    duration_s: float | None = field(default=None, metadata={"min": 0.001})
-    realtime: bool = False
-    rt_priority: int = field(default=50, metadata={"min": 1, "max": 99})  # SCHED_FIFO's range on Linux
-    cpu: int | None = field(default=None, metadata={"min": 0})  # and < os.cpu_count(): check_bounds
-    spin_us: int = field(default=250, metadata={"min": 0, "max": 100_000})  # and < one tick: check_bounds
-    stats_every: int = field(default=100, metadata={"min": 1})
-    switch_interval_us: float = field(default=100.0, metadata={"min": 10.0})
-    max_catch_up: int = field(default=50, metadata={"min": 0})
-
-
-def check_finite(cfg, prefix: str = "") -> None:
-    """Refuse a config holding NaN or an infinity anywhere (TOML allows ``nan`` and ``inf``), naming the
-    dotted key: measured before this check, ``control.b = nan`` ran the whole loop on NaN and
-    ``control.timeout_ms = nan`` died with a traceback."""
-    import dataclasses
-    import math
-
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        key = f"{prefix}{f.name}"
-        if dataclasses.is_dataclass(v) and not isinstance(v, type):
-            check_finite(v, key + ".")
-        elif isinstance(v, float) and not math.isfinite(v):
-            raise UserError(f"{key}: {v} is not a finite number")
-        elif isinstance(v, (tuple, list)):
-            for i, x in enumerate(v):
-                if isinstance(x, float) and not math.isfinite(x):
-                    raise UserError(f"{key}[{i}]: {x} is not a finite number")
-                if isinstance(x, (tuple, list)):
-                    for j, y in enumerate(x):
-                        if isinstance(y, float) and not math.isfinite(y):
-                            raise UserError(f"{key}[{i}][{j}]: {y} is not a finite number")
-
-
-# The longest watchdog timeout accepted (ms): the watchdog is what stops a plant when its peer is gone;
-# control.timeout_ms = 1e300 used to switch it off.
-MAX_TIMEOUT_MS = 10_000.0
-
-
-def check_bounds(cfg) -> None:
-    """Cross-field and host-dependent bounds on the values that affect safety or timing (issue 8), each
-    refused with one line naming the dotted key. Per-field ranges live in the dataclasses' metadata."""
-    ctl, run = getattr(cfg, "control", None), getattr(cfg, "run", None)
-    if ctl is not None:
-        t = getattr(ctl, "timeout_ms", None)
-        if t is not None and t > MAX_TIMEOUT_MS:
-            raise UserError(f"control.timeout_ms: {t:g} is above the maximum {MAX_TIMEOUT_MS:g} (the watchdog "
-                            "that puts the plant safe when the peer is gone)")
-    if run is not None:
-        n = os.cpu_count() or 1
-        try:
-            allowed = sorted(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            allowed = list(range(n))
-        if run.cpu is not None and run.cpu not in allowed:
-            raise UserError(f"run.cpu: {run.cpu} is not a CPU this process may use (allowed: "
-                            f"{', '.join(map(str, allowed))}; os.cpu_count() = {n})")
-        rate = getattr(ctl, "rate_hz", None) if ctl is not None else None
-        if rate and run.spin_us * 1e-6 >= 1.0 / rate:
-            raise UserError(f"run.spin_us: {run.spin_us} us is not shorter than one tick ({1e6 / rate:g} us at "
-                            f"control.rate_hz = {rate:g})")
-
-
-def session_id(name: str) -> int:
-    """The packet session id (u64) both daemons derive from the session name."""
-    return int.from_bytes(hashlib.sha256(b"waveteleop:" + name.encode()).digest()[:8], "little")
-
-
-def packet_key(link: LinkConfig) -> bytes | None:
-    if link.insecure:
-        return None
-    from common.wire.packet import load_key
-
-    return load_key(link.key_file)
 
 
 def attach_run_files(log: McapLog, role: str, cfg, table: Path | None = None) -> None:
     """Store what the run used inside its log: the effective config (JSON) and the σ table file as MCAP
     attachments, and a ``run`` metadata record (role, version, session, table digest)."""
     from app.cli import version
-    from common.io.config import to_dict
 
     log.attach("config.json", json.dumps(to_dict(cfg), indent=1, default=str).encode(), "application/json")
     meta = {"role": role, "version": version(), "session": getattr(cfg, "session", "")}
@@ -135,20 +51,6 @@ def attach_run_files(log: McapLog, role: str, cfg, table: Path | None = None) ->
         log.attach("sigma_table.json", blob, "application/json")
         meta.update(table=str(table), table_sha256=hashlib.sha256(blob).hexdigest())
     log.metadata("run", meta)
-
-
-def default_log_path(role: str) -> Path:
-    return Path("runs") / f"{role}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.mcap"
-
-
-def emulator(link: LinkConfig) -> DelayLine | None:
-    if not link.emulate_delay:
-        return None
-    try:
-        model = DelayModel.parse(link.emulate_delay)
-        return DelayLine(ChannelSpec(model, link.emulate_loss), seed=link.emulate_seed, start_ns=time.monotonic_ns())
-    except ValueError as e:
-        raise UserError(f"link.emulate_delay: {e}") from None
 
 
 def _realtime_thread(thread, priority: int) -> str:
@@ -186,8 +88,6 @@ class Reporter:
         print(line, file=sys.stderr, flush=True)
 
     def status(self, text: str, ready: bool = False) -> None:
-        from common.io.sdnotify import notify
-
         notify(("READY=1\n" if ready else "") + f"STATUS={text}")
 
 
@@ -218,27 +118,56 @@ def security_line(kind: str, f: dict) -> str:
     return kind
 
 
+class Core(Protocol):
+    """What the loop needs from a role's sans-I/O core (master.core.MasterCore, slave.core.SlaveCore)."""
+
+    port: PeerPort
+
+    def receive(self, datagram: bytes, now_ns: int): ...
+
+    def tick(self, k: int, now_ns: int) -> TickOut: ...
+
+    def bye(self, now_ns: int) -> bytes: ...
+
+
+class Side(Protocol):
+    """What runs beside a role's loop (the master's prober, the slave's echo responder).
+
+    ``topics``: the extra channels it and its core log on; ``before_tick(now_ns)``: called each tick after
+    the network is drained, returns ``(topic, row)`` pairs to log; ``summary()``: added to the final JSON."""
+
+    topics: tuple[str, ...]
+
+    def start(self) -> None: ...
+
+    def before_tick(self, now_ns: int) -> list[tuple[str, tuple]]: ...
+
+    def close(self) -> None: ...
+
+    def summary(self) -> dict: ...
+
+
 class Loop:
     """Run ``core`` at ``rate_hz`` until the duration, a signal, or ``stop()``.
 
-    ``before_tick(now_ns)`` runs each tick after the network is drained (the master feeds probe results
-    there). Logs every tick's state row on ``state_topic``, events, and every ``stats_every`` ticks the
-    loop timing and the link counters.
+    ``side.before_tick(now_ns)`` runs each tick after the network is drained (the master feeds probe
+    results there). Logs every tick's state row on ``/<role>/state``, the core's extra rows and events,
+    and every ``stats_every`` ticks the loop timing, the link counters and the clock estimate.
     """
 
-    def __init__(self, role: str, core, transport, log: McapLog, run: RunConfig, rate_hz: float,
-                 emu: DelayLine | None = None, before_tick=None, reporter: Reporter | None = None):
+    def __init__(self, role: str, core: Core, transport, log: McapLog, run: RunConfig, rate_hz: float,
+                 emu: DelayLine | None = None, side: Side | None = None, reporter: Reporter | None = None):
         self.role, self.core, self.transport, self.log, self.run_cfg = role, core, transport, log, run
         self.say = reporter or Reporter(role)
         self.emu = emu
-        self.before_tick = before_tick
+        self.side = side
+        self.link = core.port.link
         self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000, max_catch_up=run.max_catch_up)
-        self.ch = logschema.open_channels(log, [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS,
-                                                logschema.NET_CLOCK])
+        topics = [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS, logschema.NET_CLOCK]
+        self.ch = logschema.open_channels(log, topics + [t for t in (side.topics if side else ()) if t not in topics])
         # the peer's monotonic clock, from the echoed stamps (logged on /net/clock): the link's own estimate,
         # the one its packet-age gate uses
-        link = getattr(core, "link", None)
-        self.clock = link.clock if link is not None and hasattr(link, "clock") else ClockSync()
+        self.clock: ClockSync = self.link.clock
         self.state_ch = self.ch[f"/{role}/state"]
         self.announced = False
         self.reason = "running"
@@ -295,12 +224,16 @@ class Loop:
                 if emu is not None:
                     for d in emu.pop(now):
                         core.receive(d, now)
-                if self.before_tick is not None:
-                    self.before_tick(now)
+                if self.side is not None:
+                    for topic, row in self.side.before_tick(now):
+                        log.write(self.ch[topic], now, row)
                 out = core.tick(k, now)
                 tr.send(out.datagram)
                 log.write(self.state_ch, now, out.state)
-                for kind, fields in out.events:
+                for topic, row in out.rows:
+                    log.write(self.ch[topic], now, row)
+                for ev in out.events:
+                    kind, fields = ev.kind, ev.fields()
                     log.event(now, kind, **fields)
                     if kind == "resume" and not self.announced:
                         # one line for supervisors (and app.pair, with --json) that teleoperation is up
@@ -315,9 +248,7 @@ class Loop:
                                      t_ns=now, **fields)
                     elif kind == "safe":
                         self.say.say("safe", "safe state: no valid packet younger than "
-                                     f"{self.core.rx.timeout_ns / 1e6:g} ms"
-                                     if hasattr(self.core, "rx") and hasattr(self.core.rx, "timeout_ns")
-                                     else "safe state: no valid packet", level=4, t_ns=now)
+                                     f"{core.port.timeout_ns / 1e6:g} ms", level=4, t_ns=now)
                         self.say.status(f"{self.role}: safe state (no valid packet)")
                 if k % every == every - 1:
                     self._stats(now)
@@ -334,10 +265,8 @@ class Loop:
             cpu = os.times()
             self.cpu = {"user_s": cpu.user, "system_s": cpu.system,
                         "cpu_fraction": (cpu.user + cpu.system) / max(st["elapsed_s"], 1e-9)}
-            log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=core.link.counters.as_dict(),
+            log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=self.link.counters.as_dict(),
                       cpu=self.cpu)
-            from common.io.sdnotify import notify
-
             notify("STOPPING=1")
             if not self.say.as_json:
                 late = 100 * st.get("late", 0) / max(st.get("ticks", 0), 1)
@@ -346,7 +275,7 @@ class Loop:
             for s, h in old.items():
                 signal.signal(s, h)
             sys.setswitchinterval(old_switch)
-        return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": core.link.counters.as_dict(),
+        return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": self.link.counters.as_dict(),
                 "realtime": rt, "cpu": self.cpu}
 
     def _stats(self, now: int) -> None:
@@ -354,7 +283,7 @@ class Loop:
                        logschema.clock_row(now, now + self.log.wall_offset_ns, self.clock))
         self.log.write(self.ch[logschema.LOOP_TIMING], now, logschema.timing_row(now, self.ticker.stats()))
         self.log.write(self.ch[logschema.NET_COUNTERS], now,
-                       logschema.counters_row(now, self.core.link.counters.as_dict(), self.log.dropped))
+                       logschema.counters_row(now, self.link.counters.as_dict(), self.log.dropped))
 
 
 def add_common_arguments(p, role: str) -> None:
@@ -384,10 +313,6 @@ def add_common_arguments(p, role: str) -> None:
 def load_daemon_config(cls, args, overrides: dict):
     """``cls`` from defaults, ``--config`` and the common flags plus ``overrides``; refuses non-finite
     numbers and gives the transport the session name."""
-    from dataclasses import replace
-
-    from common.io.config import load_config
-
     ov = {"session": args.session, "link.key_file": args.key_file, "link.insecure": args.insecure,
           "link.emulate_delay": args.emulate_delay, "control.timeout_ms": args.timeout_ms, "run.log": args.log,
           "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
@@ -401,3 +326,55 @@ def load_daemon_config(cls, args, overrides: dict):
         except ValueError as e:  # measured: session = "a/b" escaped as a traceback
             raise UserError(f"session: {e}") from None
     return cfg
+
+
+class Role(Protocol):
+    """A daemon role for :func:`run_daemon`: its name (``master``/``slave``), how to build its core from
+    its config and key, what runs beside its loop, and the gain table file it uses (None)."""
+
+    name: str
+
+    def build_core(self, cfg, key: bytes | None) -> Core: ...
+
+    def open_side(self, cfg, core: Core) -> Side: ...
+
+    def table(self, cfg) -> Path | None: ...
+
+
+def run_daemon(role: Role, cfg, as_json: bool = False) -> int:
+    """The one daemon skeleton: key -> core -> emulator -> side (prober/echo; refused before any log
+    exists) -> log with its run files -> Zenoh session -> loop -> close (the side, then the log), and with
+    ``as_json`` the final summary on stderr."""
+    from common.io.transport import ZenohTransport  # zenoh is imported only by a daemon that runs
+
+    key = packet_key(cfg.link)
+    core = role.build_core(cfg, key)
+    emu = emulator(cfg.link)
+    log_path = Path(cfg.run.log) if cfg.run.log else default_log_path(role.name)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    side = role.open_side(cfg, core)
+    try:
+        log = McapLog(log_path, profile=f"waveteleop-{role.name}")
+    except BaseException:
+        side.close()
+        raise
+    try:
+        log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
+        attach_run_files(log, role.name, cfg, table=role.table(cfg))
+        with ZenohTransport(cfg.transport, role.name) as tr:
+            side.start()
+            res = Loop(role.name, core, tr, log, cfg.run, cfg.control.rate_hz, emu, side,
+                       Reporter(role.name, as_json)).run()
+    finally:
+        side.close()
+        log.close()
+    res.update(side.summary())
+    if as_json:
+        print(json.dumps({"role": role.name, "log": str(log_path), **res}, default=str), file=sys.stderr)
+    return 0
+
+
+def print_config(cfg) -> int:
+    """``--print-config``: the effective config as JSON on stdout."""
+    print(json.dumps(to_dict(cfg), indent=1, default=str))
+    return 0

@@ -1,10 +1,23 @@
 """The per-direction passivity observer and controller (common.science.passivity), against hand-made
 energy accounts and in the receiver."""
 
+from typing import NamedTuple
+
 import numpy as np
 
 from common.science.passivity import SLACK_J, GenerationGuard, passivity_step
 from common.science.receiver import WaveReceiver
+
+
+class Held(NamedTuple):
+    """The fields of a packet the receiver reads."""
+
+    seq: int
+    send_ns: int
+    wave: float
+    integral: float
+    b: float
+    energy: float
 
 
 def test_observer_balance_is_energy_sent_minus_used():
@@ -40,12 +53,13 @@ def test_receiver_holds_b_and_spends_no_more_than_it_received_with_pc():
     rx = WaveReceiver(dt, 100_000_000)
     e = 0.0
     used = []
+    held = arrival = None
     for k in range(100):
         wave = 1.0
         if k % 2 == 0:  # the sender's packets arrive every other tick: each is held twice
             e += 0.5 * wave * wave * dt
-            rx.accept(k, k * 1_000_000, wave, 0.0, k * 1_000_000, b=7.0, energy=e)
-        s = rx.step(k * 1_000_000, 0.0, pc=True)
+            held, arrival = Held(k, k * 1_000_000, wave, 0.0, 7.0, e), k * 1_000_000
+        s = rx.step(k * 1_000_000, held, arrival, 0.0, pc=True)
         used.append(s.wave_used)
         assert s.b == 7.0 and s.balance >= -2 * SLACK_J
     # without the controller the repeats are spent twice: the balance goes negative
@@ -54,6 +68,6 @@ def test_receiver_holds_b_and_spends_no_more_than_it_received_with_pc():
     for k in range(100):
         if k % 2 == 0:
             e += 0.5 * dt
-            rx2.accept(k, k * 1_000_000, 1.0, 0.0, k * 1_000_000, energy=e)
-        s = rx2.step(k * 1_000_000, 0.0)
+            held, arrival = Held(k, k * 1_000_000, 1.0, 0.0, 10.0, e), k * 1_000_000
+        s = rx2.step(k * 1_000_000, held, arrival, 0.0)
     assert s.balance < -0.01

@@ -21,7 +21,7 @@ from common.io import logschema
 from common.io.mcaplog import McapLog, cdr_layout, read_log, recover
 from common.io.rtloop import Ticker
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def test_cdr_layout_is_naturally_aligned():
