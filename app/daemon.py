@@ -19,6 +19,7 @@ from typing import Protocol
 from common.errors import UserError
 from common.io import logschema
 from common.io.config import load_config, to_dict
+from common.io.logproc import LogProcess
 from common.io.mcaplog import McapLog
 from common.io.rtloop import Ticker, try_realtime
 from common.io.runconfig import (
@@ -155,7 +156,7 @@ class Loop:
     and every ``stats_every`` ticks the loop timing, the link counters and the clock estimate.
     """
 
-    def __init__(self, role: str, core: Core, transport, log: McapLog, run: RunConfig, rate_hz: float,
+    def __init__(self, role: str, core: Core, transport, log: McapLog | LogProcess, run: RunConfig, rate_hz: float,
                  emu: DelayLine | None = None, side: Side | None = None, reporter: Reporter | None = None):
         self.role, self.core, self.transport, self.log, self.run_cfg = role, core, transport, log, run
         self.say = reporter or Reporter(role)
@@ -184,7 +185,11 @@ class Loop:
         if self.run_cfg.realtime or self.run_cfg.cpu is not None:
             rt = try_realtime(self.run_cfg.rt_priority if self.run_cfg.realtime else 0,
                               {self.run_cfg.cpu} if self.run_cfg.cpu is not None else None)
-        if rt.get("policy") == "SCHED_FIFO":
+        if isinstance(self.log, LogProcess):
+            # its own process at SCHED_OTHER: it cannot take the loop's CPU, and the ring (log_ring_mb)
+            # rides out being starved; a SIGKILLed daemon's writer still drains it and finishes the file
+            rt["logger"] = f"process {self.log.pid}"
+        elif rt.get("policy") == "SCHED_FIFO":
             rt["logger"] = _realtime_thread(getattr(self.log, "_thread", None), max(1, rt["priority"] - 10))
         elif self.run_cfg.realtime:  # asked for and not granted: say so now, not only in the final summary
             self.say.say("realtime_refused", f"SCHED_FIFO refused ({rt.get('error', 'no permission')}): running "
@@ -201,7 +206,7 @@ class Loop:
         end_ns = None if self.run_cfg.duration_s is None else time.monotonic_ns() + int(self.run_cfg.duration_s * 1e9)
         log.event(time.monotonic_ns(), "start", role=self.role, realtime=rt, pid=os.getpid())
         self.say.say("start", f"running at {1e9 / self.ticker.period_ns:g} Hz, logging to {getattr(log, 'path', '?')}"
-                     + (f", {rt['policy']}" if rt else ""), log=str(getattr(log, "path", "")))
+                     + (f", {rt['policy']}" if rt.get('policy') else ""), log=str(getattr(log, "path", "")))
         self.say.status(f"{self.role}: waiting for the peer", ready=True)
         now = time.monotonic_ns()
         try:
@@ -354,7 +359,10 @@ def run_daemon(role: Role, cfg, as_json: bool = False) -> int:
     log_path.parent.mkdir(parents=True, exist_ok=True)
     side = role.open_side(cfg, core)
     try:
-        log = McapLog(log_path, profile=f"waveteleop-{role.name}")
+        if cfg.run.log_process:
+            log = LogProcess(log_path, profile=f"waveteleop-{role.name}", ring_mb=cfg.run.log_ring_mb)
+        else:
+            log = McapLog(log_path, profile=f"waveteleop-{role.name}")
     except BaseException:
         side.close()
         raise

@@ -1,5 +1,5 @@
 """The master role of the daemon: its config (``MasterConfig``), how its core is built (gain table,
-policy, predictor, link) and what runs beside its loop (the RTT prober thread). ``teleop master``
+policy, predictor, link) and what runs beside its loop (the RTT prober process). ``teleop master``
 (app.commands.master) parses the flags; the skeleton every daemon shares (app.daemon.run_daemon) wires
 the clock, Zenoh, the log and the loop to the sans-I/O :class:`master.core.MasterCore`.
 """
@@ -7,7 +7,6 @@ the clock, Zenoh, the log and the loop to the sans-I/O :class:`master.core.Maste
 from __future__ import annotations
 
 import collections
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,55 +51,35 @@ class MasterConfig:
     run: RunConfig = field(default_factory=RunConfig)
 
 
-class ProbeThread:
-    """Runs a prober at ``rate_hz`` in a thread; results land in ``samples`` (t_ns, seq, rtt_ms)."""
+class ProbeProcess:
+    """The prober (udp/icmp) in its own process (``probe.sidecars``, issue 10: off the loop's GIL) at
+    ``rate_hz``; :meth:`poll` moves its results into ``samples`` as (t_ns, seq, rtt_ms). A prober that
+    cannot start (no route, no permission for ICMP, a bad key file) is a one-line UserError before the
+    daemon opens its log."""
 
     def __init__(self, cfg: ProbeConfig):
-        self.cfg = cfg
+        from common.io.sidecar import Sidecar, SidecarError
+
         self.samples: collections.deque = collections.deque(maxlen=10_000)
-        self.stop_event = threading.Event()
-        key = None
-        if cfg.key_file is not None:
-            from common.wire.packet import load_key
-
-            key = load_key(cfg.key_file)
+        args = {"role": "prober", "kind": cfg.kind, "target": cfg.target, "port": cfg.port,
+                "rate_hz": cfg.rate_hz, "timeout_s": cfg.timeout_s,
+                "key_file": str(cfg.key_file) if cfg.key_file is not None else None}
         try:
-            if cfg.kind == "udp":
-                from probe.udpecho import UdpEchoProber
-
-                self.prober = UdpEchoProber(cfg.target, cfg.port, cfg.timeout_s, key)
-            else:
-                from probe.icmp import IcmpProber
-
-                self.prober = IcmpProber(cfg.target, cfg.timeout_s)
-        except Exception as e:  # noqa: BLE001 -- ProberError and socket errors: a user problem
-            raise UserError(f"probe: {e}") from None
-        self.thread = threading.Thread(target=self._run, name="prober", daemon=True)
+            self.proc = Sidecar("probe.sidecars", args)
+        except SidecarError as e:
+            raise UserError(str(e)) from None
+        self.final: dict = {}
 
     def start(self) -> None:
-        self.thread.start()
+        pass  # probing starts with the process: the first samples prime the predictor before the link is up
 
-    def _run(self) -> None:
-        period = 1.0 / self.cfg.rate_hz
-        nxt = time.monotonic()
-        while not self.stop_event.is_set():
-            now = time.monotonic()
-            if now >= nxt:
-                self.prober.send()
-                nxt += period
-                if nxt < now:
-                    nxt = now + period
-            for s in self.prober.poll():
-                self.samples.append((s.sent_ns, s.seq, s.rtt_ms))
-            self.stop_event.wait(min(max(nxt - time.monotonic(), 0.0), 0.005))
+    def poll(self) -> None:
+        for d in self.proc.lines():
+            if "rtt_ms" in d:
+                self.samples.append((int(d["t"]), int(d["seq"]), float(d["rtt_ms"])))
 
     def close(self) -> None:
-        self.stop_event.set()
-        self.thread.join(timeout=2)
-        try:
-            self.prober.close()
-        except Exception:  # noqa: BLE001
-            pass
+        self.final = self.proc.close()
 
 
 def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
@@ -140,7 +119,7 @@ class MasterSide:
 
     def __init__(self, cfg: MasterConfig, core: MasterCore):
         self.core = core
-        self.prober = ProbeThread(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
+        self.prober = ProbeProcess(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
 
     def start(self) -> None:
         if self.prober is not None:
@@ -149,6 +128,7 @@ class MasterSide:
     def before_tick(self, now_ns: int) -> list[tuple[str, tuple]]:
         rows = []
         if self.prober is not None:
+            self.prober.poll()
             while self.prober.samples:
                 _t, seq, rtt = self.prober.samples.popleft()
                 self.core.rtt(rtt, now_ns)
@@ -160,7 +140,7 @@ class MasterSide:
             self.prober.close()
 
     def summary(self) -> dict:
-        return {}
+        return {"prober": self.prober.final} if self.prober is not None else {}
 
 
 class MasterRole:

@@ -1,12 +1,11 @@
 """The slave role of the daemon: its config (``SlaveConfig``), how its core is built, and what runs
-beside its loop (the embedded UDP echo responder for the master's prober). ``teleop slave``
+beside its loop (the UDP echo responder for the master's prober, in its own process). ``teleop slave``
 (app.commands.slave) parses the flags; app.daemon.run_daemon wires the clock, Zenoh, the log and the
 loop to the sans-I/O :class:`slave.core.SlaveCore`.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +14,6 @@ from common.errors import UserError
 from common.io.runconfig import LinkConfig, RunConfig, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
-from common.wire.packet import load_key
 from slave.core import SlaveCore, SlaveParams
 
 
@@ -41,22 +39,27 @@ class SlaveConfig:
 
 
 class SlaveSide:
-    """What runs beside the slave's loop: the embedded UDP echo responder the master's prober talks to."""
+    """What runs beside the slave's loop: the UDP echo responder the master's prober talks to, in its own
+    process (``probe.sidecars``, issue 10: a flood at the echo port must not stall the loop). A port that
+    cannot be bound or a bad key file is a one-line UserError before the daemon opens its log."""
 
     topics = ()
 
     def __init__(self, cfg: SlaveConfig):
-        self.stop = threading.Event()
         self.echo = None
+        self.address: tuple[str, int] | None = None
+        self.final: dict = {}
         if cfg.echo.bind:
-            from probe.udpecho import EchoServer
+            from common.io.sidecar import Sidecar, SidecarError
 
-            ekey = load_key(cfg.echo.key_file) if cfg.echo.key_file is not None else None
+            args = {"role": "echo", "bind": cfg.echo.bind, "rate_limit": cfg.echo.rate_limit,
+                    "key_file": str(cfg.echo.key_file) if cfg.echo.key_file is not None else None}
             try:
-                self.echo = EchoServer(cfg.echo.bind, ekey, cfg.echo.rate_limit)
-            except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
-                raise UserError(f"echo: {e}") from None
-            self.echo.start_thread(self.stop)
+                self.echo = Sidecar("probe.sidecars", args)
+            except SidecarError as e:
+                raise UserError(str(e)) from None
+            host, port = self.echo.ready["address"]
+            self.address = (host, int(port))
 
     def start(self) -> None:
         pass
@@ -65,15 +68,11 @@ class SlaveSide:
         return []
 
     def close(self) -> None:
-        self.stop.set()
-        if self.echo is not None:
-            self.echo.close()
+        if self.echo is not None and not self.final:
+            self.final = self.echo.close()
 
     def summary(self) -> dict:
-        if self.echo is None:
-            return {}
-        st = self.echo.stats
-        return {"echo": st.as_dict() if hasattr(st, "as_dict") else str(st)}
+        return {"echo": self.final.get("stats", self.final)} if self.echo is not None else {}
 
 
 class SlaveRole:

@@ -21,7 +21,9 @@ def _tracked_top() -> set[str]:
 def test_layout_table_matches_the_tree():
     table = README[README.index("## Layout"):]
     table = table[:table.index("\n## ", 5)]
-    listed = {m.strip("/") for m in re.findall(r"^\| `([^`]+)` \|", table, re.M)}
+    # the first cell of each row: one or more `path`s
+    cells = re.findall(r"^\| ([^|]*`[^|]*) \|", table, re.M)
+    listed = {m.strip("/") for c in cells for m in re.findall(r"`([^`]+)`", c)}
     for p in listed:
         assert (ROOT / p).exists(), f"README layout lists {p}, which does not exist"
     tops = {p.split("/")[0] for p in listed}

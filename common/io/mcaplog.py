@@ -114,23 +114,27 @@ class McapLog:
 
     ``profile`` goes into the MCAP header; ``flush_s`` bounds what a SIGKILL loses; ``queue_max`` bounds
     memory (records beyond it are dropped and counted); ``compression`` is ``"zstd"``, ``"lz4"`` or
-    ``"none"``.
+    ``"none"``; ``keep=False``: the caller already moved an old file aside; ``wall_offset_ns``: the wall
+    minus monotonic offset to stamp with (default: measured now). ``common.io.logproc.LogProcess`` runs
+    one of these in a child process.
     """
 
     def __init__(self, path: str | Path, profile: str = "", *, flush_s: float = 0.1, queue_max: int = 100_000,
-                 compression: str = "zstd", chunk_size: int = 1 << 20, library: str = "waveteleop"):
+                 compression: str = "zstd", chunk_size: int = 1 << 20, library: str = "waveteleop",
+                 keep: bool = True, wall_offset_ns: int | None = None):
         from mcap.writer import CompressionType, Writer
 
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
             raise ValueError(f"compression must be one of {sorted(comp)}")
         self.path = Path(path)
-        self.kept = keep_existing(self.path)  # never overwrite a log: the old one moves to NAME.N.mcap
+        # never overwrite a log: the old one moves to NAME.N.mcap (keep=False: the caller did it already)
+        self.kept = keep_existing(self.path) if keep else None
         self._fh = open(self.path, "wb")  # noqa: SIM115 -- owned until close()
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp[compression])
         self._w.start(profile=profile, library=library)
         # log_time = t_ns (monotonic) + this: the wall clock, measured once so log_time keeps t_ns's order
-        self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
+        self.wall_offset_ns = time.time_ns() - time.monotonic_ns() if wall_offset_ns is None else wall_offset_ns
         self._w.add_metadata("clock", {"log_time": "wall clock, UTC ns since the epoch",
                                        "t_ns": "monotonic clock of this host, ns",
                                        "wall_minus_monotonic_ns": str(self.wall_offset_ns),

@@ -33,7 +33,8 @@ class RunConfig:
     """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
     realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick;
     switch_interval_us: the interpreter's GIL switch interval while the loop runs; max_catch_up: missed
-    deadlines run back to back (up to this many) so the simulated plants keep wall-clock time."""
+    deadlines run back to back (up to this many) so the simulated plants keep wall-clock time; log_process:
+    the MCAP writer runs in its own process (issue 10: its compression, disk I/O and GC off the loop)."""
 
     log: Path | None = None
     duration_s: float | None = field(default=None, metadata={"min": 0.001})
@@ -44,6 +45,10 @@ class RunConfig:
     stats_every: int = field(default=100, metadata={"min": 1})
     switch_interval_us: float = field(default=100.0, metadata={"min": 10.0})
     max_catch_up: int = field(default=50, metadata={"min": 0})
+    # the MCAP writer in its own process (common.io.logproc), fed through a shared-memory ring of
+    # log_ring_mb; false: a writer thread in the loop's process (common.io.mcaplog)
+    log_process: bool = True
+    log_ring_mb: float = field(default=16.0, metadata={"min": 1.0, "max": 4096.0})
 
 
 def check_finite(cfg, prefix: str = "") -> None:

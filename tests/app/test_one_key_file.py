@@ -12,7 +12,7 @@ import time
 
 from app.commands.probe import read_key
 from common.wire.packet import load_key
-from master.daemon import ProbeConfig, ProbeThread
+from master.daemon import ProbeConfig, ProbeProcess
 from slave.daemon import EchoConfig, SlaveConfig, SlaveSide
 
 TELEOP = [sys.executable, "-c", "import sys; sys.argv[0] = 'teleop'; from app.cli import console; console()"]
@@ -34,7 +34,7 @@ def test_cli_prober_is_answered_by_the_slaves_echo_responder(tmp_path):
     k = _key_file(tmp_path)
     side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0", key_file=k)))
     try:
-        port = side.echo.address[1]
+        port = side.address[1]
         r = subprocess.run([*TELEOP, "probe", "127.0.0.1", "--udp", "--port", str(port), "--count", "20",
                             "--rate", "100", "--key-file", str(k), "--json"], capture_output=True, text=True,
                            timeout=60)
@@ -51,11 +51,12 @@ def test_masters_prober_is_answered_by_the_cli_echo_server(tmp_path):
     try:
         line = srv.stderr.readline()  # "echo-server listening on HOST:PORT"
         port = int(line.rsplit(":", 1)[1])
-        pt = ProbeThread(ProbeConfig(kind="udp", target="127.0.0.1", port=port, rate_hz=100.0, key_file=k))
+        pt = ProbeProcess(ProbeConfig(kind="udp", target="127.0.0.1", port=port, rate_hz=100.0, key_file=k))
         pt.start()
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and sum(1 for s in pt.samples if s[2] == s[2]) < 10:
             time.sleep(0.05)
+            pt.poll()
         pt.close()
         answered = [s for s in pt.samples if s[2] == s[2]]  # NaN: lost
     finally:
