@@ -6,6 +6,7 @@ status lines they print."""
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
@@ -69,6 +70,29 @@ def _realtime_thread(thread, priority: int) -> str:
     except (OSError, AttributeError) as e:
         return f"SCHED_FIFO: {e}"
     return f"SCHED_FIFO {priority}"
+
+
+def _lock_memory() -> str:
+    """mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT): no page of the loop's process is swapped out, and
+    pages are locked as they are touched (ONFAULT), so reserved but unused memory (thread stacks) is not
+    committed. Needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK; refused means unlocked, said so."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(1 | 2 | 4) != 0:
+            return f"mlockall refused: {os.strerror(ctypes.get_errno())}"
+    except (OSError, AttributeError) as e:
+        return f"mlockall unavailable: {e}"
+    return "locked (on fault)"
+
+
+def _rss_kb() -> int:
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * (os.sysconf("SC_PAGE_SIZE") // 1024)
+    except (OSError, ValueError, IndexError):
+        return -1
 
 
 class Reporter:
@@ -199,6 +223,16 @@ class Loop:
         # 6 s with SCHED_FIFO. 100 us bounds that wait below the spin margin.
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(self.run_cfg.switch_interval_us * 1e-6)
+        if self.run_cfg.realtime:
+            rt["memory"] = _lock_memory()
+        # The loop makes no reference cycles (rows, floats, datagrams are freed by refcounting), so the
+        # cyclic collector only costs it pauses: everything allocated so far is frozen out of its reach and
+        # it is off while the loop runs; rss_kb in the stop event measures the budget this leaves.
+        gc_was = gc.isenabled()
+        if self.run_cfg.gc_off:
+            gc.freeze()
+            gc.disable()
+        self.memory = {"rss_start_kb": _rss_kb()}
         old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM)}
         core, tr, log, emu = self.core, self.transport, self.log, self.emu
         every = max(1, self.run_cfg.stats_every)
@@ -270,8 +304,9 @@ class Loop:
             cpu = os.times()
             self.cpu = {"user_s": cpu.user, "system_s": cpu.system,
                         "cpu_fraction": (cpu.user + cpu.system) / max(st["elapsed_s"], 1e-9)}
+            self.memory.update(rss_end_kb=_rss_kb(), gc_off=bool(self.run_cfg.gc_off))
             log.event(now, "stop", role=self.role, reason=self.reason, loop=st, counters=self.link.counters.as_dict(),
-                      cpu=self.cpu)
+                      cpu=self.cpu, memory=self.memory)
             notify("STOPPING=1")
             if not self.say.as_json:
                 late = 100 * st.get("late", 0) / max(st.get("ticks", 0), 1)
@@ -280,8 +315,10 @@ class Loop:
             for s, h in old.items():
                 signal.signal(s, h)
             sys.setswitchinterval(old_switch)
+            if gc_was:
+                gc.enable()
         return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": self.link.counters.as_dict(),
-                "realtime": rt, "cpu": self.cpu}
+                "realtime": rt, "cpu": self.cpu, "memory": self.memory}
 
     def _stats(self, now: int) -> None:
         self.log.write(self.ch[logschema.NET_CLOCK], now,

@@ -49,6 +49,8 @@ class RunConfig:
     # log_ring_mb; false: a writer thread in the loop's process (common.io.mcaplog)
     log_process: bool = True
     log_ring_mb: float = field(default=16.0, metadata={"min": 1.0, "max": 4096.0})
+    # the cyclic garbage collector off while the loop runs (objects made before it frozen)
+    gc_off: bool = True
 
 
 def check_finite(cfg, prefix: str = "") -> None:
