@@ -88,6 +88,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="offline: schedule from the forecast's calibrated upper bound forecast_upper(Q), e.g. 0.95, "
                         "instead of the point forecast")
     p.add_argument("--workers", type=nonneg(int, positive=True), default=2, help="simulator processes (default 2)")
+    p.add_argument("--repeat", type=nonneg(int, positive=True), default=1,
+                   help="online: run each trace and condition this many times; the report gives the spread and "
+                        "the gap to the simulator (sim-to-real; needs --task wall, free or cycle)")
     p.add_argument("--mode", choices=("auto", "netns", "local"), default="auto",
                    help="online: netns (root) or local (loopback, emulated delay); default auto")
     p.add_argument("--plot", metavar="PNG", help="where to draw the figure (default OUT/experiment.png)")
@@ -218,16 +221,18 @@ def run_online(args, table: GainTable, replays, off: dict, out: Path) -> dict:
             + ("per direction on the veth by the injector (T = RTT/2)" if mode == "netns"
                else "by the in-process emulator at each receiver (no loss)"))
     print(f"online mode: {note}", file=sys.stderr)
-    runs: dict = {}
-    jobs = [(rp, c) for rp in replays for c in ONLINE]
+    repeat = max(1, int(getattr(args, "repeat", 1)))
+    reps: dict = {}
+    jobs = [(r, rp, c) for r in range(repeat) for rp in replays for c in ONLINE]
     with Progress(len(jobs), "online", enabled=False if args.no_progress else None) as bar:
-        for rp, cond in jobs:
-            d = out / "runs" / rp.name / cond
+        for r, rp, cond in jobs:
+            d = out / "runs" / rp.name / cond / (f"r{r + 1}" if repeat > 1 else "")
             d.mkdir(parents=True, exist_ok=True)
             csv = rp.write_csv(d / "replay.csv")
-            runs.setdefault(rp.name, {})[cond] = _one_online(d, csv, rp, cond, off["best_fixed"], task, mode,
-                                                             args, run_pair)
+            reps.setdefault(rp.name, {}).setdefault(cond, []).append(
+                _one_online(d, csv, rp, cond, off["best_fixed"], task, mode, args, run_pair))
             bar.update(1)
+    runs = {name: {c: _mean_run(ms) for c, ms in conds.items()} for name, conds in reps.items()}
     per_trace = {}
     for name, conds in runs.items():
         ref = conds["plain"]
@@ -241,7 +246,56 @@ def run_online(args, table: GainTable, replays, off: dict, out: Path) -> dict:
     st = [rp.name for rp in replays if not is_volatile(rp)]
     groups = {"volatile": summarise_conditions(per_trace, vol), "steady": summarise_conditions(per_trace, st)}
     return {"mode": mode, "note": note, "per_trace": per_trace, "conditions": summarise_conditions(per_trace),
-            "groups": groups, "targets": targets(groups)}
+            "groups": groups, "targets": targets(groups), "repeat": repeat,
+            "sim_to_real": sim_to_real(reps, off, args.task)}
+
+
+def _mean_run(ms: list[dict]) -> dict:
+    """One (trace, condition)'s repeats as one run: metrics averaged, unstable if any was, ok if all were."""
+    if len(ms) == 1:
+        return dict(ms[0])
+    out = dict(ms[0])
+    out["ok"] = all(m.get("ok") for m in ms)
+    out["unstable"] = any(m.get("unstable") for m in ms)
+    for k in ("pos_rms", "F_rms", "xdot_rms", "F_err", "xdot_err", "drift", "generated"):
+        vals = [m[k] for m in ms if m.get("ok") and isinstance(m.get(k), float)]
+        out[k] = float(np.mean(vals)) if vals else math.nan
+    return out
+
+
+def sim_to_real(reps: dict, off: dict, task: str) -> dict:
+    """How far the daemons on real sockets are from the simulator on the same trace and condition.
+
+    ``gap``: the mean over the cost's metrics (pos_rms, F_rms, xdot_rms) of online / offline - 1 (the
+    online value the mean over repeats); ``spread``: the mean over those metrics of (max - min) / mean over
+    the repeats. Issue 10's targets: |gap| <= 10 % and spread <= 5 % on a quiet machine (20 % under the
+    contention benchmark). Only a single task compares like with like (the online runs use one task)."""
+    if task == "all":
+        return {"note": "needs --task wall, free or cycle: the online runs use one task, the offline cost the mean "
+                        "over three"}
+    rows, gaps, spreads = {}, [], []
+    for name, conds in reps.items():
+        for cond, ms in conds.items():
+            offm = off["per_trace"][name].get(cond, {})
+            good = [m for m in ms if m.get("ok")]
+            if not good or not offm:
+                rows[f"{name}/{cond}"] = {"gap": None, "spread": None, "runs": len(ms), "ok": len(good)}
+                continue
+            ratio = [float(np.mean([m[k] for m in good])) / max(float(offm[k]), 1e-12) - 1.0 for k in COST_KEYS]
+            gap = float(np.mean(ratio))
+            spread = (float(np.mean([(max(m[k] for m in good) - min(m[k] for m in good))
+                                     / max(float(np.mean([m[k] for m in good])), 1e-12) for k in COST_KEYS]))
+                      if len(good) > 1 else None)
+            per_metric = dict(zip(COST_KEYS, (round(x, 4) for x in ratio), strict=True))
+            rows[f"{name}/{cond}"] = {"gap": round(gap, 4), "per_metric": per_metric,
+                                      "spread": None if spread is None else round(spread, 4), "runs": len(ms),
+                                      "ok": len(good)}
+            gaps.append(abs(gap))
+            if spread is not None:
+                spreads.append(spread)
+    return {"task": task, "per_run": rows, "max_abs_gap": max(gaps) if gaps else None,
+            "max_spread": max(spreads) if spreads else None,
+            "targets": {"gap_quiet": 0.10, "spread": 0.05, "gap_contention": 0.20}}
 
 
 def _one_online(d: Path, csv: Path, rp, cond: str, best: dict, task: str, mode: str, args, run_pair) -> dict:
@@ -335,6 +389,17 @@ def markdown(r: dict) -> str:
         for g in ("volatile", "steady"):
             if s["groups"].get(g):
                 out += [f"{title}, {g} paths:", "", *_table(s["groups"][g]), ""]
+    s2r = (r.get("online") or {}).get("sim_to_real")
+    if s2r and "per_run" in s2r:
+        n = r["online"].get("repeat", 1)
+        out += [f"**Sim-to-real** (task {s2r['task']}, {n} run(s) each): online / offline - 1, "
+                "mean over pos_rms, F_rms, ẋ_rms; spread over the repeats (issue 10: |gap| <= 10 %, spread <= 5 % "
+                "on a quiet machine)", "", "| trace/condition | gap | spread | runs ok |", "|---|---:|---:|---:|"]
+        for k, v in s2r["per_run"].items():
+            out.append(f"| {k} | {_fmt(v['gap'], 3)} | {_fmt(v['spread'], 3)} | {v['ok']}/{v['runs']} |")
+        out += ["", f"Largest |gap| {_fmt(s2r['max_abs_gap'], 3)}, largest spread {_fmt(s2r['max_spread'], 3)}.", ""]
+    elif s2r:
+        out += [f"Sim-to-real: {s2r['note']}.", ""]
     out.append("Targets (issue 15): " + "; ".join(
         f"{k}: {'met' if v['ok'] else 'NOT met'} ({', '.join(f'{a}={_fmt(b, 3)}' for a, b in v.items() if a != 'ok')})"
         for k, v in sec["targets"].items()))
