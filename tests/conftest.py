@@ -64,3 +64,45 @@ def require(request):
             pytest.skip(msg)
 
     return _need
+
+
+@pytest.fixture
+def lab(require):
+    """Two throw-away network namespaces ``lab.a``, ``lab.b`` joined by a veth pair (probe.netns.NetnsLab),
+    deleted afterwards with everything in them. Root tests only."""
+    require("ip", "iptables", "ping")
+    from probe.netns import NetnsLab
+
+    with NetnsLab() as lab:
+        yield lab
+
+
+@pytest.fixture
+def mangle_rules():
+    """``mangle_rules(host)``: the iptables mangle table of a lab host (where the NFQUEUE rules go)."""
+    return lambda host: host.run(["iptables", "-t", "mangle", "-S"]).stdout
+
+
+@pytest.fixture
+def free_port():
+    """``free_port(kind=SOCK_DGRAM)``: a port on 127.0.0.1 nothing listens on right now."""
+    import socket
+
+    def pick(kind: int = socket.SOCK_DGRAM) -> int:
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    return pick
+
+
+@pytest.fixture
+def rtt_csv():
+    """``rtt_csv(path, rtt_ms, interval=1.0)``: write a canonical RTT trace (``t_s,rtt_ms``), return the path."""
+
+    def write(path: Path, rtt_ms: list[float], interval: float = 1.0) -> Path:
+        lines = ["t_s,rtt_ms"] + [f"{i * interval:.3f},{r:.3f}" for i, r in enumerate(rtt_ms)]
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
+    return write

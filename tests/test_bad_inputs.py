@@ -200,21 +200,3 @@ def test_probe_with_total_loss_exits_1_with_a_hint():
     err = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(err) == 1 and f"127.0.0.1:{port}" in err[0] and "--key-file" in err[0] and "open" in err[0]
     assert "loss 100.0%" in r.stdout
-
-
-def test_an_internal_error_is_one_line_unless_debugging(tmp_path):
-    """A bug (here: a module that raises) is one line and exit 70; TELEOP_DEBUG=1 shows the traceback."""
-    code = ("import sys, importlib; from app import cli; cli.COMMANDS['boom'] = ('boom', 'x'); "
-            "cli.load_command = lambda name: importlib.import_module('tests._boom'); "
-            "sys.argv = ['teleop', 'boom']; cli.console()")
-    (tmp_path / "tests").mkdir()
-    (tmp_path / "tests" / "__init__.py").write_text("")
-    (tmp_path / "tests" / "_boom.py").write_text("def add_arguments(p):\n    pass\n\n"
-                                                 "def run(a):\n    raise ZeroDivisionError('deliberate')\n")
-    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"}
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
-    assert r.returncode == 70 and "internal error: ZeroDivisionError: deliberate" in r.stderr
-    assert "Traceback" not in r.stderr
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
-                       env={**env, "TELEOP_DEBUG": "1"})
-    assert "Traceback" in r.stderr

@@ -133,12 +133,6 @@ def test_one_grammar_across_commands(capsys):
         parser.parse_args(argv)
 
 
-def test_version(capsys):
-    assert main(["--version"]) == 0
-    out = capsys.readouterr().out
-    assert out.startswith("teleop (waveteleop) ") and out.strip().split()[-1][0].isdigit()
-
-
 def test_a_bare_number_is_seconds_on_every_flag_without_a_unit_in_its_name():
     from app.cli import build_parser
 

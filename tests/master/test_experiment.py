@@ -1,17 +1,12 @@
-"""The headline experiment: gain schedules through the one policy, identical delay sequences for every
-condition, the JSON the issue asks for, the targets' arithmetic, bad inputs, and one short online run
-across two network namespaces."""
+"""The headline experiment (master.experiment): gain schedules through the one policy, identical delay
+sequences for every condition, the targets' arithmetic and the volatility class. The command's JSON, bad
+inputs and the online run: tests/app/commands/test_experiment.py."""
 
 from __future__ import annotations
-
-import json
-import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from app.cli import main
 from common.science.channel import DelayModel, realise
 from common.science.sim import simulate
 from master import DEFAULT_TABLE
@@ -30,18 +25,10 @@ from master.experiment import (
 from master.policy import GainPolicy, PolicyParams
 from master.table import GainTable
 
-M_KEYS = {"cost", "pos_rms", "F_rms", "xdot_rms", "F_err", "xdot_err", "unstable"}
-
 
 @pytest.fixture(scope="module")
 def table() -> GainTable:
     return GainTable.load(DEFAULT_TABLE)
-
-
-def write_csv(path: Path, rtt_ms: list[float], interval: float = 1.0) -> Path:
-    lines = ["t_s,rtt_ms"] + [f"{i * interval:.3f},{r:.3f}" for i, r in enumerate(rtt_ms)]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def test_probes_see_both_one_way_delays_and_loss():
@@ -71,8 +58,8 @@ def test_schedules_come_from_the_one_policy_with_its_staleness_rule():
     assert b2(0.5) == 4.0 and b2(2.0) == 10.0  # 1 s after the last sample: the fallback
 
 
-def test_conditions_run_on_identical_delay_sequences(tmp_path, table):
-    rp = load_replay(write_csv(tmp_path / "syn.csv", [100, 300, 700, 200, 650, 800]), 3.0, 0.5)
+def test_conditions_run_on_identical_delay_sequences(tmp_path, table, rtt_csv):
+    rp = load_replay(rtt_csv(tmp_path / "syn.csv", [100, 300, 700, 200, 650, 800]), 3.0, 0.5)
     scs, keys, _ = offline_scenarios(table, [rp], ExperimentParams(duration_s=3.0, loss=0.05, task="free"))
     assert {k[2] for k in keys if isinstance(k[2], str)} == set(CONDITIONS) - {"best_fixed"}
     assert len({(s.m2s, s.channel_s2m, s.seed) for s in scs}) == 1
@@ -92,27 +79,6 @@ def test_conditions_run_on_identical_delay_sequences(tmp_path, table):
         assert age[int(t * 1000)] == pytest.approx(a, abs=0.003), t
 
 
-def test_offline_cli_json_has_the_issue_shape(tmp_path, capsys):
-    f = write_csv(tmp_path / "burst.csv", [60, 60, 900, 1400, 80, 60, 70, 1200, 60, 60], interval=0.5)
-    g = write_csv(tmp_path / "flat.csv", [80, 81, 80, 79, 80, 80, 81, 80, 80, 80], interval=0.5)
-    rc = main(["experiment", "--trace", str(f), str(g), "--offline", "--json", "--duration", "5s", "--task", "free",
-               "--out", str(tmp_path / "out"), "--no-progress", "--workers", "1"])
-    assert rc == 0
-    r = json.loads(capsys.readouterr().out)
-    assert set(r["conditions"]) == set(CONDITIONS) and set(r["per_trace"]) == {"burst", "flat"}
-    for m in r["conditions"].values():
-        assert M_KEYS <= set(m) and isinstance(m["unstable"], int)
-    assert r["conditions"]["plain"]["cost"] == pytest.approx(1.0)
-    assert r["groups"]["volatile"] and r["groups"]["steady"]
-    assert {"volatile_scheduled_le_0.70_plain", "steady_scheduled_within_2pct_of_best_fixed"} <= set(r["targets"])
-    bf = r["best_fixed"]
-    assert bf["b"] in GainTable.load(DEFAULT_TABLE).bs
-    # best_fixed is the least-cost grid setting on these traces: no fixed setting beats it
-    assert r["conditions"]["best_fixed"]["cost"] <= min(r["offline"]["fixed_costs"].values()) + 1e-9
-    assert (tmp_path / "out" / "results.md").read_text().count("| scheduled") >= 1
-    assert (tmp_path / "out" / "experiment.png").stat().st_size > 10_000
-
-
 def test_targets_arithmetic():
     def g(**c):
         return {k: {"cost": v, "unstable": 0} for k, v in c.items()}
@@ -127,45 +93,7 @@ def test_targets_arithmetic():
     assert not t["volatile_scheduled_le_best_fixed"]["ok"] and not t["volatile_captures_80pct_of_oracle_gain"]["ok"]
 
 
-def test_volatile_class_is_p95_over_p5(tmp_path):
-    burst = load_replay(write_csv(tmp_path / "b.csv", [50] * 8 + [400, 900]), 10.0, 1.0)
-    flat = load_replay(write_csv(tmp_path / "f.csv", [50, 55, 60, 52, 58, 50, 51, 59, 57, 53]), 10.0, 1.0)
+def test_volatile_class_is_p95_over_p5(tmp_path, rtt_csv):
+    burst = load_replay(rtt_csv(tmp_path / "b.csv", [50] * 8 + [400, 900]), 10.0, 1.0)
+    flat = load_replay(rtt_csv(tmp_path / "f.csv", [50, 55, 60, 52, 58, 50, 51, 59, 57, 53]), 10.0, 1.0)
     assert is_volatile(burst) and not is_volatile(flat)
-
-
-def test_bad_inputs_give_clear_errors(tmp_path, capsys):
-    bad = tmp_path / "bad.csv"
-    bad.write_text("t_s,rtt_ms\n0,abc\n")
-    assert main(["experiment", "--trace", str(bad), "--offline", "--out", str(tmp_path)]) == 2
-    assert "bad.csv" in capsys.readouterr().err
-    assert main(["experiment", "--trace", str(tmp_path / "missing.csv"), "--offline", "--out", str(tmp_path)]) == 2
-    assert "missing.csv" in capsys.readouterr().err
-    f = write_csv(tmp_path / "ok.csv", [100, 200])
-    assert main(["experiment", "--trace", str(f), "--offline", "--loss", "1.5", "--out", str(tmp_path)]) == 2
-    assert main(["experiment", "--trace", str(f), "--offline", "--table", str(bad), "--out", str(tmp_path)]) == 2
-    assert "table" in capsys.readouterr().err
-    assert main(["experiment", "--trace", str(f), "--offline", "--task", "dance", "--out", str(tmp_path)]) == 2
-    assert main(["experiment", "--synthetic", "moon", "--offline", "--out", str(tmp_path)]) == 2
-    assert "moon" in capsys.readouterr().err
-
-
-# ------------------------------------------------------------------------- online, two namespaces
-
-@pytest.mark.root
-@pytest.mark.slow
-def test_online_short_run_netns(tmp_path, capsys, require):
-    require("iptables")
-    f = write_csv(tmp_path / "syn.csv", [60, 80, 120, 70], interval=0.5)
-    rc = main(["experiment", "--trace", str(f), "--duration", "3s", "--json", "--out", str(tmp_path / "out"),
-               "--mode", "netns", "--no-progress", "--no-plot", "--task", "cycle", "--workers", "1"])
-    assert rc == 0
-    r = json.loads(capsys.readouterr().out)
-    assert r["mode"] == "netns" and set(r["conditions"]) == set(CONDITIONS)
-    for c in ("plain", "best_fixed", "sigma_path", "scheduled"):
-        m = r["per_trace"]["syn"][c]
-        assert m["ok"], (c, m.get("error"))
-        assert m["returncodes"] == {"master": 0, "slave": 0}
-        assert all(math.isfinite(m[k]) and m[k] > 0 for k in ("pos_rms", "F_rms", "xdot_rms"))
-    assert r["per_trace"]["syn"]["plain"]["cost"] == pytest.approx(1.0)
-    assert r["per_trace"]["syn"]["plain"]["b_range"] == [10.0, 10.0]
-    assert "offline" in r["per_trace"]["syn"]["oracle"]["note"]

@@ -1,4 +1,4 @@
-"""`teleop probe` / `teleop echo-server`: summary maths, trace output, errors, end to end."""
+"""`teleop probe`: summary maths, trace output, errors, end to end."""
 
 from __future__ import annotations
 
@@ -43,7 +43,6 @@ def test_trace_csv_roundtrip(tmp_path):
     (["probe", "127.0.0.1", "--icmp", "--rate", "5000"], "--rate"),
     (["probe", "127.0.0.1", "--udp", "--count", "0"], "--count"),
     (["probe", "127.0.0.1", "--udp", "--key-file", "/nonexistent/key"], "cannot read key file"),
-    (["echo-server", "--bind", "127.0.0.1:notaport"], "bad port"),
 ])
 def test_user_errors_exit_2(argv, msg, capsys):
     assert main(argv) == 2
@@ -75,14 +74,6 @@ def test_probe_udp_json_and_trace_against_keyed_server(tmp_path):
     tr = load_trace(out)
     assert len(tr) == 40 and not np.isnan(tr.rtt_ms).any()
     assert srv.stats.answered == 40
-
-
-def test_echo_server_cli_stops_after_duration_and_reports():
-    r = subprocess.run([TELEOP, "echo-server", "--bind", "127.0.0.1:0", "--duration", "0.3", "--json"],
-                       capture_output=True, text=True, timeout=30)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout) == {"answered": 0, "dropped": {}}
-    assert "listening on 127.0.0.1:" in r.stderr
 
 
 @pytest.mark.root

@@ -23,12 +23,6 @@ ROOT = Path(__file__).resolve().parents[3]
 pytestmark = pytest.mark.timeout(60)
 
 
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_for(pred, timeout=5.0, step=0.005):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -62,7 +56,7 @@ def exchange(m: ZenohTransport, s: ZenohTransport, n: int = 50) -> tuple[list, l
 
 
 @pytest.mark.parametrize("proto", ["udp", "tcp"])
-def test_round_trip_and_liveliness(proto):
+def test_round_trip_and_liveliness(proto, free_port):
     port = free_port(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM)
     ep = f"{proto}/127.0.0.1:{port}"
     with ZenohTransport(TransportConfig(session="rt", listen=(ep,)), "master") as m:
@@ -84,7 +78,7 @@ def test_round_trip_and_liveliness(proto):
     assert m.send(b"x") is False and m.poll() == []
 
 
-def test_link_over_zenoh_in_band_rtt():
+def test_link_over_zenoh_in_band_rtt(free_port):
     port = free_port()
     ep = f"udp/127.0.0.1:{port}"
     key = os.urandom(32)
@@ -151,7 +145,7 @@ KILLED_SLAVE = textwrap.dedent("""
 """)
 
 
-def test_sigkilled_peer_is_detected_by_its_own_lease():
+def test_sigkilled_peer_is_detected_by_its_own_lease(free_port):
     """udp/: no FIN, so only the lease notices. The dying slave's 500 ms lease counts, not our 10 s."""
     port = free_port()
     ep = f"udp/127.0.0.1:{port}"
@@ -180,14 +174,14 @@ EXITER = textwrap.dedent("""
 """)
 
 
-def test_process_exits_after_close():
+def test_process_exits_after_close(free_port):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     r = subprocess.run([sys.executable, "-c", EXITER, ep, "ctx"], capture_output=True, timeout=30, env=env)
     assert r.returncode == 0 and b"bye" in r.stdout, r.stderr[-500:]
 
 
-def test_fork_is_refused_in_child():
+def test_fork_is_refused_in_child(free_port):
     ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     with ZenohTransport(TransportConfig(session="f", listen=(ep,)), "master") as t:
         t._pid = -1  # simulate being a forked child without actually forking a zenoh process
@@ -219,7 +213,7 @@ def _certs(d: Path, rogue: bool = False) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("proto", ["tls", "quic"])
-def test_tls_and_quic_round_trip(tmp_path, require, proto):
+def test_tls_and_quic_round_trip(tmp_path, require, proto, free_port):
     require("openssl")
     _certs(tmp_path, rogue=proto == "tls")
     port = free_port(socket.SOCK_STREAM if proto == "tls" else socket.SOCK_DGRAM)
@@ -281,7 +275,7 @@ E2E_SLAVE = textwrap.dedent("""
 
 
 @pytest.mark.slow
-def test_two_process_loops_log_and_align(tmp_path):
+def test_two_process_loops_log_and_align(tmp_path, free_port):
     """Both sides: Ticker + Link + Zenoh + McapLog; then the eq. 6-7 metric aligns them exactly by seq."""
     from app.commands.log import metrics
     from common.io import logschema

@@ -1,6 +1,6 @@
 """The simulator: passivity, analytic steady state, zero delay = direct coupling, batch == single,
 eq. (5) under loss and jitter, drift correction after delay steps, gain schedules (b switching is
-passive; ramps are bumpless), the tasks, and the windowed stability verdict."""
+passive; ramps are bumpless) and the windowed stability verdict (the tasks: test_tasks.py)."""
 
 from dataclasses import replace
 
@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from common.science.channel import ChannelSpec, DelayModel
 from common.science.plant import OperatorProfile, PlantParams, Wall
 from common.science.sim import Scenario, default_scenario, simulate, simulate_batch
-from common.science.tasks import TASK_NAMES, task, tasks
+from common.science.tasks import TASK_NAMES, task
 
 
 def const(ms: float, loss: float = 0.0) -> ChannelSpec:
@@ -142,20 +142,6 @@ def test_constant_gain_schedule_equals_fixed_gains():
     a, _ = simulate(default_scenario(b=14.0, sigma=2.0, duration=2.0), record=False)
     b, _ = simulate(default_scenario(duration=2.0, gains=((0.0, 14.0, 2.0),)), record=False)
     assert a == b
-
-
-def test_tasks_exercise_motion_and_contact():
-    assert [t.name for t in tasks("all")] == list(TASK_NAMES)
-    with pytest.raises(ValueError, match="task must be one of"):
-        task("dance")
-    out = {}
-    for tk in tasks("all"):
-        _, b = simulate(Scenario(operator=tk.operator, wall=tk.wall, m2s=const(20), duration=6.0))
-        s = b.series
-        out[tk.name] = (float(np.abs(s["F_env"]).max()), float(np.ptp(s["x_s"])), float(np.abs(s["xdot_s"]).max()))
-    assert out["free"][0] == 0.0 and out["free"][1] > 0.04  # free space: no contact, 5 cm reaches
-    assert out["cycle"][0] > 1.0 and out["cycle"][1] > 0.03  # motion and contact
-    assert out["wall"][0] > 1.0  # the seed's push into the wall
 
 
 def _stable_at(scs, dur):

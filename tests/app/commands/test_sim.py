@@ -1,8 +1,7 @@
-"""teleop sim / table / sweep-b run for real through the dispatcher."""
+"""``teleop sim`` run for real through the dispatcher: its JSON, plot, exit codes, flags, TOML scenarios
+and clean refusals."""
 
 import json
-
-import numpy as np
 
 from app.cli import main
 
@@ -65,37 +64,6 @@ def test_sim_trace_delay(tmp_path, capsys):
     assert "bad.csv:2" in capsys.readouterr().err
 
 
-def test_table_cli_writes_json_and_plot(tmp_path, capsys):
-    out, png = tmp_path / "t.json", tmp_path / "fig5.png"
-    rc = main(["table", "--delays", "50ms,300ms", "--bs", "4,14", "--sigmas", "0,2", "--seeds", "1", "--duration", "3s",
-               "--out", str(out), "--plot", str(png), "--json", "--no-progress", "--workers", "1"])
-    assert rc == 0
-    summary = json.loads(capsys.readouterr().out)
-    t = json.loads(out.read_text())
-    assert t["schema_version"] == 2 and len(t["path"]) == 2 and np.asarray(t["unstable"]).shape == (3, 2, 2, 2)
-    assert t["objective"]["name"] == "equal-weight-rms" and t["objective"]["version"] == 1
-    assert summary["path"] == t["path"] and set(t["task_paths"]) == {"wall", "free", "cycle"}
-    assert png.read_bytes()[:4] == b"\x89PNG"
-
-
-def test_sweep_b_cli(tmp_path, capsys):
-    out = tmp_path / "b.json"
-    rc = main(["sweep-b", "--bs", "1,10,100", "--delays", "0.1", "--seeds", "1", "--duration", "3",
-               "--out", str(out), "--plot", str(tmp_path / "fig4.png")])
-    assert rc == 0
-    r = json.loads(out.read_text())
-    F, X = np.asarray(r["F_err"])[0], np.asarray(r["xdot_err"])[0]
-    # b trades force matching against velocity matching (Fig. 4)
-    assert F[0] < F[-1] and X[0] > X[-1]
-
-
-def test_help_lists_subcommands(capsys):
-    assert main([]) == 2
-    text = capsys.readouterr().out
-    for name in ("sim", "table", "sweep-b"):
-        assert name in text
-
-
 def test_sim_from_toml_with_flag_override(tmp_path, capsys):
     f = tmp_path / "sc.toml"
     f.write_text('b = 20.0\nduration = 3.0\n[operator]\namplitude = 3.0\n[m2s.delay]\nkind = "const"\nmean = 0.03\n'
@@ -107,3 +75,4 @@ def test_sim_from_toml_with_flag_override(tmp_path, capsys):
     (tmp_path / "bad.toml").write_text("[wall]\nstifness = 3\n")
     assert main(["sim", "--config", str(tmp_path / "bad.toml")]) == 2
     assert "wall.stifness: unknown key" in capsys.readouterr().err
+
