@@ -1,5 +1,6 @@
 """The import graph reads bottom-up (README "Layout"): a module imports only from its own layer or those
-below, function-level imports included, and no package reaches another through importlib strings."""
+below, function-level imports included, and no package reaches another through importlib strings. And
+every module has its test module where the tree mirrors it (``X/Y/Z.py`` -> ``tests/X/Y/test_Z.py``)."""
 
 from __future__ import annotations
 
@@ -96,3 +97,16 @@ def test_the_table_catches_an_upward_import(tmp_path):
     assert layer_of("common.science.sim") < layer_of("app.cli")
     assert layer_of("common.io.logschema") > layer_of("common.proto.link") > layer_of("common.science.sim")
     assert layer_of("common.units") == 0 and layer_of("common.errors") == 0 and layer_of("common.unknown") is None
+
+
+def mirrored_test(path: Path) -> Path:
+    """``X/Y/Z.py`` -> ``tests/X/Y/test_Z.py``: where a module's tests live."""
+    rel = path.relative_to(ROOT)
+    return ROOT / "tests" / rel.parent / f"test_{rel.name}"
+
+
+def test_every_module_has_its_mirrored_test_module():
+    missing = [str(mirrored_test(p).relative_to(ROOT)) for p in sources() if p.name != "__init__.py"
+               and not mirrored_test(p).is_file()]
+    assert not missing, f"modules without their test module: {missing}"
+    assert mirrored_test(ROOT / "probe" / "netem" / "spec.py") == ROOT / "tests/probe/netem/test_spec.py"

@@ -101,4 +101,4 @@ def test_operator_waits_for_the_link():
                    Link(7, None, "master", insecure=True), GainPolicy(None, PolicyParams(mode="fixed")))
     for k in range(500):
         st = m.tick(k, k * 1_000_000).state
-    assert st[15] == 0.0 and m.x == 0.0  # F_h = 0 while no slave was ever heard
+    assert st.f_h == 0.0 and m.x == 0.0  # F_h = 0 while no slave was ever heard
