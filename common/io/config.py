@@ -171,9 +171,27 @@ def _merge(base: dict, top: dict) -> dict:
 
 
 def load_config(cls: type[T], path: Path | str | None = None, overrides: dict[str, Any] | None = None) -> T:
-    """Build ``cls`` from its defaults, the TOML file at ``path`` and dotted-key ``overrides``.
+    """Build a config from its defaults, a TOML file and dotted-key overrides.
 
-    Overrides whose value is None are ignored (a CLI flag that was not given).
+    Parameters
+    ----------
+    cls : type
+        The (frozen dataclass) config type; unknown keys are refused.
+    path : Path or str, optional
+        The TOML file.
+    overrides : dict, optional
+        Dotted key -> value (e.g. ``{"control.b": 12.0}``); a None value is ignored (a CLI flag that was
+        not given).
+
+    Returns
+    -------
+    cls
+        The config.
+
+    Raises
+    ------
+    ConfigError
+        A missing or invalid file, an unknown key or a bad value, naming the dotted key (one line).
     """
     table: dict = {}
     if path is not None:
@@ -205,7 +223,18 @@ def load_config(cls: type[T], path: Path | str | None = None, overrides: dict[st
 
 
 def to_dict(obj: Any) -> Any:
-    """A loaded config as plain data (Paths as strings), e.g. to log it as a JSON event."""
+    """A loaded config as plain data (Paths as strings), e.g. to log it as a JSON event.
+
+    Parameters
+    ----------
+    obj : object
+        A config dataclass (or any value).
+
+    Returns
+    -------
+    dict or object
+        Nested dicts and lists of plain values.
+    """
     t = _as_table(obj)
 
     def conv(x):

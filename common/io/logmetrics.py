@@ -11,7 +11,17 @@ from common.io import logschema
 
 
 def held_rows(arr: np.ndarray) -> np.ndarray:
-    """Rows that held a peer packet this tick."""
+    """The rows that held a peer packet this tick.
+
+    Parameters
+    ----------
+    arr : ndarray
+        State rows (``has_peer``, or in older logs ``peer_send_ns``).
+
+    Returns
+    -------
+    ndarray of bool
+    """
     names = arr.dtype.names
     if "has_peer" in names:
         return arr["has_peer"].astype(bool)
@@ -19,10 +29,30 @@ def held_rows(arr: np.ndarray) -> np.ndarray:
 
 
 def causal_error(rx: np.ndarray, tx: np.ndarray, field: str) -> dict:
-    """For each ``rx`` tick holding a packet from ``tx``: rx[field] - tx[field] at the tick that sent it.
+    """For each receiver tick holding a packet from the sender: ``rx[field] - tx[field]`` at the tick that
+    sent it.
 
     The logs' form of the simulator's causal alignment (module docstring): ``teleop log metrics``, the
-    online experiment and the tests use it on MCAP state rows (fields ``seq``, ``peer_seq``, the field)."""
+    online experiment and the tests use it on MCAP state rows.
+
+    Parameters
+    ----------
+    rx, tx : ndarray
+        The receiver's and the sender's state rows (fields ``seq``, ``peer_seq`` and ``field``).
+    field : str
+        The quantity compared (today's or a legacy name), e.g. ``f`` (N), ``xdot`` (m/s), ``x`` (m).
+
+    Returns
+    -------
+    dict
+        ``ticks``, ``held``, ``matched``, ``unmatched`` (held packets the sender's log does not hold),
+        and ``max_abs``, ``rms``, ``mean`` of the error in the field's unit (None without matches).
+
+    Raises
+    ------
+    ValueError
+        A log lacks one of the fields.
+    """
     both = set(rx.dtype.fields or ()) & set(tx.dtype.fields or ())
     old = {new: o for o, new in logschema.LEGACY.items()}
     field = next((c for c in (field, logschema.LEGACY.get(field), old.get(field)) if c in both), field)

@@ -27,8 +27,19 @@ ROS2_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
 class F(NamedTuple):
-    """One field: ``name`` (ROS 2-valid), ``type`` (ROS 2 primitive), ``unit`` ("" = dimensionless or a
-    count), ``doc`` (one line)."""
+    """One field of a logged topic.
+
+    Attributes
+    ----------
+    name : str
+        ROS 2-valid name.
+    type : str
+        ROS 2 primitive type.
+    unit : str
+        Its unit ("" = dimensionless or a count).
+    doc : str
+        One line of meaning.
+    """
 
     name: str
     type: str
@@ -37,6 +48,17 @@ class F(NamedTuple):
 
 
 class Topic(NamedTuple):
+    """One logged topic: its message type and fields.
+
+    Attributes
+    ----------
+    schema : str
+        ROS 2 message type name, ``package/msg/Type``.
+    fields : tuple of F
+        The fields in row order.
+    doc : str
+        When a message is written.
+    """
     schema: str  # ROS 2 message type name, package/msg/Type
     fields: tuple[F, ...]
     doc: str = ""
@@ -140,16 +162,51 @@ UNITS: dict[str, dict[str, str]] = {t: {f.name: f.unit for f in tp.fields} for t
 
 
 def fields(topic: str) -> list[tuple[str, str]]:
+    """A topic's fields.
+
+    Parameters
+    ----------
+    topic : str
+        One of :data:`TOPICS`.
+
+    Returns
+    -------
+    list of (str, str)
+        ``(name, ros2 type)`` in row order.
+    """
     return SCHEMAS[topic][1]
 
 
 def unit(topic: str, name: str) -> str:
-    """The unit of ``topic``'s field ``name`` (legacy names too); "" if unknown or dimensionless."""
+    """The unit of a topic's field (legacy names too).
+
+    Parameters
+    ----------
+    topic : str
+        The topic.
+    name : str
+        The field's name (today's or a legacy one).
+
+    Returns
+    -------
+    str
+        The unit; "" if unknown or dimensionless.
+    """
     return UNITS.get(topic, {}).get(LEGACY.get(name, name), "")
 
 
 def ros2msg(topic: str) -> str:
-    """The schema text: one ``type name  # [unit] meaning`` line per field."""
+    """A topic's schema text: one ``type name  # [unit] meaning`` line per field.
+
+    Parameters
+    ----------
+    topic : str
+        One of :data:`TOPICS`.
+
+    Returns
+    -------
+    str
+    """
     lines = []
     for f in TOPICS[topic].fields:
         note = " ".join(x for x in (f"[{f.unit}]" if f.unit else "", f.doc) if x)
@@ -158,13 +215,43 @@ def ros2msg(topic: str) -> str:
 
 
 def open_channels(log: McapLog, topics: list[str] | None = None) -> dict[str, Channel]:
-    """Register ``topics`` (default: all) on ``log``; returns topic -> Channel."""
+    """Register topics on a log with their schema texts.
+
+    Parameters
+    ----------
+    log : McapLog
+        The log.
+    topics : list of str, optional
+        The topics (default: all).
+
+    Returns
+    -------
+    dict of str to Channel
+        Topic -> channel.
+    """
     return {t: log.channel(t, SCHEMAS[t][0], SCHEMAS[t][1], text=ros2msg(t)) for t in (topics or list(SCHEMAS))}
 
 
 def row(topic: str, **values: float) -> tuple:
-    """Values by field name (legacy names accepted) -> tuple in table order; unknown names raise, missing
-    ones are 0."""
+    """A row built by field name, for code that is not on the hot path.
+
+    Parameters
+    ----------
+    topic : str
+        The topic.
+    **values
+        Field values by name (legacy names accepted); missing fields are 0.
+
+    Returns
+    -------
+    tuple
+        The values in table order.
+
+    Raises
+    ------
+    KeyError
+        An unknown field name.
+    """
     values = {LEGACY.get(k, k): v for k, v in values.items()}
     names = [n for n, _ in SCHEMAS[topic][1]]
     unknown = set(values) - set(names)
@@ -177,8 +264,21 @@ _PYTYPE = {"float64": float, "float32": float, "string": str, "bool": bool}
 
 
 def row_type(topic: str, name: str) -> type:
-    """A NamedTuple class whose fields are ``topic``'s, in table order, generated from :data:`TOPICS`, so a
-    row built by name cannot drift from the schema it is logged under (``tests/common/io`` checks it)."""
+    """A NamedTuple class whose fields are a topic's, in table order, generated from :data:`TOPICS`, so a row
+    built by name cannot drift from the schema it is logged under (``tests/common/io`` checks it).
+
+    Parameters
+    ----------
+    topic : str
+        The topic.
+    name : str
+        The class name.
+
+    Returns
+    -------
+    type
+        The NamedTuple class (float fields for float types, int for the others).
+    """
     return NamedTuple(name, [(f.name, _PYTYPE.get(f.type, int)) for f in TOPICS[topic].fields])
 
 
@@ -190,7 +290,17 @@ ProbeRttRow = row_type("/probe/rtt", "ProbeRttRow")
 
 
 def rows_array(rows: list):
-    """Typed rows (one row type) -> a numpy record array with their field names, e.g. ``a["sigma"]``."""
+    """Typed rows (one row type) as a numpy record array with their field names, e.g. ``a["sigma"]``.
+
+    Parameters
+    ----------
+    rows : list of NamedTuple
+        The rows (not empty).
+
+    Returns
+    -------
+    numpy.recarray
+    """
     import numpy as np
 
     if not rows:
@@ -199,7 +309,21 @@ def rows_array(rows: list):
 
 
 def counters_row(t_ns: int, counters: dict[str, int], log_dropped: int = 0) -> tuple:
-    """A ``/net/counters`` row from ``Link.counters.as_dict()`` (``ok`` -> rx_ok)."""
+    """A ``/net/counters`` row from ``Link.counters.as_dict()`` (``ok`` -> rx_ok).
+
+    Parameters
+    ----------
+    t_ns : int
+        Its time (ns, monotonic clock).
+    counters : dict of str to int
+        The link's counters.
+    log_dropped : int
+        Log records dropped so far.
+
+    Returns
+    -------
+    tuple
+    """
     c = dict(counters)
     c["rx_ok"] = c.pop("ok", 0)
     names = [n for n, _ in SCHEMAS[NET_COUNTERS][1]]
@@ -208,13 +332,39 @@ def counters_row(t_ns: int, counters: dict[str, int], log_dropped: int = 0) -> t
 
 
 def timing_row(t_ns: int, stats) -> tuple:
-    """A ``/loop/timing`` row from ``rtloop.Ticker.stats()`` (a ``LoopStats``)."""
+    """A ``/loop/timing`` row from ``rtloop.Ticker.stats()``.
+
+    Parameters
+    ----------
+    t_ns : int
+        Its time (ns, monotonic clock).
+    stats : LoopStats
+        The loop's statistics (lateness in us).
+
+    Returns
+    -------
+    tuple
+    """
     return row(LOOP_TIMING, t_ns=t_ns, ticks=stats.ticks, overruns=stats.overruns, p50_us=stats.p50_us,
                p99_us=stats.p99_us, max_us=stats.max_us, mean_us=stats.mean_us, late=stats.late)
 
 
 def clock_row(t_ns: int, wall_ns: int, clock) -> tuple:
-    """A ``/net/clock`` row from a ``common.proto.clocksync.ClockSync``."""
+    """A ``/net/clock`` row from a clock estimate.
+
+    Parameters
+    ----------
+    t_ns : int
+        Its time (ns, monotonic clock).
+    wall_ns : int
+        The wall clock at ``t_ns`` (UTC ns since the epoch).
+    clock : ClockSync
+        The estimate of the peer's clock (offsets 0 while not valid).
+
+    Returns
+    -------
+    tuple
+    """
     ok = bool(clock.valid)
     return row(NET_CLOCK, t_ns=t_ns, wall_ns=wall_ns, offset_ns=int(clock.offset_ns) if ok else 0,
                rtt_ns=int(clock.rtt_ns) if ok else 0, uncertainty_ns=int(clock.uncertainty_ns) if ok else 0,

@@ -62,7 +62,28 @@ TYPES: dict[str, tuple[str, int, str]] = {
 
 
 def cdr_layout(fields: list[tuple[str, str]]) -> tuple[str, list[int], int]:
-    """(struct format after the 4-byte header, field offsets, payload size) for CDR v1 alignment."""
+    """The CDR v1 layout of a flat message of numeric fields.
+
+    Parameters
+    ----------
+    fields : list of (str, str)
+        ``(name, ros2 type)`` in message order; types from :data:`TYPES`.
+
+    Returns
+    -------
+    fmt : str
+        ``struct`` format of the payload after the 4-byte encapsulation header (alignment padding
+        included).
+    offsets : list of int
+        Byte offset of each field in that payload.
+    size : int
+        Payload size (bytes).
+
+    Raises
+    ------
+    ValueError
+        An unsupported type.
+    """
     fmt, offs, off = "<", [], 0
     for name, typ in fields:
         if typ not in TYPES:
@@ -77,10 +98,33 @@ def cdr_layout(fields: list[tuple[str, str]]) -> tuple[str, list[int], int]:
 
 
 def ros2msg_text(fields: list[tuple[str, str]]) -> str:
+    """The ros2msg schema text of flat fields, one ``type name`` line each.
+
+    Parameters
+    ----------
+    fields : list of (str, str)
+        ``(name, ros2 type)``.
+
+    Returns
+    -------
+    str
+    """
     return "".join(f"{typ} {name}\n" for name, typ in fields)
 
 
 def parse_ros2msg(text: str) -> list[tuple[str, str]]:
+    """The fields of a flat ros2msg schema text (comments and blank lines skipped).
+
+    Parameters
+    ----------
+    text : str
+        The schema text.
+
+    Returns
+    -------
+    list of (str, str)
+        ``(name, ros2 type)`` in message order.
+    """
     out = []
     for line in text.splitlines():
         line = line.split("#", 1)[0].strip()
@@ -92,7 +136,23 @@ def parse_ros2msg(text: str) -> list[tuple[str, str]]:
 
 @dataclass(frozen=True)
 class Channel:
-    """A registered numeric channel (returned by ``McapLog.channel``)."""
+    """A registered numeric channel (returned by ``McapLog.channel``).
+
+    Attributes
+    ----------
+    id : int
+        MCAP channel id.
+    topic : str
+        Its topic.
+    schema_name : str
+        ROS 2 message type name.
+    fields : tuple of (str, str)
+        ``(name, ros2 type)``.
+    struct : struct.Struct
+        The CDR encoder of a message.
+    text : str
+        The ros2msg schema text stored (default: built from ``fields``).
+    """
 
     id: int
     topic: str
@@ -112,9 +172,22 @@ _STOP = object()
 class McapLog:
     """Bounded-queue MCAP writer with a logger thread. See the module docstring.
 
-    ``profile`` goes into the MCAP header; ``flush_s`` bounds what a SIGKILL loses; ``queue_max`` bounds
-    memory (records beyond it are dropped and counted); ``compression`` is ``"zstd"``, ``"lz4"`` or
-    ``"none"``.
+    Parameters
+    ----------
+    path : str or Path
+        The file; an existing one is moved to ``NAME.N.mcap`` first (a log is never overwritten).
+    profile : str
+        The MCAP header's profile.
+    flush_s : float
+        Longest time between flushes (s): what a SIGKILL loses.
+    queue_max : int
+        Records queued at most; beyond it they are dropped and counted in ``dropped``.
+    compression : str
+        ``"zstd"``, ``"lz4"`` or ``"none"``.
+    chunk_size : int
+        MCAP chunk size (bytes).
+    library : str
+        The MCAP header's library.
     """
 
     def __init__(self, path: str | Path, profile: str = "", *, flush_s: float = 0.1, queue_max: int = 100_000,
@@ -154,8 +227,30 @@ class McapLog:
     # -- producer side (control loop) -------------------------------------------------------------------
     def channel(self, topic: str, schema_name: str, fields: list[tuple[str, str]] | tuple,
                 text: str | None = None) -> Channel:
-        """Register a CDR channel of numeric ``fields`` [(name, ros2 type)]; same topic -> same channel.
-        ``text``: the ros2msg schema text to store (e.g. with unit comments); default built from ``fields``."""
+        """Register a CDR channel of numeric fields; the same topic gives the same channel.
+
+        Parameters
+        ----------
+        topic : str
+            The topic.
+        schema_name : str
+            ROS 2 message type name (``package/msg/Type``).
+        fields : list or tuple of (str, str)
+            ``(name, ros2 type)`` in message order.
+        text : str, optional
+            The ros2msg schema text to store (e.g. with unit comments); default built from ``fields``.
+
+        Returns
+        -------
+        Channel
+
+        Raises
+        ------
+        ValueError
+            The topic is registered with other fields, ``text`` does not match them, or a type is unsupported.
+        RuntimeError
+            The log is closed.
+        """
         fields = tuple((str(n), str(t)) for n, t in fields)
         old = self._channels.get(topic)
         if old is not None:
@@ -178,7 +273,22 @@ class McapLog:
         return ch
 
     def write(self, ch: Channel, t_ns: int, values: tuple) -> bool:
-        """Queue one message (``values`` in field order; the log time is ``t_ns``). False if dropped."""
+        """Queue one message.
+
+        Parameters
+        ----------
+        ch : Channel
+            Its channel.
+        t_ns : int
+            Its time (ns, the writer's monotonic clock; the log time is the wall clock at that instant).
+        values : tuple
+            The values in field order (a typed row is a tuple).
+
+        Returns
+        -------
+        bool
+            False if dropped (queue full or log closed).
+        """
         if len(self._q) >= self._qmax or self._closed:
             self.dropped += 1
             return False
@@ -186,7 +296,22 @@ class McapLog:
         return True
 
     def event(self, t_ns: int, kind: str, **fields: Any) -> bool:
-        """Queue a JSON event on ``/events`` (fields must be JSON-serialisable). False if dropped."""
+        """Queue a JSON event on ``/events``.
+
+        Parameters
+        ----------
+        t_ns : int
+            Its time (ns, monotonic clock).
+        kind : str
+            The event's kind.
+        **fields
+            Its fields (JSON-serialisable).
+
+        Returns
+        -------
+        bool
+            False if dropped.
+        """
         if len(self._q) >= self._qmax or self._closed:
             self.dropped += 1
             return False
@@ -194,11 +319,29 @@ class McapLog:
         return True
 
     def metadata(self, name: str, data: dict[str, Any]) -> None:
-        """Queue an MCAP metadata record (values stringified; e.g. the run's config)."""
+        """Queue an MCAP metadata record (e.g. the run's config).
+
+        Parameters
+        ----------
+        name : str
+            The record's name.
+        data : dict
+            Its entries (values stringified).
+        """
         self._q.append(("meta", name, {str(k): str(v) for k, v in data.items()}))
 
     def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
-        """Queue an MCAP attachment (e.g. the σ table JSON the run used, the effective config)."""
+        """Queue an MCAP attachment (e.g. the σ table JSON the run used, the effective config).
+
+        Parameters
+        ----------
+        name : str
+            The attachment's name.
+        data : bytes
+            Its content.
+        media_type : str
+            Its MIME type.
+        """
         self._q.append(("att", name, media_type, bytes(data), time.time_ns()))
 
     @property
@@ -206,7 +349,13 @@ class McapLog:
         return len(self._q)
 
     def close(self, timeout: float = 10.0) -> None:
-        """Drain the queue, finish the file (summary, indexes) and close it. Idempotent."""
+        """Drain the queue, finish the file (summary, indexes) and close it. Idempotent.
+
+        Parameters
+        ----------
+        timeout : float
+            How long to wait for the logger thread (s).
+        """
         if self._closed:
             return
         self._closed = True
@@ -293,7 +442,38 @@ class McapLog:
 # -- reading -----------------------------------------------------------------------------------------------
 @dataclass
 class LogData:
-    """What ``read_log`` found: per-topic structured arrays, events, and whether the file was cut short."""
+    """What ``read_log`` found: per-topic structured arrays, events, and whether the file was cut short.
+
+    Attributes
+    ----------
+    path : Path
+        The file read.
+    channels : dict of str to ndarray
+        Topic -> structured array of its messages (field names as in ``common.io.logschema``).
+    events : list of dict
+        The ``/events`` records: ``t_ns``, ``kind`` and the event's fields.
+    schemas : dict of str to str
+        Topic -> schema name.
+    truncated : bool
+        The file was cut short (no footer, or a broken last record).
+    error : str or None
+        What stopped the reading, if anything.
+    metadata : dict of str to dict
+        Metadata records by name.
+    log_times : dict of str to ndarray
+        Topic -> log time of each message (wall clock ns; monotonic in files from before the wall-clock
+        change).
+    other : dict of str to int
+        Topic -> count of messages in encodings we do not decode.
+    attachments : list of dict
+        ``name``, ``media_type``, ``log_time``, ``data`` (bytes).
+    encodings : dict of str to (str, str)
+        Topic -> (message encoding, schema encoding).
+    schema_texts : dict of str to str
+        Topic -> schema text.
+    header : dict of str to str
+        The MCAP header's profile and library.
+    """
 
     path: Path
     channels: dict[str, np.ndarray]
@@ -336,7 +516,18 @@ def _dtype(fields: list[tuple[str, str]], size: int) -> np.dtype:
 
 
 def iter_records(path: str | Path):
-    """Yield MCAP records in file order; at a broken/truncated record yield ``("error", msg)`` and stop."""
+    """The MCAP records of a file in file order, tolerating a broken end.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Yields
+    ------
+    record
+        Each ``mcap.records`` record; at a broken or truncated record ``("error", msg)``, and then stops.
+    """
     from mcap.stream_reader import StreamReader
 
     with open(path, "rb") as fh:
@@ -347,8 +538,19 @@ def iter_records(path: str | Path):
 
 
 def keep_existing(path: Path) -> Path | None:
-    """If ``path`` exists, rename it to the first free ``STEM.N.SUFFIX`` (N = 1, 2, ...) and return that
-    name, so a restarted daemon writing to the same configured path never overwrites the last run's log."""
+    """Move an existing file aside, so a restarted daemon writing to the same configured path never
+    overwrites the last run's log.
+
+    Parameters
+    ----------
+    path : Path
+        The log about to be written.
+
+    Returns
+    -------
+    Path or None
+        The first free ``STEM.N.SUFFIX`` (N = 1, 2, ...) it was renamed to; None if there was no file.
+    """
     if not path.exists() or path.is_dir():
         return None
     n = 1
@@ -361,10 +563,29 @@ def keep_existing(path: Path) -> Path | None:
 
 
 def recover(src: str | Path, out: str | Path) -> dict:
-    """Copy every intact record of ``src`` (e.g. a file cut off by SIGKILL: no summary, no footer, maybe a
-    half-written last chunk) into a valid, indexed MCAP file ``out`` that the standard readers open
-    (``mcap.reader.make_reader``, Foxglove). Never overwrites: ``out`` must not exist. Returns counts and
-    the last message's log_time. Raises ``common.errors.UserError`` for a missing or non-MCAP ``src``."""
+    """Copy every intact record of a log into a valid, indexed MCAP file that the standard readers open
+    (``mcap.reader.make_reader``, Foxglove) -- e.g. a file cut off by SIGKILL: no summary, no footer, maybe
+    a half-written last chunk.
+
+    Parameters
+    ----------
+    src : str or Path
+        The damaged log.
+    out : str or Path
+        The copy; must not exist (never overwritten).
+
+    Returns
+    -------
+    dict
+        ``source``, ``out``, counts of schemas, channels, messages, metadata and attachments copied,
+        ``last_log_time_ns`` (the last message's log time, ns) and ``stopped_at`` (the error that ended the
+        copy, or None).
+
+    Raises
+    ------
+    common.errors.UserError
+        A missing or non-MCAP ``src``, or an existing ``out``.
+    """
     from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
 
@@ -426,7 +647,19 @@ def recover(src: str | Path, out: str | Path) -> dict:
 def read_log(path: str | Path) -> LogData:
     """Read every message of an MCAP file we wrote (or any CDR/ros2msg + JSON file), tolerating truncation.
 
-    Raises ``common.errors.UserError`` only if the file is missing or not MCAP at all.
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+
+    Returns
+    -------
+    LogData
+
+    Raises
+    ------
+    common.errors.UserError
+        Only if the file is missing or not MCAP at all.
     """
     from mcap.records import Attachment, DataEnd, Footer, Header, Message, Metadata, Schema
     from mcap.records import Channel as RChannel

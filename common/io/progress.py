@@ -7,7 +7,19 @@ import time
 
 
 class Progress:
-    """``with Progress(total, "table") as p: p.update(n)``. Draws at most 10 times a second."""
+    """``with Progress(total, "table") as p: p.update(n)``. Draws at most 10 times a second.
+
+    Parameters
+    ----------
+    total : int
+        Steps to 100 % (at least 1).
+    label : str
+        Shown before the bar.
+    enabled : bool, optional
+        Draw (default: when the stream is a terminal).
+    stream : file, optional
+        Where to draw (default stderr).
+    """
 
     def __init__(self, total: int, label: str = "", enabled: bool | None = None, stream=None):
         self.total = max(int(total), 1)
@@ -19,6 +31,13 @@ class Progress:
         self._last = 0.0
 
     def update(self, n: int = 1) -> None:
+        """Count steps done (capped at the total) and redraw if 0.1 s have passed or the total is reached.
+
+        Parameters
+        ----------
+        n : int
+            Steps done since the previous call.
+        """
         self.done = min(self.done + n, self.total)
         now = time.monotonic()
         if self.enabled and (now - self._last > 0.1 or self.done == self.total):

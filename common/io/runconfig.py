@@ -17,9 +17,22 @@ from common.science.channel import ChannelSpec, DelayLine, DelayModel
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """Packet security and test knobs. key_file: HMAC key (hex); else $TELEOP_KEY; insecure: no HMAC
-    (loopback only). emulate_delay: in-process one-way delay applied to *received* packets (a delay spec
-    as for `teleop sim --delay`), for trying the system without root / netem; emulate_loss likewise."""
+    """Packet security and test knobs.
+
+    Parameters
+    ----------
+    key_file : Path, optional
+        HMAC key file (hex); else ``$TELEOP_KEY``.
+    insecure : bool
+        No HMAC (loopback only).
+    emulate_delay : str, optional
+        In-process one-way delay applied to *received* packets (a delay spec as for ``teleop sim --delay``),
+        for trying the system without root / netem.
+    emulate_loss : float
+        In-process loss fraction of received packets (0..1).
+    emulate_seed : int
+        Random seed of the emulator.
+    """
 
     key_file: Path | None = None
     insecure: bool = False
@@ -30,10 +43,29 @@ class LinkConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
-    realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick;
-    switch_interval_us: the interpreter's GIL switch interval while the loop runs; max_catch_up: missed
-    deadlines run back to back (up to this many) so the simulated plants keep wall-clock time."""
+    """How a daemon runs.
+
+    Parameters
+    ----------
+    log : Path, optional
+        MCAP path (default ``runs/<role>-<time>-<pid>.mcap``).
+    duration_s : float, optional
+        Stop after this long (s; None: until signalled).
+    realtime : bool
+        SCHED_FIFO at ``rt_priority`` (root).
+    rt_priority : int
+        SCHED_FIFO priority (1-99).
+    cpu : int, optional
+        Pin to this CPU.
+    spin_us : int
+        Busy-wait this long before a tick (us; shorter than one tick).
+    stats_every : int
+        Ticks between the loop-timing, counter and clock rows.
+    switch_interval_us : float
+        The interpreter's GIL switch interval while the loop runs (us).
+    max_catch_up : int
+        Missed deadlines run back to back (up to this many) so the simulated plants keep wall-clock time.
+    """
 
     log: Path | None = None
     duration_s: float | None = field(default=None, metadata={"min": 0.001})
@@ -49,7 +81,20 @@ class RunConfig:
 def check_finite(cfg, prefix: str = "") -> None:
     """Refuse a config holding NaN or an infinity anywhere (TOML allows ``nan`` and ``inf``), naming the
     dotted key: measured before this check, ``control.b = nan`` ran the whole loop on NaN and
-    ``control.timeout_ms = nan`` died with a traceback."""
+    ``control.timeout_ms = nan`` died with a traceback.
+
+    Parameters
+    ----------
+    cfg : dataclass
+        The config (nested dataclasses, tuples and tuples of tuples are walked).
+    prefix : str
+        Dotted key of ``cfg`` itself (for the nested calls).
+
+    Raises
+    ------
+    common.errors.UserError
+        ``KEY: VALUE is not a finite number``.
+    """
     import dataclasses
     import math
 
@@ -76,8 +121,20 @@ MAX_TIMEOUT_MS = 10_000.0
 
 
 def check_bounds(cfg) -> None:
-    """Cross-field and host-dependent bounds on the values that affect safety or timing (issue 8), each
-    refused with one line naming the dotted key. Per-field ranges live in the dataclasses' metadata."""
+    """Cross-field and host-dependent bounds on the values that affect safety or timing (issue 8). Per-field
+    ranges live in the dataclasses' metadata.
+
+    Parameters
+    ----------
+    cfg : dataclass
+        A daemon's config (its ``control`` and ``run`` sections are checked).
+
+    Raises
+    ------
+    common.errors.UserError
+        One line naming the dotted key: a watchdog timeout above :data:`MAX_TIMEOUT_MS`, a CPU this process
+        may not use, or a spin as long as a tick.
+    """
     ctl, run = getattr(cfg, "control", None), getattr(cfg, "run", None)
     if ctl is not None:
         t = getattr(ctl, "timeout_ms", None)
@@ -100,12 +157,39 @@ def check_bounds(cfg) -> None:
 
 
 def session_id(name: str) -> int:
-    """The packet session id (u64) both daemons derive from the session name."""
+    """The packet session id both daemons derive from the session name (it goes on the wire: stable).
+
+    Parameters
+    ----------
+    name : str
+        The session name.
+
+    Returns
+    -------
+    int
+        A u64: the first 8 bytes of SHA-256 of ``waveteleop:`` + name, little-endian.
+    """
     return int.from_bytes(hashlib.sha256(b"waveteleop:" + name.encode()).digest()[:8], "little")
 
 
 def packet_key(link: LinkConfig) -> bytes | None:
-    """The HMAC key of ``link`` (None when insecure); ``common.wire.packet.load_key`` says what is wrong."""
+    """The HMAC key of a link config.
+
+    Parameters
+    ----------
+    link : LinkConfig
+        Its key file and insecure flag.
+
+    Returns
+    -------
+    bytes or None
+        The key; None when insecure.
+
+    Raises
+    ------
+    common.errors.UserError
+        From :func:`common.wire.packet.load_key`: what is wrong with the key.
+    """
     if link.insecure:
         return None
     from common.wire.packet import load_key
@@ -114,10 +198,39 @@ def packet_key(link: LinkConfig) -> bytes | None:
 
 
 def default_log_path(role: str) -> Path:
+    """Where a daemon logs when no path is given.
+
+    Parameters
+    ----------
+    role : str
+        ``master`` or ``slave``.
+
+    Returns
+    -------
+    Path
+        ``runs/<role>-<YYYYmmdd-HHMMSS>-<pid>.mcap``.
+    """
     return Path("runs") / f"{role}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.mcap"
 
 
 def emulator(link: LinkConfig) -> DelayLine | None:
+    """The in-process delay emulator a link config asks for.
+
+    Parameters
+    ----------
+    link : LinkConfig
+        Its ``emulate_*`` fields.
+
+    Returns
+    -------
+    DelayLine or None
+        None when no delay is emulated; its clock starts now.
+
+    Raises
+    ------
+    common.errors.UserError
+        ``link.emulate_delay: ...``: a bad delay spec or loss.
+    """
     if not link.emulate_delay:
         return None
     try:

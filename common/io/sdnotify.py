@@ -12,7 +12,20 @@ import socket
 
 
 def notify(message: str, env: dict | None = None) -> bool:
-    """Send ``message`` (``KEY=VALUE`` lines); True if a supervisor socket took it."""
+    """Send a message to the supervisor.
+
+    Parameters
+    ----------
+    message : str
+        ``KEY=VALUE`` lines (``READY=1``, ``STATUS=...``, ``STOPPING=1``).
+    env : dict, optional
+        The environment to read ``$NOTIFY_SOCKET`` from (default ``os.environ``).
+
+    Returns
+    -------
+    bool
+        True if a supervisor socket took it.
+    """
     addr = (env if env is not None else os.environ).get("NOTIFY_SOCKET")
     if not addr:
         return False

@@ -23,7 +23,13 @@ from collections import deque
 
 
 class ClockSync:
-    """Sliding-window minimum-RTT estimate of ``offset_ns`` = peer monotonic clock minus ours."""
+    """Sliding-window minimum-RTT estimate of ``offset_ns`` = peer monotonic clock minus ours.
+
+    Parameters
+    ----------
+    window : int
+        Samples the minimum is taken over (>= 1).
+    """
 
     def __init__(self, window: int = 64):
         if window < 1:
@@ -35,7 +41,25 @@ class ClockSync:
         self.rejected = 0  # samples with a negative RTT (impossible stamps)
 
     def update(self, t1_ns: int, t3_peer_ns: int, dwell_ns: int, t4_ns: int) -> bool:
-        """Add one echo sample; False (and nothing changes) if its stamps are impossible."""
+        """Add one echo sample.
+
+        Parameters
+        ----------
+        t1_ns : int
+            When we sent the packet the peer echoes (ns, our clock).
+        t3_peer_ns : int
+            When the peer sent its reply (ns, the peer's clock).
+        dwell_ns : int
+            How long our packet sat at the peer before that reply (ns).
+        t4_ns : int
+            When the reply arrived (ns, our clock).
+
+        Returns
+        -------
+        bool
+            False (and nothing changes) when the stamps are impossible: no send stamp, a negative dwell or a
+            negative round trip.
+        """
         rtt = (t4_ns - t1_ns) - dwell_ns
         if t1_ns <= 0 or dwell_ns < 0 or rtt < 0:
             self.rejected += 1
@@ -76,5 +100,16 @@ class ClockSync:
         return self.rtt_ns // 2
 
     def to_local(self, peer_ns: int) -> int:
-        """A stamp of the peer's clock expressed on ours."""
+        """A stamp of the peer's clock expressed on ours.
+
+        Parameters
+        ----------
+        peer_ns : int
+            Time on the peer's monotonic clock (ns).
+
+        Returns
+        -------
+        int
+            The same instant on our monotonic clock (ns), within ``uncertainty_ns``.
+        """
         return peer_ns - self.offset_ns

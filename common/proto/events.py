@@ -23,16 +23,34 @@ class Event:
         return self.KIND
 
     def fields(self) -> dict:
-        """The fields as logged (name -> JSON-able value)."""
+        """The fields as logged.
+
+        Returns
+        -------
+        dict
+            Field name -> JSON-able value.
+        """
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 # -- link (common.proto.link) ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Refused(Event):
-    """A rate-limited summary of refused datagrams of one group (``auth_fail``, ``replay``,
-    ``second_peer``, ``foreign_session``): ``counts`` per reason, their ``total``, ``since_ms`` since the
-    group's previous summary (None: the first), and group-specific ``details`` (e.g. the epochs)."""
+    """A rate-limited summary of refused datagrams of one group; ``kind`` is the group.
+
+    Parameters
+    ----------
+    group : str
+        ``auth_fail``, ``replay``, ``second_peer`` or ``foreign_session``.
+    counts : dict of str to int
+        Refusals per reason since the group's previous summary.
+    total : int
+        Their sum.
+    since_ms : float or None
+        Time since the group's previous summary (ms; None: the first).
+    details : dict
+        Group-specific fields (e.g. the epochs), logged beside the others.
+    """
 
     group: str
     counts: dict
@@ -45,12 +63,28 @@ class Refused(Event):
         return self.group
 
     def fields(self) -> dict:
+        """The fields as logged: counts, total, since_ms and the details.
+
+        Returns
+        -------
+        dict
+        """
         return {"counts": self.counts, "total": self.total, "since_ms": self.since_ms, **self.details}
 
 
 @dataclass(frozen=True)
 class PeerEpoch(Event):
-    """A new peer incarnation proved itself fresh (it echoed ``ours``); ``previous`` is retired."""
+    """A new peer incarnation proved itself fresh (it echoed ``ours``); ``previous`` is retired.
+
+    Parameters
+    ----------
+    epoch : str or None
+        The new peer epoch (16 hex digits).
+    previous : str or None
+        The peer epoch it replaces (None: the first).
+    ours : str or None
+        Our own epoch.
+    """
 
     KIND: ClassVar[str] = "peer_epoch"
     epoch: str | None
@@ -61,7 +95,15 @@ class PeerEpoch(Event):
 # -- peer port (common.proto.peer) ----------------------------------------------------------------------
 @dataclass(frozen=True)
 class Stall(Event):
-    """Our own loop stalled for ``gap_ms`` (> ``timeout_ms``): safe, then only post-stall packets."""
+    """Our own loop stalled longer than the timeout: safe, then only post-stall packets.
+
+    Parameters
+    ----------
+    gap_ms : float
+        How long our ticks stopped (ms).
+    timeout_ms : float
+        The watchdog timeout it exceeded (ms).
+    """
 
     KIND: ClassVar[str] = "stall"
     gap_ms: float
@@ -70,7 +112,13 @@ class Stall(Event):
 
 @dataclass(frozen=True)
 class PeerBye(Event):
-    """The peer said BYE (packet ``seq``): safe now, not after the watchdog."""
+    """The peer said BYE: safe now, not after the watchdog.
+
+    Parameters
+    ----------
+    seq : int
+        Sequence number of the BYE packet.
+    """
 
     KIND: ClassVar[str] = "peer_bye"
     seq: int
@@ -78,8 +126,17 @@ class PeerBye(Event):
 
 @dataclass(frozen=True)
 class Transition(Event):
-    """The watchdog's transition of this side's port: ``safe`` (no valid packet younger than the timeout;
-    ``peer_seq`` the packet last held) or ``resume`` (live packets again; ``peer_seq`` the one now held)."""
+    """The watchdog's transition of this side's port; ``kind`` is ``what``.
+
+    Parameters
+    ----------
+    what : str
+        ``safe`` (no valid packet younger than the timeout) or ``resume`` (live packets again).
+    side : str
+        ``master`` or ``slave``.
+    peer_seq : int
+        ``safe``: the packet last held; ``resume``: the one now held.
+    """
 
     what: str  # "safe" or "resume"
     side: str
@@ -90,9 +147,30 @@ class Transition(Event):
         return self.what
 
     def fields(self) -> dict:
+        """The fields as logged: side and peer_seq.
+
+        Returns
+        -------
+        dict
+        """
         return {"side": self.side, "peer_seq": self.peer_seq}
 
 
 def transition(kind: str | None, side: str, peer_seq: int) -> Transition | None:
-    """The event of a receiver step's transition (``RxSample.event``; None: none)."""
+    """The event of a receiver step's transition.
+
+    Parameters
+    ----------
+    kind : str or None
+        ``RxSample.event``: ``safe``, ``resume`` or None.
+    side : str
+        ``master`` or ``slave``.
+    peer_seq : int
+        ``RxSample.seq``.
+
+    Returns
+    -------
+    Transition or None
+        None when the step had no transition.
+    """
     return None if kind is None else Transition(kind, side, peer_seq)

@@ -69,7 +69,12 @@ _EVENT_OF["second_peer"] = "second_peer"
 
 
 def new_epoch() -> int:
-    """A random non-zero u64 (``os.urandom``): this incarnation's epoch."""
+    """A random non-zero u64 (``os.urandom``): this incarnation's epoch.
+
+    Returns
+    -------
+    int
+    """
     while True:
         e = int.from_bytes(os.urandom(8), "little")
         if e:
@@ -77,17 +82,55 @@ def new_epoch() -> int:
 
 
 def epoch_hex(e: int | None) -> str | None:
+    """An epoch as logged and shown.
+
+    Parameters
+    ----------
+    e : int or None
+        The epoch.
+
+    Returns
+    -------
+    str or None
+        16 hex digits (None for None).
+    """
     return None if e is None else f"{e:016x}"
 
 
 class Link:
-    """One side of the master<->slave packet link. ``role`` is ``"master"`` or ``"slave"``.
+    """One side of the master<->slave packet link (module docstring).
 
-    ``key=None`` needs ``insecure=True``. ``window`` is the replay window in packets. ``rtt_keep`` bounds
-    ``rtt_samples`` (a deque of ``(now_ns, rtt_ns)``). ``epoch``: this incarnation's epoch (default: drawn
-    at random; tests pass one). ``hold_ns``: a peer heard within this long is live (one-peer rule).
-    ``max_age_ns``: refuse packets older than this (None: no age gate; ``PeerPort`` sets its watchdog
-    timeout). ``prove``: require the epoch echo (default: whenever there is a key).
+    Parameters
+    ----------
+    session_id : int
+        Session id (u64; ``common.io.runconfig.session_id``).
+    key : bytes or None
+        HMAC key; None needs ``insecure=True``.
+    role : str
+        ``master`` or ``slave``.
+    insecure : bool
+        Allow ``key=None`` (loopback tests and demos).
+    window : int
+        Replay window (packets).
+    rtt_keep : int
+        Bound of ``rtt_samples``, a deque of ``(now_ns, rtt_ns)``.
+    first_seq : int
+        Our first sequence number.
+    epoch : int, optional
+        This incarnation's epoch (default: drawn at random; tests pass one).
+    hold_ns : int
+        A peer heard within this long is live: the one-peer rule (ns).
+    max_age_ns : int, optional
+        Refuse packets older than this beyond the path delay (ns; None: no age gate; ``PeerPort`` sets its
+        watchdog timeout).
+    prove : bool, optional
+        Require the epoch echo (default: whenever there is a key).
+    clock_window : int
+        Samples of the clock estimate (:class:`~common.proto.clocksync.ClockSync`).
+    retired_keep : int
+        How many retired and refused epochs are remembered.
+    event_every_ns : int
+        Rate limit of the refusal events, per group (ns).
     """
 
     def __init__(self, session_id: int, key: bytes | None, role: str, *, insecure: bool = False,
@@ -139,10 +182,31 @@ class Link:
     # -- sending ---------------------------------------------------------------------------------------
     def encode(self, now_ns: int, wave: float, integral: float, sigma: float, flags: int = 0,
                seq: int | None = None, *, b: float = 10.0, energy: float = 0.0) -> bytes:
-        """The next datagram to send. ``seq`` defaults to the next number (the slave may pass its tick).
-        ``b``: the wave impedance ``wave`` was encoded with (N s/m); ``energy``: running wave energy sent (J).
+        """The next datagram to send.
 
-        ``flags`` are the caller's (``FLAG_SAFE``, ``FLAG_BYE``); the link adds ``FLAG_ECHO``/``FLAG_S2M``.
+        Parameters
+        ----------
+        now_ns : int
+            Send time (ns, our monotonic clock).
+        wave : float
+            The wave (sqrt(W)).
+        integral : float
+            Its running integral (sqrt(W) s).
+        sigma : float
+            Energy-balance gain in force (1/s).
+        flags : int
+            The caller's flags (``FLAG_SAFE``, ``FLAG_BYE``); the link adds ``FLAG_ECHO``/``FLAG_S2M``.
+        seq : int, optional
+            Sequence number (default the next; the slave may pass its tick); never below the next.
+        b : float
+            The wave impedance ``wave`` was encoded with (N s/m).
+        energy : float
+            Running wave energy sent (J).
+
+        Returns
+        -------
+        bytes
+            The datagram, echoing the newest accepted peer packet.
         """
         if seq is None:
             seq = self.next_seq
@@ -171,7 +235,19 @@ class Link:
             self._note(group, reason, now_ns)
 
     def receive(self, datagram: object, now_ns: int) -> Packet | None:
-        """The packet if it is valid, fresh and the newest so far, else None (reason counted). Never raises."""
+        """The packet if it is valid, fresh and the newest so far, else None (reason counted). Never raises.
+
+        Parameters
+        ----------
+        datagram : object
+            What arrived.
+        now_ns : int
+            Arrival time (ns, our monotonic clock).
+
+        Returns
+        -------
+        Packet or None
+        """
         self._now = now_ns
         res = classify(datagram, self._codec.key, self.session_id, None, self._codec.s2m)
         if isinstance(res, str):
@@ -282,13 +358,31 @@ class Link:
         self.last_rx_ns = None
 
     def resync_after(self, t_ns: int) -> None:
-        """Our own loop stalled and resumed at ``t_ns``: accept only packets that echo one we sent at or
-        after ``t_ns`` (anything else may have waited in a queue through the stall)."""
+        """Our own loop stalled and resumed: accept only packets sent after we were back (module docstring).
+
+        Parameters
+        ----------
+        t_ns : int
+            When the loop resumed (ns, our monotonic clock).
+        """
         self.echo_floor_ns = max(self.echo_floor_ns, t_ns)
 
     def arrival_ns(self, pkt: Packet, now_ns: int) -> int:
-        """When ``pkt`` would have arrived over the path's fastest recent round trip (our clock); ``now_ns``
-        without a clock estimate. ``now_ns - arrival_ns`` is the packet's age beyond the path delay."""
+        """When a packet would have arrived over the path's fastest recent round trip.
+
+        Parameters
+        ----------
+        pkt : Packet
+            The packet.
+        now_ns : int
+            Its arrival time (ns, our monotonic clock).
+
+        Returns
+        -------
+        int
+            ``min(now, to_local(send_ns) + rtt_min/2)`` (ns, our clock); ``now_ns`` without a clock estimate.
+            ``now_ns - arrival_ns`` is the packet's age beyond the path delay.
+        """
         if not self.clock.valid:
             return now_ns
         return min(now_ns, self.clock.to_local(pkt.send_ns) + self.clock.rtt_ns // 2)
@@ -315,7 +409,17 @@ class Link:
         self._last_emit[group] = now_ns
 
     def take_events(self, now_ns: int | None = None) -> list[Event]:
-        """The events since the last call; rate-limited groups whose interval has passed are flushed."""
+        """The events since the last call; rate-limited groups whose interval has passed are flushed.
+
+        Parameters
+        ----------
+        now_ns : int, optional
+            Current time (ns; default the time of the last call to ``encode``/``receive``).
+
+        Returns
+        -------
+        list of Event
+        """
         now = self._now if now_ns is None else now_ns
         if now is not None:
             for group in list(self._pending):

@@ -28,10 +28,22 @@ from common.wire.packet import FLAG_BYE, FLAG_SAFE, Packet
 
 @dataclass(frozen=True)
 class PortParams:
-    """What both cores' ``[control]`` sections share (master.core.MasterParams and slave.core.SlaveParams
-    add their own). rate_hz: loop rate (Hz); b: wave impedance the plant coefficients start from (N s/m;
-    the packets then carry the b in force); timeout_ms: the watchdog (ms); pc: the passivity controller
-    on the incoming wave (common.science.passivity); plant: both sides' plant parameters."""
+    """What both cores' ``[control]`` sections share (master.core.MasterParams and slave.core.SlaveParams add
+    their own).
+
+    Parameters
+    ----------
+    rate_hz : float
+        Loop rate (Hz).
+    b : float
+        Wave impedance the plant coefficients start from (N s/m; the packets then carry the b in force).
+    timeout_ms : float
+        The watchdog (ms).
+    pc : bool
+        The passivity controller on the incoming wave (common.science.passivity).
+    plant : PlantParams
+        Both sides' plant parameters.
+    """
 
     rate_hz: float = field(default=1000.0, metadata={"min": 1.0, "max": 100_000.0})
     b: float = 10.0
@@ -47,9 +59,19 @@ class PortParams:
 
 @dataclass
 class TickOut:
-    """One tick's output: the datagram to send, the state log row (a ``common.io.logschema`` row type),
-    the typed events, and any other ``(topic, row)`` to log (the master's ``/master/delay`` when the
-    forecast was refreshed this tick)."""
+    """One tick's output.
+
+    Attributes
+    ----------
+    datagram : bytes
+        The packet to send.
+    state : tuple
+        The state log row (a ``common.io.logschema`` row type).
+    events : list of Event
+        The typed events of this tick.
+    rows : tuple of (str, tuple)
+        Any other ``(topic, row)`` to log (the master's ``/master/delay`` when the forecast was refreshed).
+    """
 
     datagram: bytes
     state: tuple
@@ -101,7 +123,20 @@ class PeerPort:
             self._events.append(Stall(self.rx.stall_gap_ns / 1e6, self.rx.timeout_ns / 1e6))
 
     def receive(self, datagram: bytes, now_ns: int) -> Packet | None:
-        """The packet if it was valid, fresh and newer than the one held (and not a BYE), else None."""
+        """A datagram from the network.
+
+        Parameters
+        ----------
+        datagram : bytes
+            What arrived.
+        now_ns : int
+            Arrival time (ns, our monotonic clock).
+
+        Returns
+        -------
+        Packet or None
+            The packet if it was valid, fresh and newer than the one held (and not a BYE), else None.
+        """
         self._sync_stall(now_ns)
         pkt = self.link.receive(datagram, now_ns)
         if self.link.peer_changed:  # a new peer incarnation proved itself: its own sequence space
@@ -122,12 +157,45 @@ class PeerPort:
         self.rx.resync()
 
     def step(self, now_ns: int, sigma: float, pc: bool = False) -> RxSample:
-        """This tick's incoming wave: eq. (5) with ``sigma`` (1/s) on the packet the link holds."""
+        """This tick's incoming wave: eq. (5) on the packet the link holds.
+
+        Parameters
+        ----------
+        now_ns : int
+            Tick time (ns, our monotonic clock).
+        sigma : float
+            Energy-balance gain (1/s).
+        pc : bool
+            Passivity controller on.
+
+        Returns
+        -------
+        RxSample
+        """
         return self.rx.step(now_ns, self.link.peer, self.link.peer_arrival_ns, sigma, pc)
 
     def send(self, now_ns: int, wave: float, sigma: float, safe: bool, b: float) -> tuple[int, bytes]:
-        """Account this tick's outgoing ``wave`` (sqrt(W)) in the running integral and energy and encode
-        it with ``sigma`` (1/s) and ``b`` (N s/m). Returns (its sequence number, the datagram)."""
+        """Account this tick's outgoing wave in the running integral and energy and encode it.
+
+        Parameters
+        ----------
+        now_ns : int
+            Send time (ns, our monotonic clock).
+        wave : float
+            The wave (sqrt(W)).
+        sigma : float
+            Energy-balance gain in force (1/s).
+        safe : bool
+            Set ``FLAG_SAFE``.
+        b : float
+            The wave impedance ``wave`` was encoded with (N s/m).
+
+        Returns
+        -------
+        seq : int
+            Its sequence number.
+        datagram : bytes
+        """
         self.int_out += wave * self.dt
         self.energy_out += 0.5 * wave * wave * self.dt
         self.b_out = b
@@ -136,12 +204,28 @@ class PeerPort:
                                      energy=self.energy_out)
 
     def take_events(self) -> list[Event]:
+        """The events since the last call: the port's own (``PeerBye``, ``Stall``), then the link's.
+
+        Returns
+        -------
+        list of Event
+        """
         if self.rx.last_step_ns is not None:  # a stall seen only by the last step: report it, resync
             self._sync_stall(self.rx.last_step_ns)
         events, self._events = self._events + self.link.take_events(), []
         return events
 
     def bye(self, now_ns: int) -> bytes:
-        """The last packet: tells the peer to go safe now rather than after its watchdog."""
+        """The last packet: tells the peer to go safe now rather than after its watchdog.
+
+        Parameters
+        ----------
+        now_ns : int
+            Send time (ns, our monotonic clock).
+
+        Returns
+        -------
+        bytes
+        """
         return self.link.encode(now_ns, 0.0, self.int_out, 0.0, FLAG_BYE | FLAG_SAFE, b=self.b_out,
                                 energy=self.energy_out)

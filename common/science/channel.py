@@ -42,6 +42,29 @@ class DelayModel:
     (one-way delays, e.g. RTT/2 of a measured trace), sample i at t = i*``step``, linearly interpolated
     in between (``hold=True``: step-hold), NaN samples hold the previous value, wrapping around;
     "steps": piecewise constant ``levels`` = ((t_start_s, delay_s), ...) plus optional correlated ``std``.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`KINDS`.
+    mean : float
+        Mean one-way delay (s); for "steps" the first level, for "trace" the mean of the samples.
+    std : float
+        Jitter standard deviation (s) of "normal", "iid" and "steps".
+    base : float
+        Minimum delay of "exp" (s).
+    trace_s : tuple of float
+        "trace": the one-way delay samples (s; NaN: lost, the previous value is held).
+    step : float
+        "trace": the time between samples (s).
+    levels : tuple of (float, float)
+        "steps": ``(t_start, delay)`` pairs (s, s), sorted.
+    label : str
+        The spec text it was parsed from (for reports).
+    tau : float
+        Time constant of the correlated jitter (s).
+    hold : bool
+        "trace": step-hold instead of linear interpolation.
     """
 
     kind: str = "const"
@@ -82,10 +105,28 @@ class DelayModel:
 
     @staticmethod
     def parse(text: str, trace_loader=None) -> DelayModel:
-        """Parse ``const:50ms``, ``normal:100ms,20ms[,tau=500ms]`` (FIFO, correlated),
-        ``iid:100ms,20ms`` (independent per packet, reorders), ``exp:30ms`` (or ``exp:BASE,MEAN``),
-        ``trace:FILE.csv`` (optionally ``,step=100ms`` and ``,hold``: T = RTT/2, one sample per step,
-        default step the trace's own interval), ``steps:20ms@0s,150ms@5s[,std=2ms][,tau=...]``."""
+        """Parse a delay spec.
+
+        Parameters
+        ----------
+        text : str
+            ``const:50ms``, ``normal:100ms,20ms[,tau=500ms]`` (FIFO, correlated), ``iid:100ms,20ms``
+            (independent per packet, reorders), ``exp:30ms`` (or ``exp:BASE,MEAN``), ``trace:FILE.csv``
+            (optionally ``,step=100ms`` and ``,hold``: T = RTT/2, one sample per step, default step the
+            trace's own interval), ``steps:20ms@0s,150ms@5s[,std=2ms][,tau=...]``. Durations take the unit
+            grammar of :mod:`common.units` (a bare number is seconds).
+        trace_loader : callable, optional
+            ``path -> Trace`` for "trace" (default :func:`common.wire.trace.load_trace`).
+
+        Returns
+        -------
+        DelayModel
+
+        Raises
+        ------
+        ValueError
+            ``bad delay spec '...': ...`` naming the problem.
+        """
         kind, _, rest = text.partition(":")
         kind = kind.strip()
         try:
@@ -146,12 +187,31 @@ class DelayModel:
         raise ValueError(f"bad delay spec {text!r}: kind must be one of {', '.join(KINDS)}")
 
     def stable_id(self) -> int:
-        """A hash of the model that does not change between processes (for seeding)."""
+        """A hash of the model that does not change between processes (for seeding).
+
+        Returns
+        -------
+        int
+            CRC-32 of the model's parameters.
+        """
         return zlib.crc32(repr((self.kind, self.mean, self.std, self.base, self.step, self.levels,
                                 len(self.trace_s), self.tau, self.hold)).encode())
 
     def draw(self, send_t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """One-way delay (s) for packets sent at times ``send_t`` (s)."""
+        """One-way delays for packets sent at the given times.
+
+        Parameters
+        ----------
+        send_t : ndarray
+            Send times (s), evenly spaced for the correlated kinds.
+        rng : numpy.random.Generator
+            The realisation's random stream.
+
+        Returns
+        -------
+        ndarray
+            One-way delay of each packet (s), >= 0.
+        """
         n = send_t.shape[0]
         if self.kind == "const":
             return np.full(n, self.mean)
@@ -186,7 +246,18 @@ class DelayModel:
         return tr[i] * (1.0 - f) + tr[(i + 1) % tr.size] * f
 
     def mean_at(self, t: float) -> float:
-        """The model's nominal (mean) delay at time ``t`` (s): what a perfect predictor would say."""
+        """The model's nominal (mean) delay at a time: what a perfect predictor would say.
+
+        Parameters
+        ----------
+        t : float
+            Time since the start of the run (s).
+
+        Returns
+        -------
+        float
+            Mean one-way delay (s).
+        """
         if self.kind == "steps":
             cur = self.levels[0][1]
             for ts, d in self.levels:
@@ -206,9 +277,26 @@ def _ar_coef(dt: float, tau: float) -> float:
 
 
 def smooth_noise(n: int, dt: float, tau: float, rng: np.random.Generator) -> np.ndarray:
-    """``n`` samples (spacing ``dt`` s) of a stationary unit-variance correlated process: white noise
-    through two first-order low-passes of time constant ``tau`` s (a second-order process, so the
-    delay is smooth, as a queue's is). Started in its stationary state (a 5 tau burn-in)."""
+    """A stationary unit-variance correlated process: white noise through two first-order low-passes of time
+    constant ``tau`` (a second-order process, so the delay is smooth, as a queue's is). Started in its
+    stationary state (a 5 tau burn-in).
+
+    Parameters
+    ----------
+    n : int
+        Number of samples.
+    dt : float
+        Sample spacing (s).
+    tau : float
+        Time constant of each low-pass (s).
+    rng : numpy.random.Generator
+        Random stream.
+
+    Returns
+    -------
+    ndarray
+        ``n`` samples of unit variance (dimensionless).
+    """
     from scipy.signal import lfilter
 
     a = _ar_coef(dt, tau)
@@ -226,7 +314,17 @@ def _stage2_std(a: float) -> float:
 
 class SmoothJitter:
     """The live (scalar, per packet) twin of :func:`smooth_noise`: ``next(t_s)`` advances the same two
-    low-passes by the time since the previous call and returns the unit-variance value."""
+    low-passes by the time since the previous call and returns the unit-variance value.
+
+    Parameters
+    ----------
+    tau : float
+        Time constant of each low-pass (s).
+    rng : numpy.random.Generator
+        Random stream.
+    dt_hint : float
+        Expected time between calls (s), for the starting state.
+    """
 
     def __init__(self, tau: float, rng: np.random.Generator, dt_hint: float = 1e-3):
         self.tau, self.rng = tau, rng
@@ -239,6 +337,18 @@ class SmoothJitter:
         self._t: float | None = None
 
     def next(self, t_s: float) -> float:
+        """Advance the process to a time.
+
+        Parameters
+        ----------
+        t_s : float
+            Time of this sample (s); a time not after the previous one repeats the previous value.
+
+        Returns
+        -------
+        float
+            The unit-variance jitter value (dimensionless).
+        """
         if self._t is not None and t_s > self._t:
             a = _ar_coef(t_s - self._t, self.tau)
             self.x1 = a * self.x1 + math.sqrt(1 - a * a) * float(self.rng.standard_normal())
@@ -249,7 +359,23 @@ class SmoothJitter:
 
 
 def hold_nan(x: np.ndarray) -> np.ndarray:
-    """Replace NaNs by the previous finite value (leading NaNs by the first finite one)."""
+    """Replace NaNs by the previous finite value (leading NaNs by the first finite one).
+
+    Parameters
+    ----------
+    x : array_like
+        Samples, NaN where missing.
+
+    Returns
+    -------
+    ndarray
+        A copy without NaNs.
+
+    Raises
+    ------
+    ValueError
+        No finite sample at all.
+    """
     x = np.array(x, dtype=float)
     ok = np.isfinite(x)
     if not ok.any():
@@ -263,10 +389,19 @@ def hold_nan(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ChannelSpec:
-    """Delay model for one direction plus packet loss: long-run loss fraction ``loss`` (0..1) with mean
-    burst length ``burst`` packets. ``burst`` = 1: Bernoulli (independent losses); > 1: Gilbert-Elliott
-    (a two-state Markov chain, every packet of the bad state lost, bad-state runs geometric with mean
-    ``burst``) -- the bursty loss of cellular handovers and Wi-Fi."""
+    """Delay model for one direction plus packet loss. ``burst`` = 1: Bernoulli (independent losses); > 1:
+    Gilbert-Elliott (a two-state Markov chain, every packet of the bad state lost, bad-state runs geometric
+    with mean ``burst``) -- the bursty loss of cellular handovers and Wi-Fi.
+
+    Parameters
+    ----------
+    delay : DelayModel
+        The one-way delay.
+    loss : float
+        Long-run loss fraction, in [0, 1).
+    burst : float
+        Mean loss burst length (packets, >= 1).
+    """
 
     delay: DelayModel = DelayModel()
     loss: float = 0.0
@@ -280,7 +415,20 @@ class ChannelSpec:
 
     @staticmethod
     def parse_loss(text: str) -> tuple[float, float]:
-        """``2%`` / ``0.02`` (Bernoulli) or ``gilbert:2%,burst=30`` -> (loss fraction, mean burst)."""
+        """Parse a loss spec.
+
+        Parameters
+        ----------
+        text : str
+            ``2%`` / ``0.02`` (Bernoulli) or ``gilbert:2%,burst=30`` (Gilbert-Elliott).
+
+        Returns
+        -------
+        loss : float
+            Loss fraction (0..1).
+        burst : float
+            Mean burst length (packets; 1 for Bernoulli).
+        """
         from common.units import parse_loss
 
         kind, sep, rest = text.partition(":")
@@ -298,7 +446,20 @@ class ChannelSpec:
         return parse_loss(frac), (burst if kind.strip() == "gilbert" else 1.0)
 
     def lost(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Loss decision for ``n`` consecutive packets (bool, True = lost)."""
+        """Loss decisions for consecutive packets.
+
+        Parameters
+        ----------
+        n : int
+            Number of packets.
+        rng : numpy.random.Generator
+            Random stream.
+
+        Returns
+        -------
+        ndarray of bool
+            True where the packet is lost.
+        """
         if self.loss <= 0:
             return np.zeros(n, bool)
         if self.burst <= 1.0:
@@ -318,10 +479,28 @@ class ChannelSpec:
 def realise(spec: ChannelSpec, n: int, dt: float, seed: int, direction: int) -> np.ndarray:
     """Draw one channel realisation for ``n`` packets sent one per tick.
 
-    Returns ``newest`` (int32, length n): at receive tick j, the index of the newest packet that has
-    arrived (delay rounded up to the next receive tick, so a packet is used at the first tick at or
-    after its arrival), or -1 if none yet. The RNG depends only on (seed, direction, model), so a
-    configuration realised alone or inside a batch sees the same packets.
+    The RNG depends only on (seed, direction, model), so a configuration realised alone or inside a batch
+    sees the same packets.
+
+    Parameters
+    ----------
+    spec : ChannelSpec
+        Delay and loss of this direction.
+    n : int
+        Number of ticks (one packet each).
+    dt : float
+        Tick period (s).
+    seed : int
+        Channel seed of the configuration.
+    direction : int
+        0 master -> slave, 1 slave -> master (independent streams).
+
+    Returns
+    -------
+    ndarray of int32
+        ``newest``: at receive tick j, the index of the newest packet that has arrived (delay rounded up
+        to the next receive tick, so a packet is used at the first tick at or after its arrival), or -1 if
+        none yet.
     """
     rng = np.random.default_rng([seed & 0xFFFFFFFF, direction, spec.delay.stable_id()])
     send_t = np.arange(n) * dt
@@ -331,10 +510,24 @@ def realise(spec: ChannelSpec, n: int, dt: float, seed: int, direction: int) -> 
 
 
 def arrival_ticks(d: np.ndarray, dt: float, fifo: bool = True) -> np.ndarray:
-    """Receive tick of packet k sent at tick k with one-way delay ``d[k]`` s: ceil with a tolerance, so a
-    delay of exactly k ticks is k ticks despite rounding of k*dt; a packet sent at tick k is usable
-    from tick k+1 at the earliest (the loop's one-sample transport). ``fifo``: no packet arrives before
-    the one sent ahead of it (a queue), i.e. a running maximum."""
+    """Receive tick of packet k sent at tick k: ceil with a tolerance, so a delay of exactly k ticks is k
+    ticks despite rounding of k*dt; a packet sent at tick k is usable from tick k+1 at the earliest (the
+    loop's one-sample transport).
+
+    Parameters
+    ----------
+    d : ndarray
+        One-way delay of each packet (s).
+    dt : float
+        Tick period (s).
+    fifo : bool
+        No packet arrives before the one sent ahead of it (a queue), i.e. a running maximum.
+
+    Returns
+    -------
+    ndarray of int64
+        Arrival tick of each packet.
+    """
     arrive = np.arange(d.shape[0]) + np.maximum(np.ceil(d / dt - 1e-9).astype(np.int64), 1)
     if fifo:
         np.maximum.accumulate(arrive, out=arrive)
@@ -342,7 +535,22 @@ def arrival_ticks(d: np.ndarray, dt: float, fifo: bool = True) -> np.ndarray:
 
 
 def newest_index(arrive: np.ndarray, lost: np.ndarray, n: int) -> np.ndarray:
-    """Index of the newest delivered packet at each of ``n`` receive ticks (-1 before the first)."""
+    """Index of the newest delivered packet at each receive tick.
+
+    Parameters
+    ----------
+    arrive : ndarray of int
+        Arrival tick of each packet (:func:`arrival_ticks`).
+    lost : ndarray of bool
+        True where the packet is lost.
+    n : int
+        Number of receive ticks.
+
+    Returns
+    -------
+    ndarray of int32
+        The newest packet's index at each tick (-1 before the first).
+    """
     best = np.full(n, -1, dtype=np.int64)
     ok = (~lost) & (arrive < n)
     np.maximum.at(best, arrive[ok], np.nonzero(ok)[0])
@@ -355,7 +563,17 @@ class DelayLine:
     decision; ``pop(now_ns)`` returns the items due by ``now_ns`` in arrival order. Used by the demo
     when it cannot inject delay on a real link. Items due at the same instant keep push order. FIFO
     models (the default) release no item before the one pushed ahead of it, with the same correlated
-    jitter as the simulator (:class:`SmoothJitter`); ``iid``/``exp`` models draw independently."""
+    jitter as the simulator (:class:`SmoothJitter`); ``iid``/``exp`` models draw independently.
+
+    Parameters
+    ----------
+    spec : ChannelSpec
+        Delay and loss.
+    seed : int
+        Random seed.
+    start_ns : int
+        Time zero of the delay model (ns, the caller's monotonic clock): "steps" and "trace" count from it.
+    """
 
     def __init__(self, spec: ChannelSpec, seed: int = 0, start_ns: int = 0):
         self._rng = np.random.default_rng([seed & 0xFFFFFFFF, 7, spec.delay.stable_id()])
@@ -391,6 +609,15 @@ class DelayLine:
         return self._bad
 
     def push(self, item, now_ns: int) -> None:
+        """Send an item into the channel: it is dropped (counted in ``dropped``) or queued for its delay.
+
+        Parameters
+        ----------
+        item : object
+            What to deliver (the daemons: a datagram).
+        now_ns : int
+            Send time (ns, the caller's monotonic clock).
+        """
         d = self._delay((now_ns - self._start) * 1e-9)
         if self._lost():
             self.dropped += 1
@@ -403,6 +630,18 @@ class DelayLine:
         self._n += 1
 
     def pop(self, now_ns: int) -> list:
+        """The items due by a time, in arrival order.
+
+        Parameters
+        ----------
+        now_ns : int
+            Current time (ns, the caller's monotonic clock).
+
+        Returns
+        -------
+        list
+            The items whose delay has passed (removed from the channel).
+        """
         out = []
         while self._heap and self._heap[0][0] <= now_ns:
             out.append(heapq.heappop(self._heap)[2])

@@ -27,13 +27,33 @@ import numpy as np
 def balance_step(wave_hat, int_received, int_used, sigma, dt, *, restoring: bool = True):
     """One tick of eq. (5) at a receiver.
 
-    ``wave_hat``: held (newest received) wave value; ``int_received``: the sender's running integral
-    carried by that packet; ``int_used``: integral of the used wave up to the previous tick.
-    Delta compares the sender's integral with what has been used *including* this tick's raw sample,
-    so a constant, lossless delay gives Delta == 0 exactly.
+    Delta compares the sender's integral with what has been used *including* this tick's raw sample, so a
+    constant, lossless delay gives Delta == 0 exactly.
 
-    Returns ``(wave_used, int_used_new, delta)``. ``restoring=False`` applies the sign as printed in
-    the paper (kept only to demonstrate that it diverges).
+    Parameters
+    ----------
+    wave_hat : float or ndarray
+        Held (newest received) wave value (sqrt(W)).
+    int_received : float or ndarray
+        The sender's running integral carried by that packet (sqrt(W) s).
+    int_used : float or ndarray
+        Integral of the used wave up to the previous tick (sqrt(W) s).
+    sigma : float or ndarray
+        Energy-balance gain (1/s).
+    dt : float
+        Tick period (s).
+    restoring : bool
+        The restoring sign ``u + sigma*Delta`` (default); False applies the sign as printed in the paper
+        (kept only to demonstrate that it diverges).
+
+    Returns
+    -------
+    wave_used : float or ndarray
+        The wave to apply (sqrt(W)).
+    int_used_new : float or ndarray
+        The used integral including this tick (sqrt(W) s).
+    delta : float or ndarray
+        Delta of eq. (5) (sqrt(W) s).
     """
     delta = int_received - (int_used + wave_hat * dt)
     gain = sigma if restoring else -sigma
@@ -44,9 +64,23 @@ def balance_step(wave_hat, int_received, int_used, sigma, dt, *, restoring: bool
 def reconstruct(pending_int, pending_energy, dt, eps, alpha=1.0):
     """Eq. (4) with a noise margin: passive wave output that works off a pending integral.
 
-    ``pending_int`` = transmitted integral not yet output (sqrt(W)*s), ``pending_energy`` =
-    transmitted energy (integral of wave^2) not yet spent (J). Returns the wave value for this tick.
-    ``alpha`` (<= 1) scales the output as in the paper; ``eps`` is the noise margin on ``|E_p|``.
+    Parameters
+    ----------
+    pending_int : float or ndarray
+        Transmitted integral not yet output (sqrt(W) s).
+    pending_energy : float or ndarray
+        Transmitted energy (integral of wave^2) not yet spent (J).
+    dt : float
+        Tick period (s).
+    eps : float
+        Noise margin on ``|pending_int|`` (sqrt(W) s): below it the output is zero.
+    alpha : float
+        Output scale (<= 1), as in the paper.
+
+    Returns
+    -------
+    float or ndarray
+        The wave value for this tick (sqrt(W)).
     """
     e = np.asarray(pending_int, dtype=float)
     u_budget = np.maximum(np.asarray(pending_energy, dtype=float), 0.0)
@@ -60,8 +94,28 @@ def reconstruct(pending_int, pending_energy, dt, eps, alpha=1.0):
 def reconstruct_step(int_received, energy_received, int_used, energy_used, dt, eps):
     """One tick of the eq. (4) receiver: work off the pending integral within the pending energy.
 
-    Returns ``(wave_used, int_used_new, energy_used_new, delta)`` with delta the pending integral left
-    after this tick (the eq. (5) Delta of this mode)."""
+    Parameters
+    ----------
+    int_received : float or ndarray
+        The sender's running integral in the held packet (sqrt(W) s).
+    energy_received : float or ndarray
+        The sender's running energy, integral of wave^2 (J).
+    int_used, energy_used : float or ndarray
+        What this receiver has output so far (sqrt(W) s, J).
+    dt : float
+        Tick period (s).
+    eps : float
+        Noise margin of :func:`reconstruct` (sqrt(W) s).
+
+    Returns
+    -------
+    wave_used : float or ndarray
+        The wave to apply (sqrt(W)).
+    int_used_new, energy_used_new : float or ndarray
+        The accounts including this tick (sqrt(W) s, J).
+    delta : float or ndarray
+        The pending integral left after this tick, the eq. (5) Delta of this mode (sqrt(W) s).
+    """
     used = reconstruct(int_received - int_used, energy_received - energy_used, dt, eps)
     delta = int_received - int_used - used * dt
     return used, int_used + used * dt, energy_used + used * used * dt, delta

@@ -37,7 +37,19 @@ import numpy as np
 
 @dataclass(frozen=True)
 class StabilityBounds:
-    """Thresholds of the verdict (see module docstring). energy in J, forces in N."""
+    """Thresholds of the divergence test (see module docstring).
+
+    Parameters
+    ----------
+    energy_abs : float
+        Absolute energy allowance (J).
+    energy_rel : float
+        Energy allowance as a fraction of the energy throughput.
+    force_factor : float
+        A force beyond this many times the largest operator force counts as divergence.
+    force_abs : float
+        Plus this much (N).
+    """
 
     energy_abs: float = 1e-3
     energy_rel: float = 0.10
@@ -45,12 +57,40 @@ class StabilityBounds:
     force_abs: float = 1.0
 
     def force_limit(self, f_h_max):
+        """The force beyond which a run has diverged.
+
+        Parameters
+        ----------
+        f_h_max : float or ndarray
+            The largest operator force of the run (N).
+
+        Returns
+        -------
+        float or ndarray
+            ``force_factor * |f_h_max| + force_abs`` (N).
+        """
         return self.force_factor * np.abs(f_h_max) + self.force_abs
 
 
 @dataclass(frozen=True)
 class VerdictRule:
-    """Passivity verdict (module docstring). window_s and settle_s in s, power_w in W."""
+    """Passivity verdict (module docstring).
+
+    Parameters
+    ----------
+    window_s : float
+        Window of the reported worst-window power (s).
+    power_w : float
+        Sustained active power allowed after the settling time (W).
+    settle_s : float
+        Impact transient left out of the verdict (s).
+    fluct_j : float
+        Fluctuation allowance of the balance (J).
+    wander_k : float
+        Multiple of the balance's own wander about its trend that is allowed.
+    min_rtts : float
+        Round trips the evaluated part must span, else the run is inconclusive.
+    """
 
     window_s: float = 1.0
     power_w: float = 5e-3
@@ -64,9 +104,25 @@ COST_KEYS = ("pos_rms", "F_rms", "xdot_rms")
 
 
 def normalised_cost(m: dict, ref: dict, keys=COST_KEYS) -> np.ndarray:
-    """The experiment's and the table's objective (v1): the equal-weight mean of ``pos_rms``,
-    ``F_rms`` and ``xdot_rms``, each divided by the reference's (plain wave variables on the same
-    trace and task), so the reference scores 1. Arrays broadcast (configurations x ...)."""
+    """The experiment's and the table's objective (v1): the equal-weight mean of ``pos_rms``, ``F_rms`` and
+    ``xdot_rms``, each divided by the reference's (plain wave variables on the same trace and task), so the
+    reference scores 1.
+
+    Parameters
+    ----------
+    m : dict
+        The metrics of the runs scored: key -> float or ndarray (m, N, m/s); arrays broadcast
+        (configurations x ...).
+    ref : dict
+        The reference's metrics, the same keys (a zero is guarded, not divided by).
+    keys : tuple of str
+        The metrics averaged (default :data:`COST_KEYS`).
+
+    Returns
+    -------
+    ndarray
+        The cost (dimensionless; 1 = the reference).
+    """
     parts = []
     for k in keys:
         r = np.maximum(np.asarray(ref[k], float), 1e-12)

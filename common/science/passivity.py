@@ -29,11 +29,29 @@ SLACK_J = 1e-9
 
 
 def passivity_step(wave_used, energy_rx, energy_used, dt, pc=False):
-    """One receive tick. ``wave_used``: the wave about to be applied (after eq. 5); ``energy_rx``: the
-    sender's running wave energy carried by the held packet (J); ``energy_used``: this receiver's
-    running energy up to the previous tick (J); ``pc``: clip to stay passive.
+    """One receive tick of the observer, and of the controller where ``pc``.
 
-    Returns ``(wave_out, energy_used_new, balance)`` with ``balance = energy_rx - energy_used_new`` (J).
+    Parameters
+    ----------
+    wave_used : float or ndarray
+        The wave about to be applied, after eq. (5) (sqrt(W)).
+    energy_rx : float or ndarray
+        The sender's running wave energy carried by the held packet (J).
+    energy_used : float or ndarray
+        This receiver's running energy up to the previous tick (J).
+    dt : float
+        Tick period (s).
+    pc : bool or ndarray of bool
+        Clip the wave so this direction stays passive (per element for a batch).
+
+    Returns
+    -------
+    wave_out : float or ndarray
+        The wave applied (sqrt(W)).
+    energy_used_new : float or ndarray
+        The running energy used including this tick (J).
+    balance : float or ndarray
+        ``energy_rx - energy_used_new`` (J); negative: the channel generated energy.
     """
     want = energy_used + 0.5 * wave_used * wave_used * dt
     if pc is not False and np.any(pc):  # the scalar live loop with pc off skips the numpy call
@@ -49,13 +67,25 @@ def passivity_step(wave_used, energy_rx, energy_used, dt, pc=False):
 
 
 class GenerationGuard:
-    """The observer's running deficit for one direction: ``update(balance)`` -> generated energy so far
-    (J), the largest excursion of W below zero."""
+    """The observer's running deficit for one direction: ``update(balance)`` -> generated energy so far (J),
+    the largest excursion of W below zero."""
 
     def __init__(self) -> None:
         self.generated = 0.0
 
     def update(self, balance: float) -> float:
+        """Take this tick's balance.
+
+        Parameters
+        ----------
+        balance : float
+            The observer's balance W (J).
+
+        Returns
+        -------
+        float
+            The energy generated so far, ``max(0, -min W)`` (J).
+        """
         if -balance > self.generated:
             self.generated = -balance
         return self.generated

@@ -35,6 +35,23 @@ class OperatorProfile:
     master towards an intended position: ``points`` = ((t_s, x_m), ...) joined by minimum-jerk moves
     (a reaching hand's profile). ``F_h = kh (r - x) + bh (r' - xdot)``: a sluggish channel (large b)
     costs the operator force instead of hiding it, which a force source would not show.
+
+    Parameters
+    ----------
+    kind : str
+        "step", "ramp", "sine", "script" or "track".
+    amplitude : float
+        Force of step, ramp and sine (N).
+    start : float
+        When step, ramp and sine begin (s).
+    period : float
+        Ramp rise time / sine period (s).
+    points : tuple of (float, float)
+        "script": (t, F_h) pairs (s, N); "track": (t, intended position) pairs (s, m).
+    kh : float
+        "track": the hand's stiffness (N/m).
+    bh : float
+        "track": the hand's damping (N s/m).
     """
 
     kind: str = "step"
@@ -65,9 +82,23 @@ class OperatorProfile:
         return (np.array([p[0] for p in self.points], dtype=float), np.array([p[1] for p in self.points], dtype=float))
 
     def reference(self, t):
-        """"track": the intended position r(t) (m) and velocity r'(t) (m/s), minimum-jerk between points.
+        """"track": the intended position and velocity, minimum-jerk between points.
+
         A float ``t`` (the live loop, once a tick) takes a scalar path of the same formula (equal to 1e-16,
-        3 us instead of 50 us of numpy calls)."""
+        3 us instead of 50 us of numpy calls).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time(s) since the operator started (s).
+
+        Returns
+        -------
+        r : float or ndarray
+            Intended position (m).
+        rd : float or ndarray
+            Intended velocity (m/s).
+        """
         if isinstance(t, float):
             return self._reference_scalar(t)
         t = np.asarray(t, dtype=float)
@@ -103,8 +134,19 @@ class OperatorProfile:
         return [float(p[0]) for p in self.points], [float(p[1]) for p in self.points]
 
     def force(self, t):
-        """F_h at time(s) ``t`` (s); for "track" the hand's force with the master at rest at 0 (use
-        :func:`hand_force` with the master's state)."""
+        """The operator force; for "track" the hand's force with the master at rest at 0 (use :func:`hand_force`
+        with the master's state).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time(s) since the operator started (s).
+
+        Returns
+        -------
+        float or ndarray
+            F_h (N).
+        """
         if self.kind == "track":
             r, rd = self.reference(t)
             return self.kh * r + self.bh * rd
@@ -124,7 +166,22 @@ class OperatorProfile:
 
 
 def hand_force(r, rd, x, xdot, kh, bh):
-    """The "track" operator's force on the master (N): ``kh (r - x) + bh (r' - xdot)``."""
+    """The "track" operator's force on the master: ``kh (r - x) + bh (r' - xdot)``.
+
+    Parameters
+    ----------
+    r, rd : float or ndarray
+        Intended position (m) and velocity (m/s) (:meth:`OperatorProfile.reference`).
+    x, xdot : float or ndarray
+        Master position (m) and velocity (m/s).
+    kh, bh : float
+        The hand's stiffness (N/m) and damping (N s/m).
+
+    Returns
+    -------
+    float or ndarray
+        F_h (N).
+    """
     return kh * (r - x) + bh * (rd - xdot)
 
 
@@ -132,9 +189,22 @@ def hand_force(r, rd, x, xdot, kh, bh):
 class PlantParams:
     """Master and slave dynamics.
 
-    m_master (kg), b_master (N s/m) and k_master (N/m): master mass and its optional local PD to the
-    origin; m_slave (kg), b_slave (N s/m): slave mass and viscous friction; kp (N/m), kd (N s/m): slave
-    PD gains tracking the wave-commanded position/velocity.
+    Parameters
+    ----------
+    m_master : float
+        Master mass (kg).
+    b_master : float
+        Master local damping to the origin (N s/m).
+    k_master : float
+        Master local stiffness to the origin (N/m).
+    m_slave : float
+        Slave mass (kg).
+    b_slave : float
+        Slave viscous friction (N s/m).
+    kp : float
+        Slave PD stiffness tracking the wave-commanded position (N/m).
+    kd : float
+        Slave PD damping tracking the wave-commanded velocity (N s/m).
     """
 
     m_master: float = 1.0
@@ -157,10 +227,17 @@ class PlantParams:
 
 @dataclass(frozen=True)
 class Wall:
-    """Environment: a spring-damper wall at ``position`` (m) touched for x > position.
-
-    ``stiffness`` (N/m) 0 means free space; ``damping`` (N s/m) acts only in contact and the wall
+    """Environment: a spring-damper wall touched for x > position. Damping acts only in contact and the wall
     only pushes (no sticking).
+
+    Parameters
+    ----------
+    stiffness : float
+        K_e (N/m); 0 means free space.
+    damping : float
+        Contact damping (N s/m).
+    position : float
+        Where the wall is (m).
     """
 
     stiffness: float = 500.0
@@ -173,7 +250,22 @@ class Wall:
 
 
 def wall_force(x, xdot, wall: Wall | None = None, *, stiffness=None, damping=None, position=None):
-    """Force the environment exerts back on the slave (N, positive opposes +x)."""
+    """Force the environment exerts back on the slave (positive opposes +x).
+
+    Parameters
+    ----------
+    x, xdot : float or ndarray
+        Slave position (m) and velocity (m/s).
+    wall : Wall, optional
+        The environment; the keyword arguments override its fields (the batch passes arrays).
+    stiffness, damping, position : float or ndarray, optional
+        N/m, N s/m, m.
+
+    Returns
+    -------
+    float or ndarray
+        F_env (N), 0 out of contact.
+    """
     k = wall.stiffness if stiffness is None else stiffness
     c = wall.damping if damping is None else damping
     p = wall.position if position is None else position
@@ -182,7 +274,23 @@ def wall_force(x, xdot, wall: Wall | None = None, *, stiffness=None, damping=Non
 
 
 class MasterCoeffs(NamedTuple):
-    """Per-configuration constants of :func:`master_step`, computed once (not on the 1 kHz path)."""
+    """Per-configuration constants of :func:`master_step`, computed once (not on the 1 kHz path).
+
+    Attributes
+    ----------
+    s : float or ndarray
+        ``sqrt(2b)`` (sqrt(N s/m)).
+    b : float or ndarray
+        Wave impedance (N s/m).
+    h : float or ndarray
+        ``dt/m`` (s/kg).
+    g : float or ndarray
+        ``1/(1 + dt*(b + c)/m)``: the implicit damping.
+    k : float or ndarray
+        Local stiffness (N/m).
+    dt : float
+        Tick period (s).
+    """
 
     s: np.ndarray | float  # sqrt(2b)
     b: np.ndarray | float
@@ -193,6 +301,23 @@ class MasterCoeffs(NamedTuple):
 
     @classmethod
     def make(cls, b, dt, m, c=0.0, k=0.0) -> MasterCoeffs:
+        """The coefficients of a master.
+
+        Parameters
+        ----------
+        b : float or ndarray
+            Wave impedance (N s/m).
+        dt : float
+            Tick period (s).
+        m : float or ndarray
+            Master mass (kg).
+        c, k : float or ndarray
+            Local damping (N s/m) and stiffness (N/m).
+
+        Returns
+        -------
+        MasterCoeffs
+        """
         b = np.asarray(b, float)
         return cls(np.sqrt(2.0 * b), b, dt / np.asarray(m, float), 1.0 / (1.0 + dt * (b + c) / m),
                    np.asarray(k, float), dt)
@@ -202,8 +327,27 @@ def master_step(x, xdot, F_h, v_m, mc: MasterCoeffs):
     """Advance the master one tick and evaluate its wave port (eq. 1, common.science.wave.master_transform).
 
     ``M xddot = F_h - F_m - c*xdot - k*x`` with ``F_m = b*xdot - sqrt(2b)*v_m`` taken implicitly in
-    xdot. Returns ``(x_new, xdot_new, F_m, u_m)``: the force reflected to the operator and the wave to
-    send, both consistent with ``xdot_new`` so ``F_m*xdot_new == (u_m^2 - v_m^2)/2``.
+    xdot, so ``F_m*xdot_new == (u_m^2 - v_m^2)/2``.
+
+    Parameters
+    ----------
+    x, xdot : float or ndarray
+        Master position (m) and velocity (m/s).
+    F_h : float or ndarray
+        Operator force (N).
+    v_m : float or ndarray
+        Wave used from the slave this tick (sqrt(W)).
+    mc : MasterCoeffs
+        The master's constants.
+
+    Returns
+    -------
+    x_new, xdot_new : float or ndarray
+        Position (m) and velocity (m/s) after the tick.
+    F_m : float or ndarray
+        Force reflected to the operator (N).
+    u_m : float or ndarray
+        Wave to send (sqrt(W)).
     """
     sv = mc.s * v_m
     xdot_new = (xdot + mc.h * (F_h + sv - mc.k * x)) * mc.g
@@ -212,7 +356,29 @@ def master_step(x, xdot, F_h, v_m, mc: MasterCoeffs):
 
 
 class SlaveCoeffs(NamedTuple):
-    """Per-configuration constants of :func:`slave_port` / :func:`slave_step`."""
+    """Per-configuration constants of :func:`slave_port` / :func:`slave_step`.
+
+    Attributes
+    ----------
+    ku : float or ndarray
+        ``kd*sqrt(2b)/b / (1 + kd/b)`` (N/sqrt(W)).
+    kv : float or ndarray
+        ``kd / (1 + kd/b)`` (N s/m).
+    kx : float or ndarray
+        ``kp / (1 + kd/b)`` (N/m).
+    s_b : float or ndarray
+        ``sqrt(2b)/b``.
+    inv_b : float or ndarray
+        ``1/b`` (m/(N s)).
+    two_s : float or ndarray
+        ``2/sqrt(2b) = sqrt(2/b)``.
+    h : float or ndarray
+        ``dt/m_s`` (s/kg).
+    c : float or ndarray
+        Viscous friction (N s/m).
+    dt : float
+        Tick period (s).
+    """
 
     ku: np.ndarray | float  # kd*sqrt(2b)/b / (1 + kd/b)
     kv: np.ndarray | float  # kd / (1 + kd/b)
@@ -226,6 +392,25 @@ class SlaveCoeffs(NamedTuple):
 
     @classmethod
     def make(cls, b, dt, m, kp, kd, c=0.0) -> SlaveCoeffs:
+        """The coefficients of a slave.
+
+        Parameters
+        ----------
+        b : float or ndarray
+            Wave impedance (N s/m).
+        dt : float
+            Tick period (s).
+        m : float or ndarray
+            Slave mass (kg).
+        kp, kd : float or ndarray
+            PD gains (N/m, N s/m).
+        c : float or ndarray
+            Viscous friction (N s/m).
+
+        Returns
+        -------
+        SlaveCoeffs
+        """
         b = np.asarray(b, float)
         s = np.sqrt(2.0 * b)
         den = 1.0 + np.asarray(kd, float) / b
@@ -237,7 +422,25 @@ def slave_port(u_s, x_sd, x_s, xdot_s, sc: SlaveCoeffs):
     """Slave wave port closed by its PD controller: solves F_s = kp*(x_sd - x_s) + kd*(xdot_sd - xdot_s)
     together with xdot_sd = (sqrt(2b) u_s - F_s)/b (eq. 1, common.science.wave.slave_transform).
 
-    Returns ``(F_s, xdot_sd, v_s)``: PD force on the slave, commanded velocity and the returned wave.
+    Parameters
+    ----------
+    u_s : float or ndarray
+        Wave used from the master this tick (sqrt(W)).
+    x_sd : float or ndarray
+        Commanded position (m).
+    x_s, xdot_s : float or ndarray
+        Slave position (m) and velocity (m/s).
+    sc : SlaveCoeffs
+        The slave's constants.
+
+    Returns
+    -------
+    F_s : float or ndarray
+        PD force on the slave (N).
+    xdot_sd : float or ndarray
+        Commanded velocity (m/s).
+    v_s : float or ndarray
+        Wave returned to the master (sqrt(W)).
     """
     F_s = sc.ku * u_s - sc.kv * xdot_s + sc.kx * (x_sd - x_s)
     xdot_sd, v_s = slave_port_waves(u_s, F_s, sc.s_b, sc.inv_b, sc.two_s)
@@ -245,8 +448,28 @@ def slave_port(u_s, x_sd, x_s, xdot_s, sc: SlaveCoeffs):
 
 
 def slave_step(x_s, xdot_s, x_sd, F_s, xdot_sd, F_env, sc: SlaveCoeffs):
-    """Integrate the slave mass under its PD force and the environment force, and the commanded
-    position. Returns ``(x_s_new, xdot_s_new, x_sd_new)``."""
+    """Integrate the slave mass under its PD force and the environment force, and the commanded position.
+
+    Parameters
+    ----------
+    x_s, xdot_s : float or ndarray
+        Slave position (m) and velocity (m/s).
+    x_sd : float or ndarray
+        Commanded position (m).
+    F_s : float or ndarray
+        PD force (N), from :func:`slave_port`.
+    xdot_sd : float or ndarray
+        Commanded velocity (m/s), from :func:`slave_port`.
+    F_env : float or ndarray
+        Environment force (N), from :func:`wall_force`.
+    sc : SlaveCoeffs
+        The slave's constants.
+
+    Returns
+    -------
+    x_s_new, xdot_s_new, x_sd_new : float or ndarray
+        m, m/s, m.
+    """
     xdot_new = xdot_s + sc.h * (F_s - F_env - sc.c * xdot_s)
     return x_s + sc.dt * xdot_new, xdot_new, x_sd + sc.dt * xdot_sd
 

@@ -28,7 +28,37 @@ from common.science.passivity import passivity_step
 
 @dataclass
 class RxSample:
-    """What the port uses this tick."""
+    """What the port uses this tick.
+
+    Attributes
+    ----------
+    wave_hat : float
+        The held (raw) wave (sqrt(W)).
+    wave_used : float
+        After eq. (5) and the passivity controller, or 0 in the safe state (sqrt(W)).
+    int_rx : float
+        The integral carried by the held packet (sqrt(W) s).
+    int_used : float
+        The integral of what was used (sqrt(W) s).
+    delta : float
+        Delta of eq. (5) (sqrt(W) s).
+    seq : int
+        Sequence number of the held packet (-1: none yet).
+    send_ns : int
+        Its send stamp (ns, the peer's clock).
+    safe : bool
+        The watchdog's safe state.
+    event : str or None
+        This tick's transition, "safe" or "resume".
+    b : float
+        Wave impedance the held packet was encoded with (N s/m).
+    balance : float
+        Passivity observer of this direction: energy received - used (J).
+    age_ns : int
+        Age of the held packet at this tick beyond the path delay (ns; -1: none held).
+    stall : bool
+        This tick follows a gap in our own ticks longer than the timeout.
+    """
 
     wave_hat: float  # held (raw) wave
     wave_used: float  # after eq. (5), or 0 in the safe state
@@ -80,9 +110,29 @@ def receive_step(wave, integral, used, energy_in, energy_used, sigma, dt, pc=Fal
 
 
 def apply_passivity(wave, used, energy_in, energy_used, dt, pc=False):
-    """The passivity observer on the wave about to be applied, and the controller where ``pc`` (bool or
-    mask): the wave is clipped and the used-integral account ``used`` follows what was really applied.
-    Returns ``(wave_applied, used, energy_used, balance)`` (sqrt(W), sqrt(W) s, J, J)."""
+    """The passivity observer on the wave about to be applied, and the controller where ``pc``: the wave is
+    clipped and the used-integral account follows what was really applied.
+
+    Parameters
+    ----------
+    wave : float or ndarray
+        The wave about to be applied, after eq. (5) (sqrt(W)).
+    used : float or ndarray
+        The used integral including this tick's wave (sqrt(W) s).
+    energy_in : float or ndarray
+        The sender's running wave energy in the held packet (J).
+    energy_used : float or ndarray
+        The energy used up to the previous tick (J).
+    dt : float
+        Tick period (s).
+    pc : bool or ndarray of bool
+        Passivity controller on/off.
+
+    Returns
+    -------
+    tuple
+        ``(wave_applied, used, energy_used, balance)`` (sqrt(W), sqrt(W) s, J, J).
+    """
     if pc is False:
         out, energy_used, balance = passivity_step(wave, energy_in, energy_used, dt)
         return out, used, energy_used, balance
@@ -127,8 +177,19 @@ class WaveReceiver:
         self.stalls = 0
 
     def check_stall(self, now_ns: int) -> bool:
-        """True if our own previous tick is more than the timeout ago (a stall of this process or host);
-        the first call after the gap records it (``stall_ns``, ``stall_gap_ns``, ``stalls``)."""
+        """Whether our own previous tick is more than the timeout ago (a stall of this process or host). The
+        first call after the gap records it (``stall_ns``, ``stall_gap_ns``, ``stalls``).
+
+        Parameters
+        ----------
+        now_ns : int
+            This tick's time (ns, our monotonic clock).
+
+        Returns
+        -------
+        bool
+            True after such a gap.
+        """
         last = self.last_step_ns
         if last is None or now_ns - last <= self.timeout_ns:
             return False

@@ -42,18 +42,47 @@ from common.science.receiver import apply_passivity, receive_step
 class Scenario:
     """One teleoperation run.
 
-    b: wave impedance (N s/m). sigma: energy-balance feedback gain of eq. (5) (1/s), applied to u at
-    the slave and, when ``sigma_master``, to v at the master. m2s/s2m: channel per direction (s2m
-    defaults to the m2s spec, with its own random stream). reconstruction: "hold" (newest packet held,
-    plus eq. 5) or "integral" (eq. 4 passive reconstruction from the transmitted integral and energy,
-    noise margin ``eps``). duration/dt in s. seed: channel randomness. pc: the passivity controller
-    (common.science.passivity) clips each port's used wave so neither direction generates energy.
+    The gain schedule ``gains`` is applied by the master; the packet carries the master's b and sigma,
+    and the slave decodes with the b and sigma of the packet it holds -- as the daemons do. It is
+    computed before the run from delay measurements only (master.experiment via master.policy), never
+    from the loop state, so it can be applied to a whole batch.
 
-    gains: the gain schedule ((t_s, b, sigma), ...) with increasing t_s, step-hold (``b``/``sigma``
-    before the first step). The master applies it; the packet carries the master's b and sigma, and
-    the slave decodes with the b and sigma of the packet it holds -- as the daemons do. It is computed
-    before the run from delay measurements only (master.experiment via master.policy), never from
-    the loop state, so it can be applied to a whole batch.
+    Parameters
+    ----------
+    b : float
+        Wave impedance (N s/m).
+    sigma : float
+        Energy-balance feedback gain of eq. (5) (1/s), applied to u at the slave and, when
+        ``sigma_master``, to v at the master.
+    sigma_master : bool
+        Apply eq. (5) at the master too.
+    operator : OperatorProfile
+        The simulated operator.
+    plant : PlantParams
+        Master and slave dynamics.
+    wall : Wall
+        The slave's environment.
+    m2s : ChannelSpec
+        Channel master -> slave.
+    s2m : ChannelSpec or None
+        Channel slave -> master (None: the m2s spec, with its own random stream).
+    duration : float
+        Simulated time (s).
+    dt : float
+        Tick period (s).
+    seed : int
+        Channel randomness.
+    reconstruction : str
+        "hold" (newest packet held, plus eq. 5) or "integral" (eq. 4 passive reconstruction from the
+        transmitted integral and energy, noise margin ``eps``).
+    eps : float
+        Noise margin of eq. (4) (sqrt(W) s).
+    gains : tuple of (float, float, float)
+        The gain schedule ((t, b, sigma), ...) (s, N s/m, 1/s), t strictly increasing, step-hold
+        (``b``/``sigma`` before the first step).
+    pc : bool
+        The passivity controller (common.science.passivity) clips each port's used wave so neither
+        direction generates energy.
     """
 
     b: float = 10.0
@@ -94,7 +123,20 @@ class Scenario:
                 raise ValueError("gains: times must be strictly increasing")
 
     def gains_at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(b, sigma) in force at times ``t`` (s): the schedule's step-hold, (``b``, ``sigma``) before it."""
+        """The gains in force: the schedule's step-hold, (``b``, ``sigma``) before it.
+
+        Parameters
+        ----------
+        t : array_like
+            Times (s).
+
+        Returns
+        -------
+        b : ndarray
+            Wave impedance (N s/m).
+        sigma : ndarray
+            Energy-balance gain (1/s).
+        """
         t = np.asarray(t, dtype=float)
         if not self.gains:
             return np.full(t.shape, self.b), np.full(t.shape, self.sigma)
@@ -114,12 +156,55 @@ class Scenario:
         return self.m2s if self.s2m is None else self.s2m
 
     def with_(self, **kw) -> Scenario:
+        """A copy with some fields replaced.
+
+        Parameters
+        ----------
+        **kw
+            Fields and their new values.
+
+        Returns
+        -------
+        Scenario
+        """
         return replace(self, **kw)
 
 
 @dataclass
 class RunResult:
-    """Metrics of one configuration (see common.science.metrics for definitions)."""
+    """Metrics of one configuration (see common.science.metrics for definitions).
+
+    Attributes
+    ----------
+    F_err, xdot_err : float
+        Eqs. (6)-(7): the largest causally aligned force (N) and velocity (m/s) mismatch.
+    F_rms, xdot_rms : float
+        The RMS of the same differences (N, m/s).
+    pos_rms : float
+        RMS position tracking error with the same alignment (m).
+    drift : float
+        ``|x_s - x_m|`` at the end of the run (m).
+    x_m_final, x_s_final : float
+        Final positions (m).
+    F_m_final, F_s_final : float
+        Final forces (N).
+    energy_min : float
+        The lowest energy stored in the channel (J).
+    energy_through : float
+        Energy that went through the channel (J).
+    generated_u, generated_v : float
+        Energy the channel generated in each direction, the observers' deficit (J).
+    gen_power_max, gen_power_mean : float
+        Worst-window and mean active power of the channel after settling (W).
+    conclusive : float
+        1.0 when the evaluated part spans enough round trips for a verdict, else 0.0.
+    delta_u_final, delta_v_final : float
+        Delta of eq. (5) at the end, each direction (sqrt(W) s).
+    stable : bool
+        The verdict.
+    verdict : str
+        Why: stable, unstable (and how) or inconclusive.
+    """
 
     F_err: float
     xdot_err: float
@@ -148,12 +233,33 @@ class RunResult:
         return self.generated_u + self.generated_v
 
     def as_dict(self) -> dict:
+        """The metrics as plain Python values (numpy floats converted), for JSON.
+
+        Returns
+        -------
+        dict
+        """
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
 
 
 @dataclass
 class BatchResult:
-    """Per-configuration metric arrays (C,) and, if recorded, time series (N, C)."""
+    """Per-configuration metric arrays (C,) and, if recorded, time series (N, C).
+
+    Attributes
+    ----------
+    metrics : dict of str to ndarray
+        :class:`RunResult`'s metrics, one array of length C each.
+    stable : ndarray of bool
+        The verdict per configuration.
+    verdict : list of str
+        Why, per configuration.
+    t : ndarray
+        Tick times (s).
+    series : dict of str to ndarray or None
+        With ``record``: forces (N), velocities (m/s), positions (m), waves (sqrt(W)), Delta (sqrt(W) s),
+        channel energy and balances (J), sigma (1/s), b (N s/m) and held-packet ages (s), shape (N, C).
+    """
 
     metrics: dict[str, np.ndarray]
     stable: np.ndarray
@@ -162,6 +268,17 @@ class BatchResult:
     series: dict[str, np.ndarray] | None = None
 
     def run(self, i: int) -> RunResult:
+        """One configuration's result.
+
+        Parameters
+        ----------
+        i : int
+            Its index in the batch.
+
+        Returns
+        -------
+        RunResult
+        """
         m = {k: float(v[i]) for k, v in self.metrics.items()}
         return RunResult(**m, stable=bool(self.stable[i]), verdict=self.verdict[i])
 
@@ -173,14 +290,56 @@ _SERIES = ("F_h", "F_m", "F_s", "F_env", "xdot_m", "xdot_s", "x_m", "x_s", "u_m"
 
 def simulate(sc: Scenario, record: bool = True, bounds: StabilityBounds | None = None,
              rule: VerdictRule | None = None) -> tuple[RunResult, BatchResult]:
-    """Run one scenario; returns its metrics and the (recorded) batch of one."""
+    """Run one scenario.
+
+    Parameters
+    ----------
+    sc : Scenario
+        The run.
+    record : bool
+        Keep the time series (``BatchResult.series``).
+    bounds : StabilityBounds, optional
+        Divergence thresholds (default ``StabilityBounds()``).
+    rule : VerdictRule, optional
+        Verdict thresholds (default ``VerdictRule()``).
+
+    Returns
+    -------
+    result : RunResult
+        Its metrics and verdict.
+    batch : BatchResult
+        The batch of one (with the series when recorded).
+    """
     res = simulate_batch([sc], record=record, bounds=bounds, rule=rule)
     return res.run(0), res
 
 
 def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: StabilityBounds | None = None,
                    progress=None, rule: VerdictRule | None = None) -> BatchResult:
-    """Advance all scenarios together. They must share ``dt`` and ``duration``."""
+    """Advance all scenarios together in one vectorised time loop.
+
+    Parameters
+    ----------
+    scs : sequence of Scenario
+        The configurations; they must share ``dt``, ``duration`` and the reconstruction mode.
+    record : bool
+        Keep the time series.
+    bounds : StabilityBounds, optional
+        Divergence thresholds.
+    progress : callable, optional
+        Called with the number of configuration-steps done since the previous call.
+    rule : VerdictRule, optional
+        Verdict thresholds.
+
+    Returns
+    -------
+    BatchResult
+
+    Raises
+    ------
+    ValueError
+        No scenarios, or scenarios that do not share dt, duration and reconstruction.
+    """
     if not scs:
         raise ValueError("no scenarios")
     dt, n = scs[0].dt, scs[0].steps
@@ -472,8 +631,27 @@ def simulate_batch(scs: Sequence[Scenario], record: bool = False, bounds: Stabil
 
 
 def realise_delays(spec: ChannelSpec, n: int, dt: float, seed: int, direction: int) -> np.ndarray:
-    """Age (s) of the packet held at each receive tick (NaN before the first): the delay T(t) the
-    receiver actually experiences, as plotted and as used by eqs. (6)-(7)."""
+    """Age of the packet held at each receive tick: the delay T(t) the receiver actually experiences, as
+    plotted and as used by eqs. (6)-(7).
+
+    Parameters
+    ----------
+    spec : ChannelSpec
+        The direction's channel.
+    n : int
+        Number of ticks.
+    dt : float
+        Tick period (s).
+    seed : int
+        Channel seed.
+    direction : int
+        0 master -> slave, 1 slave -> master.
+
+    Returns
+    -------
+    ndarray
+        Age (s; NaN before the first packet).
+    """
     held = realise(spec, n, dt, seed, direction).astype(float)
     age = (np.arange(n) - held) * dt
     age[held < 0] = np.nan
@@ -481,7 +659,17 @@ def realise_delays(spec: ChannelSpec, n: int, dt: float, seed: int, direction: i
 
 
 def default_scenario(**kw) -> Scenario:
-    """The scenario the table and the tests default to (see README: the default physics)."""
+    """The scenario the table and the tests default to (see README: the default physics).
+
+    Parameters
+    ----------
+    **kw
+        Fields of :class:`Scenario` to set.
+
+    Returns
+    -------
+    Scenario
+    """
     return Scenario(**kw)
 
 
@@ -493,8 +681,29 @@ def _run_chunk(args) -> tuple[dict, np.ndarray, list[str]]:
 
 def simulate_many(scs: Sequence[Scenario], workers: int = 1, bounds: StabilityBounds | None = None,
                   progress=None, chunks_per_worker: int = 2, rule: VerdictRule | None = None) -> BatchResult:
-    """:func:`simulate_batch` split over ``workers`` processes (configurations are independent, so
-    the results are the same as one batch). ``progress(k)`` is called with configuration-steps done."""
+    """:func:`simulate_batch` split over processes (configurations are independent, so the results are the
+    same as one batch).
+
+    Parameters
+    ----------
+    scs : sequence of Scenario
+        The configurations.
+    workers : int
+        Processes (spawned, never forked); 1 runs in this process.
+    bounds : StabilityBounds, optional
+        Divergence thresholds.
+    progress : callable, optional
+        Called with configuration-steps done.
+    chunks_per_worker : int
+        Batches per process (smaller ones balance the load).
+    rule : VerdictRule, optional
+        Verdict thresholds.
+
+    Returns
+    -------
+    BatchResult
+        Metrics and verdicts (no series).
+    """
     scs = list(scs)
     if workers <= 1 or len(scs) < 2 * workers:
         return simulate_batch(scs, bounds=bounds, progress=progress, rule=rule)

@@ -21,6 +21,17 @@ TASK_NAMES = ("wall", "free", "cycle")
 
 @dataclass(frozen=True)
 class Task:
+    """One task of the suite: what the operator does and what the slave touches.
+
+    Parameters
+    ----------
+    name : str
+        One of :data:`TASK_NAMES`.
+    operator : OperatorProfile
+        The simulated operator.
+    wall : Wall
+        The environment.
+    """
     name: str
     operator: OperatorProfile
     wall: Wall
@@ -39,6 +50,22 @@ def _moves(levels, move_s: float = 0.8, rest_s: float = 1.6, duration: float = 1
 
 
 def task(name: str) -> Task:
+    """The task of a name (module docstring).
+
+    Parameters
+    ----------
+    name : str
+        ``wall``, ``free`` or ``cycle``.
+
+    Returns
+    -------
+    Task
+
+    Raises
+    ------
+    ValueError
+        Another name.
+    """
     if name == "wall":
         return Task("wall", OperatorProfile("step", amplitude=2.0, start=0.1), Wall())
     if name == "free":
@@ -51,6 +78,16 @@ def task(name: str) -> Task:
 
 
 def tasks(spec: str) -> list[Task]:
-    """``all`` or a comma-separated list of task names."""
+    """The tasks of a list.
+
+    Parameters
+    ----------
+    spec : str
+        ``all`` or a comma-separated list of task names.
+
+    Returns
+    -------
+    list of Task
+    """
     names = TASK_NAMES if spec == "all" else [s.strip() for s in spec.split(",") if s.strip()]
     return [task(n) for n in names]

@@ -22,46 +22,148 @@ import numpy as np
 def master_transform(xdot_m, v_m, b):
     """Master port (velocity in, force out), eq. (1) solved for F_m and u_m.
 
-    Returns ``(F_m, u_m)`` with ``F_m = b*xdot_m - sqrt(2b)*v_m`` (force reflected to the operator,
-    N) and ``u_m = sqrt(2b)*xdot_m - v_m`` (wave sent to the slave, sqrt(W)).
+    Parameters
+    ----------
+    xdot_m : float or ndarray
+        Master velocity (m/s).
+    v_m : float or ndarray
+        Wave arriving from the slave (sqrt(W)).
+    b : float or ndarray
+        Wave impedance (N s/m).
+
+    Returns
+    -------
+    F_m : float or ndarray
+        Force reflected to the operator, ``b*xdot_m - sqrt(2b)*v_m`` (N).
+    u_m : float or ndarray
+        Wave sent to the slave, ``sqrt(2b)*xdot_m - v_m`` (sqrt(W)).
     """
     return master_port(xdot_m, v_m, b, np.sqrt(2.0 * b))
 
 
 def master_port(xdot_m, v_m, b, s):
     """:func:`master_transform` with ``s = sqrt(2b)`` precomputed (the plants' coefficients carry it, so
-    the 1 kHz loop and the batch sweep take no square root per tick). Returns ``(F_m, u_m)``."""
+    the 1 kHz loop and the batch sweep take no square root per tick).
+
+    Parameters
+    ----------
+    xdot_m : float or ndarray
+        Master velocity (m/s).
+    v_m : float or ndarray
+        Wave arriving from the slave (sqrt(W)).
+    b : float or ndarray
+        Wave impedance (N s/m).
+    s : float or ndarray
+        ``sqrt(2 b)`` (sqrt(N s/m)).
+
+    Returns
+    -------
+    F_m, u_m : float or ndarray
+        Force reflected to the operator (N) and wave sent to the slave (sqrt(W)).
+    """
     return b * xdot_m - s * v_m, s * xdot_m - v_m
 
 
 def slave_transform(u_s, F_s, b):
     """Slave port (wave and force in, velocity command and wave out), eq. (1) solved for xdot and v.
 
-    Returns ``(xdot_sd, v_s)``: ``xdot_sd = (sqrt(2b)*u_s - F_s)/b`` (commanded velocity, m/s),
-    ``v_s = u_s - sqrt(2/b)*F_s`` (wave returned to the master).
+    Parameters
+    ----------
+    u_s : float or ndarray
+        Wave arriving from the master (sqrt(W)).
+    F_s : float or ndarray
+        Force the slave's controller exerts on the port (N).
+    b : float or ndarray
+        Wave impedance (N s/m).
+
+    Returns
+    -------
+    xdot_sd : float or ndarray
+        Commanded velocity, ``(sqrt(2b)*u_s - F_s)/b`` (m/s).
+    v_s : float or ndarray
+        Wave returned to the master, ``u_s - sqrt(2/b)*F_s`` (sqrt(W)).
     """
     s = np.sqrt(2.0 * b)
     return slave_port_waves(u_s, F_s, s / b, 1.0 / b, 2.0 / s)
 
 
 def slave_port_waves(u_s, F_s, s_b, inv_b, two_s):
-    """:func:`slave_transform` with ``s_b = sqrt(2b)/b``, ``inv_b = 1/b`` and ``two_s = 2/sqrt(2b)``
-    precomputed (the slave plant's coefficients). Returns ``(xdot_sd, v_s)``."""
+    """:func:`slave_transform` with its coefficients precomputed (the slave plant's coefficients carry them).
+
+    Parameters
+    ----------
+    u_s : float or ndarray
+        Wave arriving from the master (sqrt(W)).
+    F_s : float or ndarray
+        Force the slave's controller exerts on the port (N).
+    s_b : float or ndarray
+        ``sqrt(2b)/b`` (1/sqrt(N s/m)).
+    inv_b : float or ndarray
+        ``1/b`` (m/(N s)).
+    two_s : float or ndarray
+        ``2/sqrt(2b)`` (1/sqrt(N s/m)).
+
+    Returns
+    -------
+    xdot_sd, v_s : float or ndarray
+        Commanded velocity (m/s) and wave returned to the master (sqrt(W)).
+    """
     return s_b * u_s - inv_b * F_s, u_s - two_s * F_s
 
 
 def encode(xdot, F, b):
-    """Eq. (1) forward: ``(u, v)`` from velocity and force."""
+    """Eq. (1) forward: the two waves from a port's velocity and force.
+
+    Parameters
+    ----------
+    xdot : float or ndarray
+        Velocity (m/s).
+    F : float or ndarray
+        Force (N).
+    b : float or ndarray
+        Wave impedance (N s/m).
+
+    Returns
+    -------
+    u, v : float or ndarray
+        ``(b*xdot + F)/sqrt(2b)`` and ``(b*xdot - F)/sqrt(2b)`` (sqrt(W)).
+    """
     s = np.sqrt(2.0 * b)
     return (b * xdot + F) / s, (b * xdot - F) / s
 
 
 def decode(u, v, b):
-    """Eq. (1) inverted: ``(xdot, F)`` from the two waves."""
+    """Eq. (1) inverted: velocity and force from the two waves.
+
+    Parameters
+    ----------
+    u, v : float or ndarray
+        The waves (sqrt(W)).
+    b : float or ndarray
+        Wave impedance (N s/m).
+
+    Returns
+    -------
+    xdot : float or ndarray
+        Velocity (m/s).
+    F : float or ndarray
+        Force (N).
+    """
     s = np.sqrt(2.0 * b)
     return s * (u + v) / (2.0 * b), s * (u - v) / 2.0
 
 
 def port_power(u, v):
-    """Power through a port in the direction of ``u``: (u^2 - v^2)/2 (W), equal to F*xdot."""
+    """Power through a port in the direction of ``u``, equal to ``F*xdot``.
+
+    Parameters
+    ----------
+    u, v : float or ndarray
+        The waves (sqrt(W)).
+
+    Returns
+    -------
+    float or ndarray
+        ``(u^2 - v^2)/2`` (W).
+    """
     return 0.5 * (u * u - v * v)

@@ -5,7 +5,7 @@ Layout (version 2; every field naturally aligned; ``struct`` format ``<4sBBHQQQd
 | off | size | type    | field         | meaning                                                           |
 |-----|------|---------|---------------|-------------------------------------------------------------------|
 | 0   | 4    | bytes   | magic         | ``b"WTLP"``                                                       |
-| 4   | 1    | u8      | version       | ``1``                                                             |
+| 4   | 1    | u8      | version       | ``2``                                                             |
 | 5   | 1    | u8      | flags         | bit 0 SAFE (sender in safe state), 1 BYE (sender shutting down),  |
 |     |      |         |               | 2 ECHO (echo fields valid), 3 S2M (sent by the slave; a packet    |
 |     |      |         |               | reflected back to its sender is refused), bits 4-7 must be 0      |
@@ -13,21 +13,24 @@ Layout (version 2; every field naturally aligned; ``struct`` format ``<4sBBHQQQd
 | 8   | 8    | u64     | session       | session id; both daemons are configured with the same one         |
 | 16  | 8    | u64     | seq           | sender's sequence number (the slave sends one per tick: its tick) |
 | 24  | 8    | u64     | send_ns       | send time, sender's monotonic clock (ns)                          |
-| 32  | 8    | f64     | wave          | wave value u (master->slave) or v (slave->master), eq. (1)        |
-| 40  | 8    | f64     | integral      | running integral of the wave up to send_ns (integral feedback)    |
-| 48  | 8    | f64     | sigma         | integral-feedback gain σ in force at the sender                   |
+| 32  | 8    | f64     | wave          | wave u (master->slave) or v (slave->master), eq. (1) (sqrt(W))    |
+| 40  | 8    | f64     | integral      | running integral of the wave up to send_ns (sqrt(W) s), eq. (5)   |
+| 48  | 8    | f64     | sigma         | integral-feedback gain σ in force at the sender (1/s)             |
 | 56  | 8    | u64     | echo_seq      | seq of the newest packet the sender had accepted from its peer    |
 | 64  | 8    | u64     | echo_send_ns  | that packet's send_ns (peer's clock, echoed unchanged)            |
 | 72  | 8    | u64     | echo_dwell_ns | time between its arrival and this send (sender's clock)           |
-| 80  | 16   | bytes   | tag           | HMAC-SHA256(key, bytes 0..79)[:16]; zeros when insecure          |
+| 80  | 8    | f64     | b             | wave impedance the wave was encoded with (N s/m)                  |
+| 88  | 8    | f64     | energy        | sender's running wave energy, 1/2 integral wave^2 dt (J)          |
+| 96  | 8    | u64     | epoch         | the sender's incarnation (random, non-zero; common.proto.link)    |
+| 104 | 8    | u64     | echo_epoch    | the peer incarnation the sender has accepted (or its candidate)   |
+| 112 | 16   | bytes   | tag           | HMAC-SHA256(key, bytes 0..111)[:16]; zeros when insecure          |
 
 The peer measures the RTT in-band as ``now - echo_send_ns - echo_dwell_ns`` (both stamps on its own clock,
 the dwell on ours; no clock sync needed).
 
 Decoding never raises: each rejected datagram is counted under one reason (``REASONS``) and ``None`` is
 returned. Replay protection is a sliding window over seq (duplicates and seqs older than the window are
-rejected), as in IPsec's anti-replay window (RFC 4303 §3.4.3).
-"""
+rejected), as in IPsec's anti-replay window (RFC 4303 §3.4.3)."""
 
 from __future__ import annotations
 
@@ -68,9 +71,36 @@ ROLES = ("master", "slave")
 
 
 class Packet(NamedTuple):
-    """One decoded packet; see the module docstring for each field's meaning.
+    """One decoded packet (the module docstring's layout).
 
     A NamedTuple rather than a frozen dataclass: building one is ~4x cheaper, and it is built per packet.
+
+    Attributes
+    ----------
+    session : int
+        Session id (u64).
+    seq : int
+        Sender's sequence number (u64).
+    send_ns : int
+        Send time, the sender's monotonic clock (ns).
+    wave : float
+        The wave, u or v of eq. (1) (sqrt(W)).
+    integral : float
+        Its running integral up to ``send_ns`` (sqrt(W) s).
+    sigma : float
+        The sender's energy-balance gain in force (1/s).
+    flags : int
+        ``FLAG_SAFE``, ``FLAG_BYE``, ``FLAG_ECHO``, ``FLAG_S2M``.
+    echo_seq, echo_send_ns : int
+        The newest peer packet the sender had accepted: its seq and send stamp (ns, the peer's clock).
+    echo_dwell_ns : int
+        How long that packet had been held when this one was sent (ns).
+    b : float
+        Wave impedance the wave was encoded with (N s/m).
+    energy : float
+        The sender's running wave energy (J).
+    epoch, echo_epoch : int
+        The sender's incarnation and the peer incarnation it has accepted (u64).
     """
 
     session: int
@@ -108,18 +138,44 @@ class Counters(dict):
         super().__init__(dict.fromkeys(("ok", "tx", *REASONS), 0))
 
     def inc(self, reason: str, n: int = 1) -> None:
+        """Count one more (or ``n`` more) under a key.
+
+        Parameters
+        ----------
+        reason : str
+            ``ok``, ``tx`` or one of :data:`REASONS`.
+        n : int
+            How many.
+        """
         self[reason] = self.get(reason, 0) + n
 
     def as_dict(self) -> dict[str, int]:
+        """A plain copy.
+
+        Returns
+        -------
+        dict of str to int
+        """
         return dict(self)
 
     def drops(self) -> int:
-        """All refusals (every key but ``ok`` and ``tx``)."""
+        """All refusals (every key but ``ok`` and ``tx``).
+
+        Returns
+        -------
+        int
+        """
         return sum(v for k, v in self.items() if k not in ("ok", "tx"))
 
 
 class ReplayWindow:
-    """Sliding anti-replay window over u64 sequence numbers (bitmap of the last ``size`` seqs)."""
+    """Sliding anti-replay window over u64 sequence numbers (bitmap of the last ``size`` seqs).
+
+    Parameters
+    ----------
+    size : int
+        Window length (packets, >= 1).
+    """
 
     __slots__ = ("size", "highest", "_bits")
 
@@ -131,7 +187,18 @@ class ReplayWindow:
         self._bits = 0  # bit i set <=> seq (highest - i) was seen
 
     def check(self, seq: int) -> str | None:
-        """Reason the seq is refused (``duplicate``/``too_old``), or None; does not update."""
+        """Why a seq is refused; does not update the window.
+
+        Parameters
+        ----------
+        seq : int
+            The packet's sequence number.
+
+        Returns
+        -------
+        str or None
+            ``duplicate``, ``too_old``, or None (acceptable).
+        """
         if seq > self.highest:
             return None
         off = self.highest - seq
@@ -140,7 +207,13 @@ class ReplayWindow:
         return "duplicate" if (self._bits >> off) & 1 else None
 
     def mark(self, seq: int) -> None:
-        """Record seq as seen (call only after ``check`` returned None and the tag verified)."""
+        """Record a seq as seen (call only after ``check`` returned None and the tag verified).
+
+        Parameters
+        ----------
+        seq : int
+            The packet's sequence number.
+        """
         if seq > self.highest:
             shift = seq - self.highest
             self._bits = ((self._bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size else 1
@@ -162,7 +235,25 @@ def _u64(name: str, v: int) -> int:
 
 
 def encode(pkt: Packet, key: bytes | None) -> bytes:
-    """Serialise ``pkt`` and append its tag (zeros when ``key`` is None: insecure loopback only)."""
+    """Serialise a packet and append its tag.
+
+    Parameters
+    ----------
+    pkt : Packet
+        What to send.
+    key : bytes or None
+        HMAC key; None: a zero tag (insecure loopback only).
+
+    Returns
+    -------
+    bytes
+        The 128-byte datagram.
+
+    Raises
+    ------
+    ValueError
+        Unknown flag bits or a field out of its type's range.
+    """
     if pkt.flags & ~_KNOWN_FLAGS & 0xFF or not 0 <= pkt.flags <= 0xFF:
         raise ValueError(f"unknown flag bits in {pkt.flags:#x}")
     try:  # struct range-checks every u64 (negative or >= 2**64 raises)
@@ -204,11 +295,26 @@ def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | Non
 
 def classify(data: object, key: bytes | None, session: int | None = None,
              window: ReplayWindow | None = None, s2m: bool | None = None) -> Packet | str:
-    """The decoded packet, or the name of the reason (one of ``REASONS``) it is refused. Never raises.
+    """The decoded packet, or the name of the reason it is refused. Never raises.
 
-    ``key=None`` accepts only untagged (all-zero tag) packets, so a keyed and an unkeyed side never
-    talk to each other by accident. ``s2m`` (if not None) is the direction bit the receiver expects.
-    With ``window`` given, duplicates and too-old seqs are refused and accepted seqs are marked.
+    Parameters
+    ----------
+    data : object
+        The datagram (bytes-like; anything else is refused as ``length``).
+    key : bytes or None
+        HMAC key; None accepts only untagged (all-zero tag) packets, so a keyed and an unkeyed side never
+        talk to each other by accident.
+    session : int, optional
+        The session id expected (None: any).
+    window : ReplayWindow, optional
+        With it, duplicates and too-old seqs are refused and accepted seqs are marked.
+    s2m : bool, optional
+        The direction bit the receiver expects (None: do not check).
+
+    Returns
+    -------
+    Packet or str
+        The packet, or one of :data:`REASONS`.
     """
     try:
         res = _parse(data, key, session, s2m)
@@ -225,8 +331,19 @@ def classify(data: object, key: bytes | None, session: int | None = None,
 class Codec:
     """Encoder/decoder bound to one session, key and direction, with its replay window and counters.
 
-    ``key=None`` is refused unless ``insecure=True`` (loopback tests and demos only). ``s2m`` is the
-    direction bit this side *receives* (None: do not check).
+    Parameters
+    ----------
+    session : int
+        Session id (u64).
+    key : bytes or None
+        HMAC key (>= ``MIN_KEY_LEN`` bytes); None is refused unless ``insecure`` (loopback tests and demos
+        only).
+    insecure : bool
+        Allow ``key=None``.
+    window : int
+        Replay window (packets).
+    s2m : bool, optional
+        The direction bit this side *receives* (None: do not check).
     """
 
     def __init__(self, session: int, key: bytes | None, *, insecure: bool = False, window: int = 1024,
@@ -242,17 +359,44 @@ class Codec:
         self.counters = Counters()
 
     def encode(self, pkt: Packet) -> bytes:
+        """Encode a packet with this codec's key and count it as sent.
+
+        Parameters
+        ----------
+        pkt : Packet
+            What to send.
+
+        Returns
+        -------
+        bytes
+            The datagram.
+        """
         out = encode(pkt, self.key)
         self.counters.inc("tx")
         return out
 
 
 def load_key(path: str | os.PathLike | None = None, env: str = "TELEOP_KEY") -> bytes:
-    """The HMAC key from ``path`` (file holding hex, e.g. ``openssl rand -hex 32``) or else env ``env`` (hex).
+    """The HMAC key from a key file or else the environment.
 
-    Raises ``common.errors.UserError`` naming the source when the key is missing, not hex, too short, weak
-    (fewer than ``MIN_KEY_DISTINCT`` distinct byte values: all zeros, one repeated byte), or when the key
-    file can be read by others or written by anyone but its owner (``chmod 600``).
+    Parameters
+    ----------
+    path : str or os.PathLike, optional
+        File holding the key as hex (e.g. ``openssl rand -hex 32``), mode 600.
+    env : str
+        Environment variable holding the key as hex when no file is given.
+
+    Returns
+    -------
+    bytes
+        The key.
+
+    Raises
+    ------
+    common.errors.UserError
+        Naming the source when the key is missing, not hex, too short, weak (fewer than
+        ``MIN_KEY_DISTINCT`` distinct byte values: all zeros, one repeated byte), or when the key file can
+        be read by others or written by anyone but its owner (``chmod 600``).
     """
     from common.errors import UserError
 

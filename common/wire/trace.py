@@ -58,10 +58,21 @@ class TraceWarning(UserWarning):
 
 @dataclass(frozen=True)
 class Trace:
-    """An RTT trace. ``t_s``: seconds since the first sample; ``rtt_ms``: round trip in ms, NaN = lost.
+    """An RTT trace.
 
     Samples are in probe order; ``t_s`` is non-decreasing except for clock jitter smaller than half the
     typical interval, which is kept as measured (see :func:`parse_canonical_csv`).
+
+    Parameters
+    ----------
+    t_s : ndarray
+        Time of each probe since the first (s).
+    rtt_ms : ndarray
+        Its round trip (ms; NaN: lost).
+    source : str
+        Where it was read from (for messages).
+    warnings : tuple of str
+        What was dropped while reading (e.g. a truncated last line).
     """
 
     t_s: np.ndarray
@@ -81,6 +92,25 @@ CANONICAL_HEADER = "t_s,rtt_ms"
 
 
 def parse_canonical_csv(text: str, source: str = "<text>") -> Trace:
+    """Parse the canonical CSV (``t_s,rtt_ms``; an empty ``rtt_ms`` is a lost probe).
+
+    Parameters
+    ----------
+    text : str
+        The file's text.
+    source : str
+        Its name, for messages.
+
+    Returns
+    -------
+    Trace
+
+    Raises
+    ------
+    TraceError
+        Naming the line: a bad header, field count or number, a negative or non-finite value, or time going
+        backwards by half a typical interval or more.
+    """
     lines = text.splitlines()
     if not lines or lines[0].strip().replace(" ", "") != CANONICAL_HEADER:
         raise TraceError(f"{source}:1: expected header 't_s,rtt_ms'")
@@ -146,7 +176,17 @@ _LOST = re.compile(
 
 
 def looks_like_ping(text: str) -> bool:
-    """True when the first non-empty line is a ping header or reply (used for auto-detection)."""
+    """Whether the first non-empty line is a ping header or reply (used for auto-detection).
+
+    Parameters
+    ----------
+    text : str
+        The file's text.
+
+    Returns
+    -------
+    bool
+    """
     for line in text.splitlines():
         s = line.strip()
         if s:
@@ -167,7 +207,27 @@ def _numbered_lines(text: str) -> tuple[list[tuple[int, str, str]], int, bool]:
 
 
 def parse_ping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
-    """Parse raw iputils ``ping`` output (``-D`` or not) into a :class:`Trace` (rules: module doc)"""
+    """Parse raw ``ping`` output (iputils with or without ``-D``, BusyBox, macOS; rules: module docstring).
+
+    Parameters
+    ----------
+    text : str
+        The captured output.
+    source : str
+        Its name, for messages.
+    interval_s : float, optional
+        The probe interval (s) for output without ``-D`` stamps (else inferred from the statistics line,
+        else 1 s).
+
+    Returns
+    -------
+    Trace
+
+    Raises
+    ------
+    TraceError
+        A line that is not what ping writes, naming the file and line.
+    """
     _check_interval(interval_s, source)
     seqs: list[int] = []
     rtts: list[float] = []
@@ -285,6 +345,17 @@ _FPING_SUMMARY = re.compile(r"(?P<host>\S+)\s+:\s+xmt/rcv/%(?:loss|return) = (?P
 
 
 def looks_like_fping(text: str) -> bool:
+    """Whether the first non-empty line is an fping reply or loss line (used for auto-detection).
+
+    Parameters
+    ----------
+    text : str
+        The file's text.
+
+    Returns
+    -------
+    bool
+    """
     for line in text.splitlines():
         s = line.strip()
         if s:
@@ -293,7 +364,26 @@ def looks_like_fping(text: str) -> bool:
 
 
 def parse_fping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
-    """Parse ``fping -D -e -c N HOST`` (or without ``-D``) output into a :class:`Trace` (module doc)."""
+    """Parse ``fping -D -e -c N HOST`` (or without ``-D``) output (module docstring).
+
+    Parameters
+    ----------
+    text : str
+        The captured output.
+    source : str
+        Its name, for messages.
+    interval_s : float, optional
+        The probe interval (s) for output without ``-D`` stamps.
+
+    Returns
+    -------
+    Trace
+
+    Raises
+    ------
+    TraceError
+        A line that does not parse, or lines of a second target.
+    """
     _check_interval(interval_s, source)
     rtt_by_seq: dict[int, float] = {}
     stamp_by_seq: dict[int, float] = {}
@@ -359,7 +449,24 @@ def parse_fping_output(text: str, source: str = "<text>", interval_s: float | No
 
 
 def parse_irtt_json(text: str, source: str = "<text>") -> Trace:
-    """Parse irtt's JSON output (``irtt client -o FILE``) into a :class:`Trace` (module doc)."""
+    """Parse irtt's JSON output (``irtt client -o FILE``; module docstring).
+
+    Parameters
+    ----------
+    text : str
+        The JSON text.
+    source : str
+        Its name, for messages.
+
+    Returns
+    -------
+    Trace
+
+    Raises
+    ------
+    TraceError
+        Not JSON, or no usable round trips.
+    """
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
@@ -415,7 +522,26 @@ def parse_irtt_json(text: str, source: str = "<text>") -> Trace:
 
 
 def parse_trace(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
-    """Auto-detect the format (canonical CSV, irtt JSON, fping or ping output) and parse."""
+    """Auto-detect the format (canonical CSV, irtt JSON, fping or ping output) and parse.
+
+    Parameters
+    ----------
+    text : str
+        The file's text.
+    source : str
+        Its name, for messages.
+    interval_s : float, optional
+        The probe interval (s) for ping/fping output without ``-D`` stamps.
+
+    Returns
+    -------
+    Trace
+
+    Raises
+    ------
+    TraceError
+        An unknown format or a line that does not parse.
+    """
     first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     if first.replace(" ", "") == CANONICAL_HEADER:
         return parse_canonical_csv(text, source)
@@ -432,7 +558,21 @@ def parse_trace(text: str, source: str = "<text>", interval_s: float | None = No
 def load_trace(path: str | Path, interval_s: float | None = None) -> Trace:
     """Read a trace file: canonical CSV, ping/fping output or irtt JSON, detected from the content.
 
-    ``interval_s`` is the probe interval for ping output without ``-D`` stamps (else inferred).
+    Parameters
+    ----------
+    path : str or Path
+        The file (a UTF-8 BOM is tolerated).
+    interval_s : float, optional
+        The probe interval (s) for ping output without ``-D`` stamps (else inferred).
+
+    Returns
+    -------
+    Trace
+
+    Raises
+    ------
+    TraceError
+        The file cannot be read or parsed; the message names it (and the line).
     """
     p = Path(path)
     try:
@@ -445,7 +585,17 @@ def load_trace(path: str | Path, interval_s: float | None = None) -> Trace:
 
 
 def format_canonical_csv(trace: Trace) -> str:
-    """The canonical CSV text: ``t_s`` to the microsecond, ``rtt_ms`` to the nanosecond, lost = empty."""
+    """The canonical CSV text: ``t_s`` to the microsecond, ``rtt_ms`` to the nanosecond, lost = empty.
+
+    Parameters
+    ----------
+    trace : Trace
+        What to format (1-D arrays of equal length).
+
+    Returns
+    -------
+    str
+    """
     t = np.asarray(trace.t_s, float)
     r = np.asarray(trace.rtt_ms, float)
     if t.shape != r.shape or t.ndim != 1:
@@ -457,7 +607,20 @@ def format_canonical_csv(trace: Trace) -> str:
 
 
 def write_trace(path: str | Path, trace: Trace) -> None:
-    """Write ``trace`` as canonical CSV (written to a temporary file and renamed, so never half a file)."""
+    """Write a trace as canonical CSV (written to a temporary file and renamed, so never half a file).
+
+    Parameters
+    ----------
+    path : str or Path
+        Where to write.
+    trace : Trace
+        What to write.
+
+    Raises
+    ------
+    TraceError
+        The file cannot be written.
+    """
     p = Path(path)
     text = format_canonical_csv(trace)
     tmp = p.with_name(p.name + ".tmp")
