@@ -30,10 +30,20 @@ from master.policy import GainPolicy
 
 @dataclass(frozen=True)
 class MasterParams(PortParams):
-    """The master's ``[control]``: :class:`~common.proto.peer.PortParams` plus sigma_master: apply eq. (5)
-    to v here too; oneway_factor: one-way delay = factor x RTT forecast; observer_trip_j: a deficit of
-    the passivity observer above this (J) counts as a trip (sigma forced to 0 by the policy); operator:
-    the simulated operator. The forecast's staleness rule belongs to the policy (policy.max_age_s)."""
+    """The master's ``[control]``: :class:`~common.proto.peer.PortParams` (rate_hz, b, timeout_ms, pc, plant)
+    plus its own. The forecast's staleness rule belongs to the policy (``policy.max_age_s``).
+
+    Parameters
+    ----------
+    sigma_master : bool
+        Apply eq. (5) to v here too.
+    oneway_factor : float
+        One-way delay = this x the RTT forecast.
+    observer_trip_j : float
+        A deficit of the passivity observer above this counts as a trip (J): the policy forces sigma to 0.
+    operator : OperatorProfile
+        The simulated operator.
+    """
 
     sigma_master: bool = True
     oneway_factor: float = 0.5
@@ -88,16 +98,49 @@ class MasterCore:
 
     # -- the peer port -----------------------------------------------------------------------------------
     def receive(self, datagram: bytes, now_ns: int):
-        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`)."""
+        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`).
+
+        Parameters
+        ----------
+        datagram : bytes
+            What arrived.
+        now_ns : int
+            Arrival time (ns, monotonic clock).
+
+        Returns
+        -------
+        Packet or None
+            The packet if it was accepted.
+        """
         return self.port.receive(datagram, now_ns)
 
     def bye(self, now_ns: int) -> bytes:
+        """The last packet: the slave goes safe at once.
+
+        Parameters
+        ----------
+        now_ns : int
+            Send time (ns, monotonic clock).
+
+        Returns
+        -------
+        bytes
+        """
         return self.port.bye(now_ns)
 
     # -- inputs ------------------------------------------------------------------------------------------
     def rtt(self, rtt_ms: float, now_ns: int | None = None) -> None:
-        """A probe result (ms; NaN = lost) for the predictor; ``now_ns`` (when given) dates it, so a
-        forecast that no valid sample has refreshed for the policy's ``max_age_s`` is treated as missing."""
+        """A probe result for the predictor.
+
+        A forecast that no valid sample has refreshed for the policy's ``max_age_s`` is treated as missing.
+
+        Parameters
+        ----------
+        rtt_ms : float
+            The round trip (ms; NaN = lost).
+        now_ns : int, optional
+            When it arrived (ns, monotonic clock): dates it for the staleness rule.
+        """
         self.last_rtt_ms = rtt_ms
         self._fresh_rtt = True
         if now_ns is not None and math.isfinite(rtt_ms) and rtt_ms >= 0:
@@ -128,6 +171,22 @@ class MasterCore:
 
     # -- the tick ----------------------------------------------------------------------------------------
     def tick(self, k: int, now_ns: int) -> TickOut:
+        """One control tick: the gains, the incoming wave, the operator and master plant, the packet to send.
+
+        Parameters
+        ----------
+        k : int
+            Tick number.
+        now_ns : int
+            Tick time (ns, monotonic clock).
+
+        Returns
+        -------
+        TickOut
+            The datagram, the ``/master/state`` row, the events (``OperatorStart``, ``Forecast``,
+            ``GainsChanged``, ``ObserverTrip``, the port's and the link's) and a ``/master/delay`` row when a new
+            RTT sample arrived.
+        """
         self._inband(k, now_ns)
         events = self.port.take_events()
         link_up = not self.port.safe

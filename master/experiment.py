@@ -54,8 +54,22 @@ VOLATILE_RATIO = 2.0  # RTT p95/p5 at or above this: a volatile path (issue 15's
 
 @dataclass(frozen=True)
 class Replay:
-    """One trace as replayed: ``oneway_s[i]`` (s) in force for packets sent in [i*step_s, (i+1)*step_s).
-    ``compression``: trace seconds per replay second (1 = real time)."""
+    """One trace as replayed: ``oneway_s[i]`` is in force for packets sent in [i*step_s, (i+1)*step_s).
+
+    Parameters
+    ----------
+    name : str
+        The trace's name (its file stem; ``NAMExF`` when scaled).
+    source : str
+        Its file.
+    step_s : float
+        Replay time per trace sample (s).
+    interval_s : float
+        The trace's own probe interval (s); ``compression`` = interval_s / step_s trace seconds per replay
+        second (1 = real time).
+    oneway_s : ndarray
+        One-way delay per sample, RTT/2 (s).
+    """
 
     name: str
     source: str
@@ -68,26 +82,77 @@ class Replay:
         return self.interval_s / self.step_s
 
     def delay_model(self) -> DelayModel:
+        """The replay as the simulator's delay model (interpolated, FIFO).
+
+        Returns
+        -------
+        DelayModel
+        """
         return DelayModel("trace", mean=float(np.mean(self.oneway_s)), trace_s=tuple(self.oneway_s.tolist()),
                           step=self.step_s, label=f"replay:{self.name}")
 
     def write_csv(self, path: Path) -> Path:
-        """The replay as a canonical CSV (t_s = i*step_s, rtt_ms = 2 T) for the injector/emulator."""
+        """The replay as a canonical CSV (t_s = i*step_s, rtt_ms = 2 T) for the injector/emulator.
+
+        Parameters
+        ----------
+        path : Path
+            Where to write.
+
+        Returns
+        -------
+        Path
+            ``path``.
+        """
         n = self.oneway_s.size
         write_trace(path, Trace(np.arange(n) * self.step_s, self.oneway_s * 2000.0, self.name))
         return path
 
 
 def auto_step(interval_s: float) -> float:
-    """Replay step: the trace's own interval up to 1.5 s (real time, 5G), else 250 ms (RIPE's 240 s
-    rounds compressed 960x: the path's hour-scale changes happen within seconds of teleoperation)."""
+    """The replay step: the trace's own interval up to 1.5 s (real time, 5G), else 250 ms (RIPE's 240 s
+    rounds compressed 960x: the path's hour-scale changes happen within seconds of teleoperation).
+
+    Parameters
+    ----------
+    interval_s : float
+        The trace's probe interval (s).
+
+    Returns
+    -------
+    float
+        Replay time per sample (s).
+    """
     return interval_s if interval_s <= 1.5 else 0.25
 
 
 def load_replay(path: str | Path, duration_s: float, step_s: float | None = None, offset: int = 0,
                 rtt_scale: float = 1.0) -> Replay:
-    """The first ``duration_s / step_s`` samples (from ``offset``, wrapping) of the trace at ``path``;
-    ``rtt_scale`` != 1 multiplies the RTTs (a synthetic longer or shorter path, named ``NAMExF``)."""
+    """The first ``duration_s / step_s`` samples of a trace (from ``offset``, wrapping), lost samples holding
+    the previous value.
+
+    Parameters
+    ----------
+    path : str or Path
+        The trace file (any format ``load_trace`` reads).
+    duration_s : float
+        Replay length (s).
+    step_s : float, optional
+        Replay time per sample (s; default :func:`auto_step`).
+    offset : int
+        First sample.
+    rtt_scale : float
+        Multiplies the RTTs (a synthetic longer or shorter path, named ``NAMExF``).
+
+    Returns
+    -------
+    Replay
+
+    Raises
+    ------
+    ValueError
+        No finite sample, a step or scale <= 0; ``common.wire.trace.TraceError`` for a bad file.
+    """
     tr = load_trace(path)
     if len(tr) == 0 or not np.any(np.isfinite(tr.rtt_ms)):
         raise ValueError(f"{path}: no finite RTT samples")
@@ -115,8 +180,29 @@ def load_replay(path: str | Path, duration_s: float, step_s: float | None = None
 
 def probe_samples(model: DelayModel, duration_s: float, rate_hz: float = 20.0, loss: float = 0.0,
                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Simulated probes on the delay realisation ``model``: (arrival time s, RTT ms or NaN if lost),
-    sorted by arrival. A probe sent at t goes out with T(t) and its echo back with T(t + T(t))."""
+    """Simulated probes on a delay realisation: a probe sent at t goes out with T(t) and its echo back with
+    T(t + T(t)).
+
+    Parameters
+    ----------
+    model : DelayModel
+        The one-way delay (its ``mean_at``).
+    duration_s : float
+        How long to probe (s).
+    rate_hz : float
+        Probes per second (Hz).
+    loss : float
+        Loss per direction (0..1).
+    seed : int
+        Loss randomness.
+
+    Returns
+    -------
+    arrive : ndarray
+        Arrival time of each probe's answer (s), sorted.
+    rtt_ms : ndarray
+        Its RTT (ms; NaN: lost).
+    """
     t = np.arange(0.0, duration_s, 1.0 / rate_hz)
     d1 = np.array([model.mean_at(x) for x in t])
     d2 = np.array([model.mean_at(x) for x in t + d1])
@@ -131,10 +217,28 @@ def probe_samples(model: DelayModel, duration_s: float, rate_hz: float = 20.0, l
 
 def offline_gains(policy: GainPolicy, forecast, duration_s: float, dt: float = 0.001,
                   decide_every: int = 1) -> tuple[tuple[float, float, float], ...]:
-    """The master's gains over time as ((t_s, b, sigma), ...) change points: per tick, ask
-    ``forecast(t) -> (one-way delay s, time of its newest sample s or None)`` and let the policy pick,
-    ramp and rate-limit the gains (as master.core does; the passivity observer, which watches the
-    loop state, is not modelled offline -- the passivity controller in the simulator is)."""
+    """The master's gains over time: per decision tick, ask the forecast and let the policy pick, ramp and
+    rate-limit the gains (as master.core does; the passivity observer, which watches the loop state, is not
+    modelled offline -- the passivity controller in the simulator is).
+
+    Parameters
+    ----------
+    policy : GainPolicy
+        The policy (its state advances).
+    forecast : callable
+        ``forecast(t) -> (one-way delay s, time of its newest sample s or None)``.
+    duration_s : float
+        Run length (s).
+    dt : float
+        Tick period (s).
+    decide_every : int
+        Ask the policy every this many ticks.
+
+    Returns
+    -------
+    tuple of (float, float, float)
+        The change points ((t, b, sigma), ...) (s, N s/m, 1/s): a :class:`Scenario` gain schedule.
+    """
     n = int(round(duration_s / dt))
     out: list[tuple[float, float, float]] = []
     last = (math.nan, math.nan)
@@ -151,9 +255,27 @@ def offline_gains(policy: GainPolicy, forecast, duration_s: float, dt: float = 0
 
 def predictor_forecast(predictor: str, arrive_s: np.ndarray, rtt_ms: np.ndarray, oneway_factor: float = 0.5,
                        upper_q: float | None = None):
-    """``forecast(t)`` over simulated probes: the predictor fed each probe on arrival; the forecast is
-    the one-step RTT forecast (or, with ``upper_q``, its calibrated upper bound ``forecast_upper(q)``)
-    x ``oneway_factor``, dated by the newest valid sample."""
+    """``forecast(t)`` over simulated probes: the predictor fed each probe on arrival.
+
+    Parameters
+    ----------
+    predictor : str
+        A name of ``probe.predictors``.
+    arrive_s : ndarray
+        Arrival times (s), sorted.
+    rtt_ms : ndarray
+        RTTs (ms; NaN: lost).
+    oneway_factor : float
+        One-way delay = this x the RTT forecast.
+    upper_q : float, optional
+        Use the calibrated upper bound ``forecast_upper(q)`` at this quantile instead of the point forecast.
+
+    Returns
+    -------
+    callable
+        ``forecast(t) -> (one-way delay s, arrival time of the newest valid sample s or None)``; ``t``
+        must not decrease between calls.
+    """
     from probe.predictors import make_predictor
 
     pred = make_predictor(predictor)
@@ -176,15 +298,41 @@ def predictor_forecast(predictor: str, arrive_s: np.ndarray, rtt_ms: np.ndarray,
 
 
 def oracle_forecast(model: DelayModel, lead_s: float):
-    """``forecast(t)``: the true one-way delay at t + ``lead_s``, always fresh (the perfect forecast)."""
+    """The perfect forecast: the true one-way delay at t + ``lead_s``, always fresh.
+
+    Parameters
+    ----------
+    model : DelayModel
+        The delay realisation.
+    lead_s : float
+        How far ahead it looks (s).
+
+    Returns
+    -------
+    callable
+        ``forecast(t) -> (one-way delay s, t)``.
+    """
     return lambda t: (model.mean_at(t + lead_s), t)
 
 
 # ------------------------------------------------------------------------------------- aggregation
 
 def summarise_conditions(per_trace: dict[str, dict[str, dict]], names=None) -> dict[str, dict]:
-    """Overall M per condition over ``names`` (default all traces): metrics averaged, ``unstable`` the
-    count of unstable runs, ``cost`` the mean normalised cost, ``wins`` traces with the least cost."""
+    """Overall metrics per condition over some traces.
+
+    Parameters
+    ----------
+    per_trace : dict
+        Trace -> condition -> metrics (as :func:`run_offline` builds them).
+    names : iterable of str, optional
+        The traces (default all).
+
+    Returns
+    -------
+    dict
+        Condition -> metrics averaged, ``unstable`` the count of unstable runs, ``cost`` the mean
+        normalised cost, ``runs``, and ``wins`` the traces where it has the least cost (within 0.1 %).
+    """
     names = list(per_trace) if names is None else list(names)
     out = {}
     if not names:
@@ -203,7 +351,18 @@ def summarise_conditions(per_trace: dict[str, dict[str, dict]], names=None) -> d
 
 
 def targets(groups: dict[str, dict]) -> dict:
-    """Issue 15's targets on the volatile and steady groups, each with the numbers behind it."""
+    """Issue 15's targets on the volatile and steady groups, each with the numbers behind it.
+
+    Parameters
+    ----------
+    groups : dict
+        ``volatile`` and/or ``steady`` -> :func:`summarise_conditions` of that group.
+
+    Returns
+    -------
+    dict
+        Target name -> ``{"ok": bool, ...the ratios it compares}``.
+    """
     out = {}
     v = groups.get("volatile")
     if v:
@@ -229,12 +388,35 @@ def targets(groups: dict[str, dict]) -> dict:
 
 @dataclass(frozen=True)
 class ExperimentParams:
-    """duration_s: per run; loss/burst: per direction (common.science.channel.ChannelSpec); probe_hz: the
-    master's probe rate; seed: channel and probe randomness; policy: the master's policy parameters
-    (its mode is set per condition); predictor: the master's; oracle_lead_s: how far ahead the oracle
-    looks (default: the policy's ramp time, so a ramp ends as the delay arrives); task: "all" or a
-    task name (single task: the table's schedule tuned for it); upper_q: schedule from the forecast's
-    calibrated upper bound at this quantile instead of the point forecast (docs/experiment.md)."""
+    """How the experiment runs.
+
+    Parameters
+    ----------
+    duration_s : float
+        Per run (s).
+    loss : float
+        Loss per direction (0..1; common.science.channel.ChannelSpec).
+    burst : float
+        Mean loss burst length (packets).
+    probe_hz : float
+        The master's probe rate (Hz).
+    seed : int
+        Channel and probe randomness.
+    policy : PolicyParams
+        The master's policy parameters (its mode is set per condition).
+    predictor : str
+        The master's predictor.
+    oracle_lead_s : float, optional
+        How far ahead the oracle looks (s; default the policy's ramp time, so a ramp ends as the delay
+        arrives).
+    task : str
+        ``all`` or a task name (single task: the table's schedule tuned for it).
+    upper_q : float, optional
+        Schedule from the forecast's calibrated upper bound at this quantile instead of the point forecast
+        (docs/experiment.md).
+    base : Scenario
+        Everything else (plant, dt).
+    """
 
     duration_s: float = 40.0
     loss: float = 0.0
@@ -257,9 +439,26 @@ def _metrics(res, i: int) -> dict:
 
 
 def offline_scenarios(table: GainTable, replays: list[Replay], p: ExperimentParams):
-    """Per trace x task: plain, one scenario per grid (b, sigma), and one per schedule, all with the
-    trace's ChannelSpec and seed, so every condition of a trace sees the same packets. Returns
-    (scenarios, keys (trace, task, condition), schedules)."""
+    """Per trace x task: plain, one scenario per grid (b, sigma), and one per schedule, all with the trace's
+    ChannelSpec and seed, so every condition of a trace sees the same packets.
+
+    Parameters
+    ----------
+    table : GainTable
+        The gain table (its grid and paths).
+    replays : list of Replay
+        The traces.
+    p : ExperimentParams
+        How to run.
+
+    Returns
+    -------
+    scenarios : list of Scenario
+    keys : list of tuple
+        (trace, task, condition) per scenario; a grid setting's condition is ``("fixed", b, sigma)``.
+    schedules : dict
+        (trace, condition) -> gain schedule.
+    """
     base = replace(p.base, duration=p.duration_s)
     tks = task_list(p.task)
     tab = table.for_task(p.task if len(tks) == 1 else None)
@@ -296,7 +495,28 @@ def offline_scenarios(table: GainTable, replays: list[Replay], p: ExperimentPara
 
 def run_offline(table: GainTable, replays: list[Replay], p: ExperimentParams = ExperimentParams(),
                 progress=None, workers: int = 2) -> dict:
-    """All traces x tasks x (plain + every grid setting + the three schedules) in simulator batches."""
+    """All traces x tasks x (plain + every grid setting + the three schedules) in simulator batches.
+
+    Parameters
+    ----------
+    table : GainTable
+        The gain table.
+    replays : list of Replay
+        The traces.
+    p : ExperimentParams
+        How to run.
+    progress : callable, optional
+        Called with configuration-steps done.
+    workers : int
+        Processes.
+
+    Returns
+    -------
+    dict
+        ``conditions``, ``per_trace``, ``per_task_cost``, ``groups``, ``group_members``, ``targets``,
+        ``best_fixed`` (b N s/m, sigma 1/s), ``fixed_costs`` and ``schedules``: the JSON of ``teleop
+        experiment --offline``.
+    """
     scs, keys, schedules = offline_scenarios(table, replays, p)
     res = simulate_many(scs, workers=workers, progress=progress)
     runs: dict = {}
@@ -344,17 +564,46 @@ def run_offline(table: GainTable, replays: list[Replay], p: ExperimentParams = E
 
 
 def schedules_conds() -> tuple[str, ...]:
+    """The conditions whose gains come from a schedule.
+
+    Returns
+    -------
+    tuple of str
+    """
     return ("sigma_path", "scheduled", "oracle")
 
 
 def is_volatile(rp: Replay) -> bool:
-    """RTT p95/p5 >= 2 over the replay (cellular bursts, handovers, satellite spikes)."""
+    """Whether a replay is volatile: RTT p95/p5 >= 2 (cellular bursts, handovers, satellite spikes).
+
+    Parameters
+    ----------
+    rp : Replay
+        The replay.
+
+    Returns
+    -------
+    bool
+    """
     x = rp.oneway_s[np.isfinite(rp.oneway_s)]
     p5, p95 = np.percentile(x, [5, 95])
     return bool(p95 >= VOLATILE_RATIO * max(p5, 1e-9))
 
 
 def replay_info(rp: Replay) -> dict:
+    """What the report says about a replay.
+
+    Parameters
+    ----------
+    rp : Replay
+        The replay.
+
+    Returns
+    -------
+    dict
+        Source, step (s), trace interval (s), compression, samples and the one-way delay's min, median,
+        max (ms).
+    """
     ms = rp.oneway_s * 1e3
     return {"source": rp.source, "step_s": rp.step_s, "trace_interval_s": rp.interval_s,
             "compression": rp.compression, "samples": int(rp.oneway_s.size),
@@ -368,7 +617,27 @@ def log_energy(master_state: np.ndarray, slave_state: np.ndarray, dt: float = 0.
     """Channel energy from the two logs: P_m = (u_m^2 - v_m^2)/2 with the wave the master sent and the
     (eq. 5 corrected) wave it used, P_s = (u_s^2 - v_s^2)/2 likewise at the slave; E(t) = int P_m dt -
     int P_s dt on the master's time stamps (both daemons stamp with the same monotonic clock).
-    Returns the generated energy max(0, -min E), the throughput int |P_m| + |P_s| dt, and the max |F|."""
+
+    Parameters
+    ----------
+    master_state, slave_state : ndarray
+        The ``/master/state`` and ``/slave/state`` rows.
+    dt : float
+        Tick period (s).
+    t_from_ns, t_to_ns : int, optional
+        The window (ns, monotonic clock).
+
+    Returns
+    -------
+    dict
+        ``energy_generated`` max(0, -min E) and ``energy_min`` (J), ``energy_through`` int |P_m| + |P_s|
+        dt (J), ``F_max`` and ``F_h_max`` (N), ``finite``.
+
+    Raises
+    ------
+    ValueError
+        Fewer than two rows in the window.
+    """
     def window(a):
         t = a["t_ns"].astype(np.int64)
         keep = np.ones(t.size, bool)
@@ -397,7 +666,21 @@ def log_energy(master_state: np.ndarray, slave_state: np.ndarray, dt: float = 0.
 
 
 def verdict(e: dict, bounds: StabilityBounds | None = None) -> tuple[bool, str]:
-    """The simulator's stability bounds (common.science.metrics) applied to :func:`log_energy`'s numbers."""
+    """The simulator's stability bounds (common.science.metrics) applied to :func:`log_energy`'s numbers.
+
+    Parameters
+    ----------
+    e : dict
+        :func:`log_energy`'s result.
+    bounds : StabilityBounds, optional
+        The thresholds.
+
+    Returns
+    -------
+    unstable : bool
+        True when the run diverged or generated more energy than the bound.
+    why : str
+    """
     bounds = bounds or StabilityBounds()
     lim = float(bounds.force_limit(e["F_h_max"]))
     if not e["finite"] or e["F_max"] > lim:

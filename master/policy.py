@@ -32,11 +32,34 @@ MODES = ("schedule", "sigma_path", "fixed")
 
 @dataclass(frozen=True)
 class PolicyParams:
-    """mode: see module docstring; b (N s/m)/sigma (1/s): the fixed gains (sigma_path: b);
-    ramp_s (s) and ramp_rtts: ramp time per doubling of b; retarget: relative hysteresis on b;
-    sigma_rate (1/s^2); max_age_s: forecast staleness (s); holdoff_s: sigma 0 after an observer trip (s);
-    task: which of the table's paths to follow ("all": the suite's; or the one tuned for wall, free or
-    cycle, when the site knows its work)."""
+    """The policy's ``[policy]`` section (module docstring).
+
+    Parameters
+    ----------
+    mode : str
+        ``schedule``, ``sigma_path`` or ``fixed``.
+    task : str
+        Which of the table's paths to follow: ``all`` (the suite's) or the one tuned for ``wall``, ``free`` or
+        ``cycle``, when the site knows its work.
+    b : float
+        The fixed wave impedance of ``fixed`` and ``sigma_path`` (N s/m).
+    sigma : float
+        The fixed sigma of ``fixed`` (1/s).
+    ramp_s : float
+        Ramp time per doubling of b (s) ...
+    ramp_rtts : float
+        ... plus this many forecast RTTs.
+    retarget : float
+        Relative hysteresis on b: a smaller change of target waits ``retarget_hold_s``.
+    retarget_hold_s : float
+        How long a small difference must persist to be taken (s).
+    sigma_rate : float
+        How fast sigma moves (1/s per s).
+    max_age_s : float
+        Forecast staleness: older than this, the table's fallback is used (s).
+    holdoff_s : float
+        sigma stays 0 this long after an observer trip (s).
+    """
 
     mode: str = "schedule"
     task: str = "all"
@@ -69,7 +92,19 @@ class PolicyParams:
 
 @dataclass(frozen=True)
 class Gains:
-    """The gains in force (b N s/m, sigma 1/s), their targets, and the reason when the target changed."""
+    """The gains in force, their targets, and the reason when a target changed.
+
+    Attributes
+    ----------
+    b : float
+        Wave impedance in force (N s/m).
+    sigma : float
+        Energy-balance gain in force (1/s).
+    b_target, sigma_target : float
+        Where they ramp to (N s/m, 1/s).
+    changed : str or None
+        Why the target changed this update (None: it did not).
+    """
 
     b: float
     sigma: float
@@ -79,6 +114,20 @@ class Gains:
 
 
 class GainPolicy:
+    """The one owner of b and sigma (module docstring): forecast -> table -> retarget/ramp -> staleness rule.
+
+    Parameters
+    ----------
+    table : GainTable or None
+        The gain table (its path for ``params.task`` is used); None only in ``fixed`` mode.
+    params : PolicyParams
+        Mode and ramps.
+
+    Raises
+    ------
+    ValueError
+        A mode that needs a table without one.
+    """
     def __init__(self, table: GainTable | None, params: PolicyParams = PolicyParams()):
         if table is None and params.mode != "fixed":
             raise ValueError(f"policy mode {params.mode!r} needs a gain table")
@@ -95,6 +144,20 @@ class GainPolicy:
         self.stale = False
 
     def is_fresh(self, now_ns: int, forecast_ns: int | None) -> bool:
+        """Whether a forecast is recent enough to use.
+
+        Parameters
+        ----------
+        now_ns : int
+            Current time (ns, monotonic clock).
+        forecast_ns : int or None
+            When the newest valid RTT sample arrived (ns; None: never).
+
+        Returns
+        -------
+        bool
+            True when younger than ``max_age_s``.
+        """
         return forecast_ns is not None and now_ns - forecast_ns <= self.p.max_age_s * 1e9
 
     def _target(self, now_ns, forecast_oneway_s, forecast_ns, link_up, observer_ok) -> tuple[float, float, str]:
@@ -121,6 +184,25 @@ class GainPolicy:
 
     def update(self, now_ns: int, forecast_oneway_s: float, forecast_ns: int | None, link_up: bool = True,
                observer_ok: bool = True) -> Gains:
+        """Advance the policy to a time and return the gains in force.
+
+        Parameters
+        ----------
+        now_ns : int
+            Current time (ns, monotonic clock).
+        forecast_oneway_s : float
+            The forecast one-way delay (s; NaN: none).
+        forecast_ns : int or None
+            When the newest valid RTT sample arrived (ns; None: never).
+        link_up : bool
+            The watchdog is not in the safe state (else sigma is 0 and b held).
+        observer_ok : bool
+            The passivity observer did not trip (else sigma is 0 for ``holdoff_s``).
+
+        Returns
+        -------
+        Gains
+        """
         b_t, s_t, why = self._target(now_ns, forecast_oneway_s, forecast_ns, link_up, observer_ok)
         changed = None
         diff = abs(math.log(b_t / self.b_target))

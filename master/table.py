@@ -48,26 +48,76 @@ class TableError(ValueError):
 
 
 def default_delays() -> tuple[float, ...]:
+    """The default delay axis of ``teleop table``.
+
+    Returns
+    -------
+    tuple of float
+        Forecast one-way delays (s), 5 ms to 1 s.
+    """
     return (0.005, 0.01, 0.02, 0.035, 0.06, 0.1, 0.15, 0.25, 0.4, 0.65, 1.0)
 
 
 def default_bs() -> tuple[float, ...]:
+    """The default wave impedance axis of ``teleop table``.
+
+    Returns
+    -------
+    tuple of float
+        b values (N s/m).
+    """
     return (4.0, 7.0, 10.0, 14.0, 20.0, 30.0)
 
 
 def default_sigmas() -> tuple[float, ...]:
+    """The default sigma axis of ``teleop table``.
+
+    Returns
+    -------
+    tuple of float
+        sigma values (1/s), 0 first.
+    """
     return (0.0, 1.0, 4.0)
 
 
 @dataclass(frozen=True)
 class TableSpec:
-    """What to sweep: one-way delays ``delays_s`` (s) x wave impedances ``bs`` (N s/m) x gains ``sigmas``
-    (1/s) x ``tasks``; FIFO correlated jitter of std ``jitter`` x delay (time constant ``tau`` s),
-    Bernoulli ``loss``, ``seeds`` realisations per cell of ``duration`` s; ``pc``: passivity controller
-    on (as in the daemons); ``b_ref``: plain wave variables' b (the normalisation); ``smooth``: the
-    path minimises the cost averaged over +-``smooth`` neighbouring delays (robust to forecast error);
-    ``margin``: it leaves the table-wide best setting only for a gain above this fraction; ``steps``: also
-    run each cell with the delay stepping by this factor every 2 s (0: off, the shipped table)."""
+    """What to sweep.
+
+    Parameters
+    ----------
+    delays_s : tuple of float
+        One-way delays (s), strictly increasing.
+    bs : tuple of float
+        Wave impedances (N s/m), > 0, strictly increasing.
+    sigmas : tuple of float
+        Energy-balance gains (1/s), strictly increasing.
+    tasks : tuple of str
+        The tasks (common.science.tasks).
+    jitter : float
+        FIFO correlated jitter std as a fraction of the delay.
+    tau : float
+        Its time constant (s).
+    steps : float
+        Also run each cell with the delay stepping by this factor every 2 s (0: off, the shipped table).
+    loss : float
+        Bernoulli loss per direction (0..1).
+    seeds : int
+        Realisations per cell.
+    duration : float
+        Length of each run (s).
+    pc : bool
+        Passivity controller on (as in the daemons).
+    b_ref : float
+        Plain wave variables' b, the normalisation (N s/m).
+    smooth : int
+        The path minimises the cost averaged over +- this many neighbouring delays (robust to forecast
+        error).
+    margin : float
+        The path leaves the table-wide best setting only for a gain above this fraction.
+    base : Scenario
+        Everything else (plant, dt, seed).
+    """
 
     delays_s: tuple[float, ...] = field(default_factory=default_delays)
     bs: tuple[float, ...] = field(default_factory=default_bs)
@@ -103,12 +153,34 @@ class TableSpec:
             raise ValueError("b_ref must be > 0 N s/m")
 
     def channel(self, d: float) -> ChannelSpec:
+        """The cell's steady channel.
+
+        Parameters
+        ----------
+        d : float
+            Mean one-way delay (s).
+
+        Returns
+        -------
+        ChannelSpec
+            FIFO correlated jitter of std ``jitter * d``, Bernoulli ``loss``.
+        """
         return ChannelSpec(DelayModel("normal", mean=d, std=self.jitter * d, tau=self.tau), loss=self.loss)
 
     def channels(self, d: float) -> list[ChannelSpec]:
         """The cell's realisations: the steady channel, plus (``steps`` > 0) one whose delay steps between
-        d/(1 + steps) and d (1 + steps) every 2 s, so the table prices delay jumps too (docs/experiment.md:
-        it raises the bound a perfect forecast reaches, and the real forecast does not reach it)."""
+        d/(1 + steps) and d (1 + steps) every 2 s, so the table prices delay jumps too (docs/experiment.md: it
+        raises the bound a perfect forecast reaches, and the real forecast does not reach it).
+
+        Parameters
+        ----------
+        d : float
+            Mean one-way delay (s).
+
+        Returns
+        -------
+        list of ChannelSpec
+        """
         out = [self.channel(d)]
         if self.steps > 0:
             lo, hi = d / (1 + self.steps), d * (1 + self.steps)
@@ -122,7 +194,15 @@ class TableSpec:
         return self.seeds * (2 if self.steps > 0 else 1)
 
     def scenarios(self) -> tuple[list[Scenario], list[Scenario]]:
-        """(grid scenarios in [T][D][B][S][seed] order, plain references in [T][D][seed] order)."""
+        """Every run of the sweep.
+
+        Returns
+        -------
+        grid : list of Scenario
+            The cells in [T][D][B][S][realisation] order.
+        plain : list of Scenario
+            The plain references (b = ``b_ref``, sigma = 0, no pc) in [T][D][realisation] order.
+        """
         grid, plain = [], []
         for tn in self.tasks:
             tk = task(tn)
@@ -155,8 +235,23 @@ def _smallest_sigma_within(c: np.ndarray, tol: float) -> tuple[int, int]:
 
 
 def global_best(cost: np.ndarray, bad: np.ndarray, margin: float = 0.0) -> tuple[int, int]:
-    """(b index, sigma index) of the setting with the least mean cost over all delays, stable at all of
-    them if any is; a larger sigma only when it beats a smaller one by more than ``margin``."""
+    """The setting with the least mean cost over all delays, stable at all of them if any is; a larger sigma
+    only when it beats a smaller one by more than ``margin``.
+
+    Parameters
+    ----------
+    cost : ndarray
+        Cost [D, B, S] (1 = plain wave variables).
+    bad : ndarray of bool
+        Unstable cells [D, B, S].
+    margin : float
+        Fraction a larger sigma must gain.
+
+    Returns
+    -------
+    (int, int)
+        (b index, sigma index).
+    """
     c = np.where(bad.any(axis=0), np.inf, cost.mean(axis=0))
     if not np.isfinite(c).any():
         c = cost.mean(axis=0)
@@ -165,13 +260,35 @@ def global_best(cost: np.ndarray, bad: np.ndarray, margin: float = 0.0) -> tuple
 
 def select_path(cost: np.ndarray, bad: np.ndarray, bs, sigmas, smooth: int = 1,
                 margin: float = 0.0) -> list[tuple[float, float]]:
-    """Per delay, the (b, sigma) of least cost averaged over +-``smooth`` neighbouring delays among cells
-    stable at all those delays; the smallest sigma wins ties within 0.5 % (sigma leaves 0 only where it
-    measurably helps). ``margin`` (fraction): stay at the table-wide best setting unless the local
-    best beats it by more than this -- every switch costs (a ramp, a transient), so the schedule
-    moves only where the table shows a real gain -- and take sigma > 0 only where it beats a smaller
-    sigma by more than this (on steady cells sigma = 4 gains < 1 %, on delay bursts it costs 14 %:
-    docs/experiment.md)."""
+    """The gain path: per delay, the (b, sigma) of least cost averaged over +-``smooth`` neighbouring delays
+    among cells stable at all those delays; the smallest sigma wins ties within 0.5 % (sigma leaves 0 only
+    where it measurably helps).
+
+    ``margin``: stay at the table-wide best setting unless the local best beats it by more than this --
+    every switch costs (a ramp, a transient), so the schedule moves only where the table shows a real gain
+    -- and take sigma > 0 only where it beats a smaller sigma by more than this (on steady cells sigma = 4
+    gains < 1 %, on delay bursts it costs 14 %: docs/experiment.md).
+
+    Parameters
+    ----------
+    cost : ndarray
+        Cost [D, B, S].
+    bad : ndarray of bool
+        Unstable cells [D, B, S].
+    bs : sequence of float
+        The b axis (N s/m).
+    sigmas : sequence of float
+        The sigma axis (1/s).
+    smooth : int
+        Neighbouring delays averaged on each side.
+    margin : float
+        Fraction (see above).
+
+    Returns
+    -------
+    list of (float, float)
+        (b, sigma) per delay (N s/m, 1/s).
+    """
     D, B, S = cost.shape
     gb, gs = global_best(cost, bad, margin)
     out = []
@@ -194,7 +311,37 @@ def select_path(cost: np.ndarray, bad: np.ndarray, bs, sigmas, smooth: int = 1,
 
 @dataclass(frozen=True)
 class GainTable:
-    """A loaded or computed table (see module docstring for the fields)."""
+    """A loaded or computed table (module docstring: the JSON it is stored as).
+
+    Attributes
+    ----------
+    delays_s, bs, sigmas : tuple of float
+        The axes (s, N s/m, 1/s).
+    tasks : tuple of str
+        The tasks swept.
+    metrics : dict of str to ndarray
+        pos_rms (m), F_rms, F_err (N), xdot_rms, xdot_err (m/s) per [T][D][B][S].
+    plain : dict of str to ndarray
+        The same of plain wave variables per [T][D].
+    unstable : ndarray of bool
+        [T][D][B][S].
+    cost : ndarray
+        The objective per [D][B][S] (1 = plain).
+    objective : dict
+        Its name, version, keys, ``b_ref``, ``smooth`` (and ``margin``).
+    path : tuple of (float, float)
+        (b, sigma) per delay, all tasks: what the master follows.
+    sigma_path : tuple of float
+        sigma at ``b_ref`` per delay: the seed's schedule.
+    fallback : (float, float)
+        (b, sigma) of least worst-case cost over all delays: used without a forecast.
+    pc : bool
+        The passivity controller was on in the sweep.
+    scenario : dict
+        How the sweep was run.
+    task_paths : dict of str to tuple
+        The path tuned for one task, by task.
+    """
 
     delays_s: tuple[float, ...]
     bs: tuple[float, ...]
@@ -213,14 +360,42 @@ class GainTable:
     task_paths: dict = field(default_factory=dict)
 
     def for_task(self, name: str | None) -> GainTable:
-        """This table with ``path`` replaced by the one tuned for task ``name`` (None/"all": unchanged)."""
+        """This table with ``path`` replaced by the one tuned for a task.
+
+        Parameters
+        ----------
+        name : str or None
+            The task; None, ``all`` or a task without a path of its own: unchanged.
+
+        Returns
+        -------
+        GainTable
+        """
         if name in (None, "all") or name not in self.task_paths:
             return self
         return replace(self, path=tuple(tuple(p) for p in self.task_paths[name]))
 
     @classmethod
     def from_path(cls, delays_s, path, sigma_path=None, fallback=None, pc: bool = True) -> GainTable:
-        """A hand-made table (tests, site overrides): just the delays and their (b, sigma)."""
+        """A hand-made table (tests, site overrides): just the delays and their (b, sigma).
+
+        Parameters
+        ----------
+        delays_s : sequence of float
+            Forecast one-way delays (s).
+        path : sequence of (float, float)
+            (b, sigma) per delay (N s/m, 1/s).
+        sigma_path : sequence of float, optional
+            The sigma-only schedule (default the path's sigmas).
+        fallback : (float, float), optional
+            Gains without a forecast (default the first entry).
+        pc : bool
+            Recorded as the sweep's passivity controller.
+
+        Returns
+        -------
+        GainTable
+        """
         d = tuple(float(x) for x in delays_s)
         p = tuple((float(b), float(s)) for b, s in path)
         bs = tuple(sorted({b for b, _ in p}))
@@ -232,10 +407,26 @@ class GainTable:
                    tuple(fallback) if fallback is not None else p[0], pc, {"hand_made": True})
 
     def lookup(self, delay_s: float) -> tuple[float, float, str]:
-        """(b, sigma, why) for a forecast one-way delay (s). NaN: the fallback (no forecast). Outside the
-        grid: the nearest end. Between two grid delays: b interpolated in log b over log delay (b is
-        the knob with leverage and moves smoothly), sigma the smaller of the two (the surface is not
-        known in between)."""
+        """The gains for a forecast one-way delay.
+
+        Outside the grid: the nearest end. Between two grid delays: b interpolated in log b over log delay (b
+        is the knob with leverage and moves smoothly), sigma the smaller of the two (the surface is not known in
+        between).
+
+        Parameters
+        ----------
+        delay_s : float
+            Forecast one-way delay (s); NaN: the fallback (no forecast).
+
+        Returns
+        -------
+        b : float
+            Wave impedance (N s/m).
+        sigma : float
+            Energy-balance gain (1/s).
+        why : str
+            Where in the table it comes from.
+        """
         d = self.delays_s
         if not math.isfinite(delay_s):
             return self.fallback[0], self.fallback[1], "no forecast: fallback"
@@ -255,7 +446,18 @@ class GainTable:
             f"table between {d[lo] * 1e3:.0f} and {d[hi] * 1e3:.0f} ms"
 
     def sigma_lookup(self, delay_s: float) -> float:
-        """The seed's sigma-only schedule: sigma of ``sigma_path`` (b stays at b_ref); 0 without a forecast."""
+        """The seed's sigma-only schedule: sigma of ``sigma_path`` at the nearest delay (b stays at b_ref).
+
+        Parameters
+        ----------
+        delay_s : float
+            Forecast one-way delay (s); NaN: no forecast.
+
+        Returns
+        -------
+        float
+            sigma (1/s); 0 without a forecast.
+        """
         d = self.delays_s
         if not math.isfinite(delay_s):
             return 0.0
@@ -263,12 +465,24 @@ class GainTable:
         return self.sigma_path[i]
 
     def best_fixed(self) -> tuple[float, float]:
-        """The single (b, sigma) of least mean cost over the table's delays (stable everywhere if any),
-        with the path's sigma margin."""
+        """The single setting of least mean cost over the table's delays (stable everywhere if any), with the
+        path's sigma margin.
+
+        Returns
+        -------
+        (float, float)
+            (b, sigma) (N s/m, 1/s).
+        """
         jb, js = global_best(self.cost, self.unstable.any(axis=0), float(self.objective.get("margin", 0.0)))
         return float(self.bs[jb]), float(self.sigmas[js])
 
     def to_json(self) -> dict:
+        """The table as the JSON object of the module docstring (schema_version 2).
+
+        Returns
+        -------
+        dict
+        """
         def lst(a):
             return np.asarray(a).tolist()
 
@@ -291,11 +505,35 @@ class GainTable:
         }
 
     def save(self, path: str | Path) -> None:
+        """Write the table as JSON.
+
+        Parameters
+        ----------
+        path : str or Path
+            The file.
+        """
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
 
     @classmethod
     def from_json(cls, obj: dict, source: str = "<table>") -> GainTable:
-        """Validate and load; raises :class:`TableError` naming the first problem found."""
+        """Validate and load a table object.
+
+        Parameters
+        ----------
+        obj : dict
+            The parsed JSON.
+        source : str
+            Its name, for messages.
+
+        Returns
+        -------
+        GainTable
+
+        Raises
+        ------
+        TableError
+            Naming the first problem found (schema version, a missing key, a shape, NaN, an order, a bound).
+        """
         if not isinstance(obj, dict):
             raise TableError(f"{source}: not a JSON object")
         v = obj.get("schema_version")
@@ -367,6 +605,22 @@ class GainTable:
 
     @classmethod
     def load(cls, path: str | Path) -> GainTable:
+        """Read and validate a table file.
+
+        Parameters
+        ----------
+        path : str or Path
+            The JSON file.
+
+        Returns
+        -------
+        GainTable
+
+        Raises
+        ------
+        TableError
+            The file cannot be read, is not JSON, or is not a valid table.
+        """
         p = Path(path)
         try:
             text = p.read_text()
@@ -380,7 +634,17 @@ class GainTable:
 
 
 def scenario_dict(sc: Scenario) -> dict:
-    """A JSON-able description of a scenario (trace samples and long schedules elided)."""
+    """A JSON-able description of a scenario (trace samples and long schedules elided).
+
+    Parameters
+    ----------
+    sc : Scenario
+        The scenario.
+
+    Returns
+    -------
+    dict
+    """
     d = asdict(sc)
     for key in ("m2s", "s2m"):
         if d.get(key) and d[key]["delay"]["trace_s"]:
@@ -392,8 +656,21 @@ def scenario_dict(sc: Scenario) -> dict:
 
 
 def build_table(spec: TableSpec, workers: int = 1, progress=None) -> GainTable:
-    """Run the sweep (all cells x seeds in vectorised batches over ``workers`` processes) and derive the
-    table."""
+    """Run the sweep (all cells x realisations in vectorised batches over processes) and derive the table.
+
+    Parameters
+    ----------
+    spec : TableSpec
+        What to sweep.
+    workers : int
+        Processes.
+    progress : callable, optional
+        Called with configuration-steps done.
+
+    Returns
+    -------
+    GainTable
+    """
     grid, plain = spec.scenarios()
     res = simulate_many(grid + plain, workers=workers, progress=progress)
     T, D, B, S, K = len(spec.tasks), len(spec.delays_s), len(spec.bs), len(spec.sigmas), spec.realisations

@@ -23,8 +23,14 @@ from common.wire.packet import FLAG_SAFE
 
 @dataclass(frozen=True)
 class SlaveParams(PortParams):
-    """The slave's ``[control]``: :class:`~common.proto.peer.PortParams` (b must equal the master's
-    starting b; the packets then carry the b to decode with) plus the environment ``wall``."""
+    """The slave's ``[control]``: :class:`~common.proto.peer.PortParams` (rate_hz, b, timeout_ms, pc, plant;
+    b must equal the master's starting b, the packets then carry the b to decode with) plus the environment.
+
+    Parameters
+    ----------
+    wall : Wall
+        The environment the slave touches.
+    """
 
     wall: Wall = field(default_factory=Wall)
 
@@ -57,13 +63,52 @@ class SlaveCore:
         return pkt.sigma if pkt is not None and pkt.sigma >= 0 else 0.0
 
     def receive(self, datagram: bytes, now_ns: int):
-        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`)."""
+        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`).
+
+        Parameters
+        ----------
+        datagram : bytes
+            What arrived.
+        now_ns : int
+            Arrival time (ns, monotonic clock).
+
+        Returns
+        -------
+        Packet or None
+            The packet if it was accepted.
+        """
         return self.port.receive(datagram, now_ns)
 
     def bye(self, now_ns: int) -> bytes:
+        """The last packet: the master goes safe at once.
+
+        Parameters
+        ----------
+        now_ns : int
+            Send time (ns, monotonic clock).
+
+        Returns
+        -------
+        bytes
+        """
         return self.port.bye(now_ns)
 
     def tick(self, k: int, now_ns: int) -> TickOut:
+        """One control tick: the incoming wave with the packet's sigma and b, the PD port, the slave plant against
+        the wall, the packet to send.
+
+        Parameters
+        ----------
+        k : int
+            Tick number.
+        now_ns : int
+            Tick time (ns, monotonic clock).
+
+        Returns
+        -------
+        TickOut
+            The datagram, the ``/slave/state`` row and the events (``safe``/``resume``, the port's, the link's).
+        """
         events = self.port.take_events()
         sigma = self.sigma
         s = self.port.step(now_ns, sigma, self.p.pc)
