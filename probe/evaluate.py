@@ -26,6 +26,23 @@ from probe.predictors import Predictor
 
 @dataclass(frozen=True)
 class Scores:
+    """A predictor's scores (module docstring).
+
+    Attributes
+    ----------
+    mae, rmse, p95 : float
+        Mean, RMS and 95th percentile of the absolute error (ms).
+    mape : float
+        Mean absolute error relative to the measured value (%).
+    within20 : float
+        Forecasts within 20 % of the measured value (%).
+    samples : int
+        Forecasts scored.
+    coverage95 : float
+        Share of scored samples at or below the upper bound (0..1; NaN without bounds).
+    width95 : float
+        Mean of the bound minus the point forecast (ms).
+    """
     mae: float
     rmse: float
     p95: float
@@ -36,14 +53,34 @@ class Scores:
     width95: float = math.nan
 
     def as_dict(self) -> dict[str, float | int]:
+        """The scores as a dict, for JSON.
+
+        Returns
+        -------
+        dict
+        """
         return {"mae": self.mae, "rmse": self.rmse, "p95": self.p95, "mape": self.mape,
                 "within20": self.within20, "coverage95": self.coverage95, "width95": self.width95,
                 "samples": self.samples}
 
 
 def score(measured: np.ndarray, forecast: np.ndarray, upper: np.ndarray | None = None) -> Scores:
-    """Metrics of ``forecast`` (and of the upper bound ``upper``, if given) against ``measured`` over
-    the positions where measured and forecast are finite."""
+    """Metrics of a forecast (and of its upper bound) against the measured values, over the positions where
+    both measured and forecast are finite.
+
+    Parameters
+    ----------
+    measured : ndarray
+        Measured RTTs (ms; NaN: lost).
+    forecast : ndarray
+        The forecasts for the same indices (ms; NaN: none).
+    upper : ndarray, optional
+        Upper bounds made with the forecasts (ms).
+
+    Returns
+    -------
+    Scores
+    """
     m = np.asarray(measured, float)
     f = np.asarray(forecast, float)
     ok = np.isfinite(m) & np.isfinite(f)
@@ -75,9 +112,23 @@ def score(measured: np.ndarray, forecast: np.ndarray, upper: np.ndarray | None =
 
 def run_forecasts(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1,
                   on_step: Callable[[Predictor, int], None] | None = None) -> np.ndarray:
-    """Feed the trace to each predictor causally; row j: predictor j's H-step forecast for index i.
+    """Feed the trace to each predictor causally.
 
-    ``on_step(p, i)`` is called after predictor ``p`` has absorbed sample i (for plots: AR coefficients).
+    Parameters
+    ----------
+    rtt_ms : ndarray
+        The trace (ms; NaN: lost).
+    predictors : sequence of Predictor
+        Fresh predictors (their state advances).
+    horizon : int
+        H (samples, >= 1).
+    on_step : callable, optional
+        ``on_step(p, i)`` after predictor ``p`` has absorbed sample i (for plots: AR coefficients).
+
+    Returns
+    -------
+    ndarray
+        Row j: predictor j's H-step forecast for index i (ms; NaN where none was made).
     """
     return run_forecasts_upper(rtt_ms, predictors, horizon, on_step, None)[0]
 
@@ -85,8 +136,29 @@ def run_forecasts(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: 
 def run_forecasts_upper(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1,
                         on_step: Callable[[Predictor, int], None] | None = None, q: float | None = 0.95
                         ) -> tuple[np.ndarray, np.ndarray | None]:
-    """As :func:`run_forecasts`, plus (unless ``q`` is None) each predictor's ``forecast_upper(q, H)``
-    made at the same moment as its forecast."""
+    """As :func:`run_forecasts`, plus each predictor's ``forecast_upper(q, H)`` made at the same moment as its
+    forecast.
+
+    Parameters
+    ----------
+    rtt_ms : ndarray
+        The trace (ms).
+    predictors : sequence of Predictor
+        Fresh predictors.
+    horizon : int
+        H (samples, >= 1).
+    on_step : callable, optional
+        As for :func:`run_forecasts`.
+    q : float or None
+        The bound's quantile (None: no bounds).
+
+    Returns
+    -------
+    forecasts : ndarray
+        (predictors, samples) (ms).
+    upper : ndarray or None
+        The bounds, the same shape (ms).
+    """
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     x = np.asarray(rtt_ms, float)
@@ -113,14 +185,52 @@ def run_forecasts_upper(rtt_ms: np.ndarray, predictors: Sequence[Predictor], hor
 
 def evaluate(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1
              ) -> tuple[dict[str, Scores], np.ndarray, np.ndarray]:
-    """Scores per predictor name on the common scored set, the forecasts, and the scored mask."""
+    """Score each predictor on the common scored set.
+
+    Parameters
+    ----------
+    rtt_ms : ndarray
+        The trace (ms; NaN: lost).
+    predictors : sequence of Predictor
+        Fresh predictors.
+    horizon : int
+        H (samples).
+
+    Returns
+    -------
+    scores : dict of str to Scores
+        By predictor name.
+    forecasts : ndarray
+        (predictors, samples) (ms).
+    mask : ndarray of bool
+        The samples scored (measured, and every predictor had a forecast).
+    """
     res, fc, _, mask = evaluate_upper(rtt_ms, predictors, horizon)
     return res, fc, mask
 
 
 def evaluate_upper(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1, q: float = 0.95
                    ) -> tuple[dict[str, Scores], np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`evaluate` with the upper bounds: (scores, forecasts, upper bounds, scored mask)."""
+    """:func:`evaluate` with the upper bounds.
+
+    Parameters
+    ----------
+    rtt_ms : ndarray
+        The trace (ms; NaN: lost).
+    predictors : sequence of Predictor
+        Fresh predictors.
+    horizon : int
+        H (samples).
+    q : float
+        The bound's quantile.
+
+    Returns
+    -------
+    scores : dict of str to Scores
+    forecasts, upper : ndarray
+        (predictors, samples) (ms).
+    mask : ndarray of bool
+    """
     x = np.asarray(rtt_ms, float)
     fc, upper = run_forecasts_upper(x, predictors, horizon, None, q)
     mask = np.isfinite(x) & np.all(np.isfinite(fc), axis=0)

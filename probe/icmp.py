@@ -30,7 +30,18 @@ SOL_RAW = 255  # linux/socket.h (not exported by Python)
 
 
 def checksum(data: bytes) -> int:
-    """RFC 1071 Internet checksum."""
+    """RFC 1071 Internet checksum.
+
+    Parameters
+    ----------
+    data : bytes
+        The ICMP message (padded to an even length).
+
+    Returns
+    -------
+    int
+        The 16-bit checksum (0 over a message that carries a correct one).
+    """
     if len(data) % 2:
         data += b"\0"
     s = sum(struct.unpack(f"!{len(data) // 2}H", data))
@@ -40,9 +51,22 @@ def checksum(data: bytes) -> int:
 
 
 class IcmpCore:
-    """Build echo requests and match echo replies. ``ip_header``: replies start with an IPv4 header
-    (raw sockets) or with the ICMP header (datagram sockets). With datagram sockets the kernel
-    rewrites the identifier to the socket's port, so pass that as ``ident``."""
+    """Build echo requests and match echo replies (sans-I/O).
+
+    Parameters
+    ----------
+    ident : int
+        ICMP identifier (16 bits). With datagram sockets the kernel rewrites it to the socket's port, so
+        pass that.
+    timeout_ns : int
+        Wait before a probe counts as lost (ns).
+    payload_size : int
+        Bytes after the ICMP header (>= 16: the nonce and the full sequence number).
+    ip_header : bool
+        Replies start with an IPv4 header (raw sockets) or with the ICMP header (datagram sockets).
+    nonce : bytes, optional
+        The prober's 8-byte nonce (default random).
+    """
 
     def __init__(self, ident: int, timeout_ns: int, payload_size: int = 56, ip_header: bool = True,
                  nonce: bytes | None = None):
@@ -57,6 +81,20 @@ class IcmpCore:
         self.tracker = Tracker(timeout_ns)
 
     def request(self, seq: int, now_ns: int) -> bytes:
+        """The echo request of a probe, recorded as sent.
+
+        Parameters
+        ----------
+        seq : int
+            Full sequence number (its low 16 bits go in the header).
+        now_ns : int
+            Send time (ns, monotonic clock).
+
+        Returns
+        -------
+        bytes
+            The ICMP message.
+        """
         body = _BODY.pack(self.nonce, seq).ljust(self.payload_size, b"\xa5")
         hdr = _HDR.pack(ICMP_ECHO_REQUEST, 0, 0, self.ident, seq & 0xFFFF)
         csum = checksum(hdr + body)
@@ -64,7 +102,18 @@ class IcmpCore:
         return _HDR.pack(ICMP_ECHO_REQUEST, 0, csum, self.ident, seq & 0xFFFF) + body
 
     def parse(self, data: bytes) -> int | None:
-        """The full seq if ``data`` is one of our echo replies, else None (and counted)."""
+        """Whether a datagram is one of our echo replies (foreign and malformed ones are counted).
+
+        Parameters
+        ----------
+        data : bytes
+            The datagram as received.
+
+        Returns
+        -------
+        int or None
+            Its full sequence number, or None.
+        """
         st = self.tracker.stats
         if self.ip_header:
             if len(data) < 20 or data[0] >> 4 != 4:
@@ -92,6 +141,20 @@ class IcmpCore:
         return seq
 
     def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None:
+        """The sample of an echo reply.
+
+        Parameters
+        ----------
+        data : bytes
+            The datagram.
+        recv_ns : int
+            Its receive time (ns, monotonic clock; the kernel stamp when there is one).
+
+        Returns
+        -------
+        Sample or None
+            None when it is not ours, or a late or duplicate reply.
+        """
         seq = self.parse(data)
         if seq is None:
             return None
@@ -99,8 +162,24 @@ class IcmpCore:
 
 
 def open_icmp_socket(mode: str = "auto") -> tuple[socket.socket, bool]:
-    """Open an ICMP socket: ``mode`` 'raw', 'dgram' or 'auto' (raw, then dgram). Returns
-    (socket, has_ip_header). Raises ProberError explaining the permission needed."""
+    """Open an ICMP socket.
+
+    Parameters
+    ----------
+    mode : str
+        'raw', 'dgram' or 'auto' (raw, then dgram).
+
+    Returns
+    -------
+    sock : socket.socket
+    has_ip_header : bool
+        Replies carry the IPv4 header (raw sockets).
+
+    Raises
+    ------
+    ProberError
+        Explaining the permission needed.
+    """
     if mode not in ("auto", "raw", "dgram"):
         raise ValueError(f"unknown ICMP socket mode {mode!r}")
     problems = []
@@ -131,7 +210,24 @@ def open_icmp_socket(mode: str = "auto") -> tuple[socket.socket, bool]:
 
 
 class IcmpProber(SocketProber):
-    """ICMP echo to ``target`` (IPv4 address or name). ``timeout_s``: wait before a probe is lost."""
+    """ICMP echo prober (:class:`~probe.prober.SocketProber`).
+
+    Parameters
+    ----------
+    target : str
+        IPv4 address or name.
+    timeout_s : float
+        Wait before a probe counts as lost (s).
+    payload_size : int
+        Bytes after the ICMP header (56 as ping).
+    mode : str
+        Socket: 'raw', 'dgram' or 'auto'.
+
+    Raises
+    ------
+    ProberError
+        The name does not resolve, or no ICMP socket may be opened.
+    """
 
     def __init__(self, target: str, timeout_s: float = 1.0, payload_size: int = 56, mode: str = "auto"):
         try:

@@ -35,7 +35,18 @@ _ANC = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 def enable_kernel_stamps(sock: socket.socket) -> bool:
-    """Ask the kernel to attach receive timestamps to every datagram (False if unsupported)."""
+    """Ask the kernel to attach receive timestamps (``SO_TIMESTAMPNS``) to every datagram.
+
+    Parameters
+    ----------
+    sock : socket.socket
+        The socket.
+
+    Returns
+    -------
+    bool
+        False if unsupported.
+    """
     try:
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         return True
@@ -44,7 +55,21 @@ def enable_kernel_stamps(sock: socket.socket) -> bool:
 
 
 def kernel_stamp(ancdata: list, clock: Callable[[], int] = time.monotonic_ns) -> int:
-    """The datagram's kernel receive time on the monotonic clock, else ``clock()`` now."""
+    """The datagram's kernel receive time on the monotonic clock, else the clock now.
+
+    Parameters
+    ----------
+    ancdata : list
+        ``recvmsg``'s ancillary data.
+    clock : callable
+        Monotonic clock (ns); a clock other than ``time.monotonic_ns`` (a test's) is used as it is.
+
+    Returns
+    -------
+    int
+        Receive time (ns, monotonic clock); the kernel stamp only when it is plausible (within the last
+        2 s).
+    """
     now = clock()
     for level, typ, data in ancdata:
         if level == socket.SOL_SOCKET and typ == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
@@ -57,15 +82,44 @@ def kernel_stamp(ancdata: list, clock: Callable[[], int] = time.monotonic_ns) ->
 
 def recv_stamped(sock: socket.socket, bufsize: int = 65535,
                  clock: Callable[[], int] = time.monotonic_ns) -> tuple[bytes, object, int]:
-    """``recvfrom`` plus the datagram's receive stamp (kernel timestamp when enabled)."""
+    """``recvfrom`` plus the datagram's receive stamp (the kernel timestamp when enabled).
+
+    Parameters
+    ----------
+    sock : socket.socket
+        A non-blocking socket.
+    bufsize : int
+        Largest datagram (bytes).
+    clock : callable
+        Monotonic clock (ns).
+
+    Returns
+    -------
+    data : bytes
+    addr : object
+        Source address.
+    stamp : int
+        Receive time (ns, monotonic clock).
+    """
     data, anc, _flags, addr = sock.recvmsg(bufsize, _ANC)
     return data, addr, kernel_stamp(anc, clock)
 
 
 @dataclass(frozen=True, slots=True)
 class Sample:
-    """One probe. ``rtt_ms`` is NaN when it timed out. ``offset_ms``: UDP echo's NTP-style estimate
-    of (server clock - client clock), NaN for ICMP. ``sent_ns``: client monotonic send time."""
+    """One probe.
+
+    Attributes
+    ----------
+    seq : int
+        Its sequence number.
+    sent_ns : int
+        Client send time (ns, monotonic clock).
+    rtt_ms : float
+        Round trip (ms; NaN when it timed out).
+    offset_ms : float
+        UDP echo's NTP-style estimate of server clock - client clock (ms; NaN for ICMP).
+    """
 
     seq: int
     sent_ns: int
@@ -79,7 +133,25 @@ class Sample:
 
 @dataclass
 class ProbeStats:
-    """Counters; ``late`` = reply after its probe was declared lost, ``stray`` = not ours / unknown seq."""
+    """A prober's counters.
+
+    Attributes
+    ----------
+    sent, received, lost : int
+        Probes sent, answered, timed out.
+    late : int
+        Replies after their probe was declared lost.
+    duplicate : int
+        Second replies to a probe.
+    stray : int
+        Replies that are not ours or name an unknown seq.
+    malformed : int
+        Datagrams that do not parse.
+    send_errors : int
+        Sends the kernel refused.
+    errors : dict of str to int
+        Socket errors by exception name.
+    """
 
     sent: int = 0
     received: int = 0
@@ -92,6 +164,12 @@ class ProbeStats:
     errors: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
+        """The counters as plain data, for JSON.
+
+        Returns
+        -------
+        dict
+        """
         d = {k: getattr(self, k) for k in ("sent", "received", "lost", "late", "duplicate", "stray",
                                            "malformed", "send_errors")}
         d["errors"] = dict(self.errors)
@@ -101,9 +179,15 @@ class ProbeStats:
 class Tracker:
     """Outstanding-probe bookkeeping: match replies by seq, expire timeouts, classify late/duplicate.
 
-    Pure: every method takes the time. ``timeout_ns`` is how long a probe waits before it counts as
-    lost. Completed seqs are remembered (bounded) so a second reply is a duplicate, a reply to an
-    expired probe is late, and anything else is stray.
+    Pure: every method takes the time. Completed seqs are remembered (bounded) so a second reply is a
+    duplicate, a reply to an expired probe is late, and anything else is stray.
+
+    Parameters
+    ----------
+    timeout_ns : int
+        How long a probe waits before it counts as lost (ns, > 0).
+    memory : int
+        Completed seqs remembered.
     """
 
     def __init__(self, timeout_ns: int, memory: int = 65536):
@@ -116,6 +200,15 @@ class Tracker:
         self._done: OrderedDict[int, bool] = OrderedDict()  # seq -> answered (True) / lost (False)
 
     def sent(self, seq: int, sent_ns: int) -> None:
+        """Record a probe as sent.
+
+        Parameters
+        ----------
+        seq : int
+            Its sequence number.
+        sent_ns : int
+            Send time (ns, monotonic clock).
+        """
         self._out[seq] = sent_ns
         self.stats.sent += 1
 
@@ -125,10 +218,39 @@ class Tracker:
             self._done.popitem(last=False)
 
     def sent_ns(self, seq: int) -> int | None:
+        """When an outstanding probe was sent.
+
+        Parameters
+        ----------
+        seq : int
+            Its sequence number.
+
+        Returns
+        -------
+        int or None
+            Send time (ns); None when not outstanding.
+        """
         return self._out.get(seq)
 
     def reply(self, seq: int, recv_ns: int, dwell_ns: int = 0, offset_ms: float = NAN) -> Sample | None:
-        """A valid reply for ``seq`` arrived at ``recv_ns``; ``dwell_ns`` is time spent at the far end."""
+        """A valid reply arrived.
+
+        Parameters
+        ----------
+        seq : int
+            The probe's sequence number.
+        recv_ns : int
+            Receive time (ns, monotonic clock).
+        dwell_ns : int
+            Time spent at the far end (ns), removed from the RTT.
+        offset_ms : float
+            The far end's clock offset estimate (ms), passed through.
+
+        Returns
+        -------
+        Sample or None
+            The sample (RTT in ms, never negative); None for a duplicate, late or stray reply (counted).
+        """
         sent = self._out.pop(seq, None)
         if sent is None:
             state = self._done.get(seq)
@@ -145,7 +267,18 @@ class Tracker:
         return Sample(seq, sent, rtt / 1e6, offset_ms)
 
     def expire(self, now_ns: int) -> list[Sample]:
-        """Probes older than the timeout, as lost samples (oldest first)."""
+        """Probes older than the timeout, as lost samples.
+
+        Parameters
+        ----------
+        now_ns : int
+            Current time (ns, monotonic clock).
+
+        Returns
+        -------
+        list of Sample
+            Oldest first, ``rtt_ms`` NaN.
+        """
         out = []
         while self._out:
             seq, sent = next(iter(self._out.items()))
@@ -158,7 +291,12 @@ class Tracker:
         return out
 
     def flush(self) -> list[Sample]:
-        """Declare everything outstanding lost (used when a run ends)."""
+        """Declare everything outstanding lost (used when a run ends).
+
+        Returns
+        -------
+        list of Sample
+        """
         return self.expire(2**62)
 
     @property
@@ -166,6 +304,13 @@ class Tracker:
         return len(self._out)
 
     def next_deadline(self) -> int | None:
+        """When the oldest outstanding probe times out.
+
+        Returns
+        -------
+        int or None
+            Time (ns, monotonic clock); None when nothing is outstanding.
+        """
         if not self._out:
             return None
         return next(iter(self._out.values())) + self.timeout_ns
@@ -176,9 +321,37 @@ class ProbeCore(Protocol):
 
     tracker: Tracker
 
-    def request(self, seq: int, now_ns: int) -> bytes: ...
+    def request(self, seq: int, now_ns: int) -> bytes:
+        """The request datagram of a probe (recorded as sent in ``tracker``).
 
-    def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None: ...
+        Parameters
+        ----------
+        seq : int
+            Sequence number.
+        now_ns : int
+            Send time (ns, monotonic clock).
+
+        Returns
+        -------
+        bytes
+        """
+        ...
+
+    def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None:
+        """The sample of a received datagram, or None.
+
+        Parameters
+        ----------
+        data : bytes
+            The datagram.
+        recv_ns : int
+            Receive time (ns, monotonic clock).
+
+        Returns
+        -------
+        Sample or None
+        """
+        ...
 
 
 class ProberError(RuntimeError):
@@ -186,7 +359,19 @@ class ProberError(RuntimeError):
 
 
 class SocketProber:
-    """The thin socket adapter around a :class:`ProbeCore`; ICMP and UDP probers subclass it."""
+    """The thin socket adapter around a :class:`ProbeCore`; ICMP and UDP probers subclass it.
+
+    Parameters
+    ----------
+    core : ProbeCore
+        The protocol.
+    sock : socket.socket
+        Its socket (made non-blocking, kernel stamps enabled).
+    dest : tuple or None
+        Where to send (None: the socket is connected).
+    clock : callable
+        Monotonic clock (ns).
+    """
 
     def __init__(self, core: ProbeCore, sock: socket.socket, dest: tuple | None,
                  clock: Callable[[], int] = time.monotonic_ns):
@@ -203,10 +388,28 @@ class SocketProber:
         return self.core.tracker.stats
 
     def fileno(self) -> int:
+        """The socket's file descriptor, for ``select``.
+
+        Returns
+        -------
+        int
+        """
         return self.sock.fileno()
 
     def send(self, now_ns: int | None = None) -> int:
-        """Send the next probe now (``now_ns`` overrides the send stamp). Returns its seq."""
+        """Send the next probe now. A send the kernel refuses is counted and the probe times out: a loss the user
+        sees.
+
+        Parameters
+        ----------
+        now_ns : int, optional
+            Overrides the send stamp (ns).
+
+        Returns
+        -------
+        int
+            Its sequence number.
+        """
         seq = self._seq
         self._seq += 1
         t = self.clock() if now_ns is None else now_ns
@@ -224,7 +427,18 @@ class SocketProber:
         return seq
 
     def poll(self, now_ns: int | None = None) -> list[Sample]:
-        """Drain received replies and expire timeouts; never blocks."""
+        """Drain received replies and expire timeouts; never blocks.
+
+        Parameters
+        ----------
+        now_ns : int, optional
+            The time timeouts are judged at (ns; default now).
+
+        Returns
+        -------
+        list of Sample
+            The samples completed since the last call, each probe reported once.
+        """
         out: list[Sample] = []
         for _ in range(10000):  # bounded: a flood cannot pin the caller here forever
             try:
@@ -243,8 +457,27 @@ class SocketProber:
 
     def run(self, count: int, rate_hz: float, on_sample: Callable[[Sample], None] | None = None
             ) -> list[Sample]:
-        """Send ``count`` probes at ``rate_hz`` (absolute schedule, no drift), wait for the last
-        replies up to the timeout, and return all samples ordered by seq."""
+        """Send probes on an absolute schedule (no drift), wait for the last replies up to the timeout.
+
+        Parameters
+        ----------
+        count : int
+            Probes (> 0).
+        rate_hz : float
+            Probes per second (0 < rate <= 100000 Hz).
+        on_sample : callable, optional
+            Called with each sample as it completes.
+
+        Returns
+        -------
+        list of Sample
+            Every probe, ordered by seq.
+
+        Raises
+        ------
+        ValueError
+            A count or rate out of range.
+        """
         if count <= 0 or not (0 < rate_hz <= 100_000):
             raise ValueError("count must be > 0 and 0 < rate <= 100000 Hz")
         period = int(1e9 / rate_hz)
@@ -280,6 +513,7 @@ class SocketProber:
         return samples
 
     def close(self) -> None:
+        """Close the socket."""
         self.sock.close()
 
     def __enter__(self):

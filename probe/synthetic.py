@@ -126,9 +126,30 @@ _GEN = {"cellular": _cellular, "handover": _handover, "satellite": _satellite, "
 
 
 def synthetic_trace(kind: str, duration_s: float = 300.0, interval_s: float = 0.2, seed: int = 0) -> Trace:
-    """A synthetic RTT trace of ``kind`` (see the module docstring): ``duration_s`` seconds sampled every
-    ``interval_s`` seconds, RTT in ms, lost probes NaN. The same (kind, duration, interval, seed) always
-    gives the same trace."""
+    """A synthetic RTT trace (see the module docstring). The same (kind, duration, interval, seed) always gives
+    the same trace.
+
+    Parameters
+    ----------
+    kind : str
+        One of :data:`KINDS`.
+    duration_s : float
+        Trace length (s).
+    interval_s : float
+        Probe interval (s).
+    seed : int
+        Random seed.
+
+    Returns
+    -------
+    Trace
+        RTT in ms (>= 5 ms), lost probes NaN.
+
+    Raises
+    ------
+    ValueError
+        An unknown kind, or an interval <= 0 or longer than the duration.
+    """
     if kind not in _GEN:
         raise ValueError(f"synthetic path kind must be one of {', '.join(KINDS)}, not {kind!r}")
     if not (interval_s > 0 and duration_s >= interval_s and math.isfinite(duration_s)):

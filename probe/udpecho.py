@@ -59,12 +59,45 @@ def _tag(key: bytes, body: bytes) -> bytes:
 
 
 def encode(kind: int, seq: int, t0: int, t1: int = 0, t2: int = 0, key: bytes | None = None) -> bytes:
+    """One datagram of the protocol (module docstring).
+
+    Parameters
+    ----------
+    kind : int
+        ``KIND_REQUEST`` or ``KIND_REPLY``.
+    seq : int
+        The client's probe sequence number.
+    t0 : int
+        Client send stamp (ns, the client's monotonic clock).
+    t1, t2 : int
+        Server receive and send stamps (ns, the server's monotonic clock; 0 in a request).
+    key : bytes, optional
+        HMAC key: the tag is appended.
+
+    Returns
+    -------
+    bytes
+        40 bytes, or 56 with the tag.
+    """
     body = BODY.pack(MAGIC, VERSION, kind, FLAG_TAG if key else 0, 0, seq, t0, t1, t2)
     return body + _tag(key, body) if key else body
 
 
 @dataclass(frozen=True, slots=True)
 class EchoPacket:
+    """One decoded datagram.
+
+    Attributes
+    ----------
+    kind : int
+        ``KIND_REQUEST`` or ``KIND_REPLY``.
+    seq : int
+        The probe's sequence number.
+    t0 : int
+        Client send stamp (ns).
+    t1, t2 : int
+        Server receive and send stamps (ns).
+    """
     kind: int
     seq: int
     t0: int
@@ -73,7 +106,21 @@ class EchoPacket:
 
 
 def decode(data: bytes, key: bytes | None) -> EchoPacket | str:
-    """An :class:`EchoPacket`, or the drop reason as a string (never raises)."""
+    """Decode a datagram (never raises).
+
+    Parameters
+    ----------
+    data : bytes
+        What arrived.
+    key : bytes or None
+        HMAC key; with one, untagged and wrongly tagged datagrams are refused.
+
+    Returns
+    -------
+    EchoPacket or str
+        The packet, or the drop reason (``short``, ``bad_magic``, ``bad_version``, ``bad_kind``,
+        ``bad_length``, ``untagged``, ``bad_tag``).
+    """
     if len(data) < BODY_LEN:
         return "short"
     try:
@@ -99,25 +146,71 @@ def decode(data: bytes, key: bytes | None) -> EchoPacket | str:
 
 @dataclass
 class EchoStats:
+    """The responder's counters.
+
+    Attributes
+    ----------
+    answered : int
+        Requests answered.
+    dropped : dict of str to int
+        Datagrams dropped, by reason.
+    """
     answered: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
 
     def drop(self, reason: str) -> None:
+        """Count a dropped datagram.
+
+        Parameters
+        ----------
+        reason : str
+            Why.
+        """
         self.dropped[reason] = self.dropped.get(reason, 0) + 1
 
     def as_dict(self) -> dict:
+        """The counters as plain data, for JSON.
+
+        Returns
+        -------
+        dict
+        """
         return {"answered": self.answered, "dropped": dict(self.dropped)}
 
 
 class TokenBuckets:
-    """Per-source token buckets (``rate`` tokens/s, depth ``burst``), at most ``max_sources`` tracked
-    (least recently seen evicted), so spoofed sources cannot exhaust memory."""
+    """Per-source token buckets, at most ``max_sources`` tracked (least recently seen evicted), so spoofed
+    sources cannot exhaust memory.
+
+    Parameters
+    ----------
+    rate : float
+        Tokens per second per source (1/s).
+    burst : float
+        Bucket depth (tokens).
+    max_sources : int
+        Sources tracked at most.
+    """
 
     def __init__(self, rate: float, burst: float, max_sources: int = 4096):
         self.rate, self.burst, self.max_sources = float(rate), float(burst), max_sources
         self._b: OrderedDict[object, tuple[float, int]] = OrderedDict()  # src -> (tokens, last_ns)
 
     def allow(self, src: object, now_ns: int) -> bool:
+        """Take a token from a source's bucket if it has one.
+
+        Parameters
+        ----------
+        src : object
+            The source (its address).
+        now_ns : int
+            Current time (ns, monotonic clock).
+
+        Returns
+        -------
+        bool
+            True when the request may be answered.
+        """
         tokens, last = self._b.pop(src, (self.burst, now_ns))
         tokens = min(self.burst, tokens + max(now_ns - last, 0) * 1e-9 * self.rate)
         ok = tokens >= 1.0
@@ -128,8 +221,16 @@ class TokenBuckets:
 
 
 class EchoResponder:
-    """Sans-I/O echo server. ``rate_limit``: requests/s per source IP (None: unlimited); burst is one
-    second's worth (at least 10)."""
+    """Sans-I/O echo server; burst is one second's worth of the rate (at least 10).
+
+    Parameters
+    ----------
+    key : bytes, optional
+        HMAC key: untagged and wrongly tagged requests are dropped (None: no tag is checked; replies are
+        untagged).
+    rate_limit : float or None
+        Requests per second per source IP (None: unlimited).
+    """
 
     def __init__(self, key: bytes | None = None, rate_limit: float | None = 2000.0):
         self.key = key or None
@@ -138,8 +239,24 @@ class EchoResponder:
 
     def handle(self, datagram: bytes, addr: object, now_ns: int,
                send_clock: Callable[[], int] | None = None) -> bytes | None:
-        """The reply to send back to ``addr``, or None (drop counted in ``stats``). ``now_ns``: the
-        receive stamp t1; ``send_clock()`` gives t2 just before the reply is sealed (default t1)."""
+        """The reply to a datagram, or None (the drop is counted in ``stats``).
+
+        Parameters
+        ----------
+        datagram : bytes
+            What arrived.
+        addr : object
+            Its source address (the rate limit's key).
+        now_ns : int
+            Its receive stamp t1 (ns, the server's monotonic clock).
+        send_clock : callable, optional
+            Gives t2 just before the reply is sealed (default t1).
+
+        Returns
+        -------
+        bytes or None
+            The reply to send back to ``addr``.
+        """
         try:
             p = decode(bytes(datagram), self.key)
             if isinstance(p, str):
@@ -161,7 +278,26 @@ class EchoResponder:
 
 
 def parse_hostport(s: str, default_port: int = DEFAULT_PORT) -> tuple[str, int]:
-    """'host', 'host:port', '[v6]:port', ':port' -> (host, port)."""
+    """'host', 'host:port', '[v6]:port', ':port' -> (host, port).
+
+    Parameters
+    ----------
+    s : str
+        The address.
+    default_port : int
+        The port when none is given.
+
+    Returns
+    -------
+    host : str
+        ``0.0.0.0`` when empty.
+    port : int
+
+    Raises
+    ------
+    ValueError
+        A port that is not a number or out of 0..65535.
+    """
     s = s.strip()
     if s.startswith("["):
         host, _, rest = s[1:].partition("]")
@@ -180,10 +316,26 @@ def parse_hostport(s: str, default_port: int = DEFAULT_PORT) -> tuple[str, int]:
 
 
 class EchoServer:
-    """UDP echo server adapter: binds at construction (``address`` is the bound (host, port), so
-    port 0 works), ``serve(stop_event)`` blocks until the event is set (checked every 50 ms).
-    Safe to run in a thread of a bigger process; the socket is created in the constructing thread's
-    network namespace."""
+    """UDP echo server adapter: binds at construction (``address`` is the bound (host, port), so port 0
+    works), ``serve(stop_event)`` blocks until the event is set (checked every 50 ms). Safe to run in a
+    thread of a bigger process; the socket is created in the constructing thread's network namespace.
+
+    Parameters
+    ----------
+    bind : str or (str, int)
+        ``host:port`` or a (host, port) pair.
+    key : bytes, optional
+        HMAC key.
+    rate_limit : float or None
+        Requests per second per source (None: unlimited).
+    clock : callable
+        Monotonic clock (ns) for the send stamp t2.
+
+    Raises
+    ------
+    ProberError
+        The address cannot be bound.
+    """
 
     def __init__(self, bind: str | tuple[str, int] = ("0.0.0.0", DEFAULT_PORT), key: bytes | None = None,
                  rate_limit: float | None = 2000.0, clock: Callable[[], int] = time.monotonic_ns):
@@ -208,6 +360,17 @@ class EchoServer:
         return self.responder.stats
 
     def serve(self, stop_event: threading.Event) -> EchoStats:
+        """Answer requests until the event is set.
+
+        Parameters
+        ----------
+        stop_event : threading.Event
+            Set to stop (checked every 50 ms).
+
+        Returns
+        -------
+        EchoStats
+        """
         clock, resp, sock = self.clock, self.responder, self.sock
         while not stop_event.is_set():
             r, _, _ = select.select([sock], [], [], 0.05)
@@ -230,9 +393,22 @@ class EchoServer:
         return resp.stats
 
     def close(self) -> None:
+        """Close the socket."""
         self.sock.close()
 
     def start_thread(self, stop_event: threading.Event) -> threading.Thread:
+        """Serve in a daemon thread.
+
+        Parameters
+        ----------
+        stop_event : threading.Event
+            Set to stop it.
+
+        Returns
+        -------
+        threading.Thread
+            The running thread.
+        """
         t = threading.Thread(target=self.serve, args=(stop_event,), name="udp-echo", daemon=True)
         t.start()
         return t
@@ -241,7 +417,25 @@ class EchoServer:
 def serve(bind: str | tuple[str, int], key: bytes | None, stop_event: threading.Event,
           rate_limit: float | None = 2000.0, on_ready: Callable[[EchoServer], None] | None = None
           ) -> EchoStats:
-    """Bind, optionally report the bound server via ``on_ready``, serve until ``stop_event``, close."""
+    """Bind, optionally report the bound server, serve until the event is set, close.
+
+    Parameters
+    ----------
+    bind : str or (str, int)
+        Where to listen.
+    key : bytes or None
+        HMAC key.
+    stop_event : threading.Event
+        Set to stop.
+    rate_limit : float or None
+        Requests per second per source.
+    on_ready : callable, optional
+        Called with the bound :class:`EchoServer` before serving.
+
+    Returns
+    -------
+    EchoStats
+    """
     srv = EchoServer(bind, key, rate_limit)
     try:
         if on_ready:
@@ -252,7 +446,15 @@ def serve(bind: str | tuple[str, int], key: bytes | None, stop_event: threading.
 
 
 class EchoClientCore:
-    """Sans-I/O client: requests with (seq, t0); replies -> samples with dwell removed and offset."""
+    """Sans-I/O client: requests with (seq, t0); replies -> samples with dwell removed and offset.
+
+    Parameters
+    ----------
+    timeout_ns : int
+        Wait before a probe counts as lost (ns).
+    key : bytes, optional
+        HMAC key.
+    """
 
     def __init__(self, timeout_ns: int, key: bytes | None = None):
         self.key = key or None
@@ -260,10 +462,37 @@ class EchoClientCore:
         self.drops = EchoStats()
 
     def request(self, seq: int, now_ns: int) -> bytes:
+        """The request of a probe, recorded as sent.
+
+        Parameters
+        ----------
+        seq : int
+            Sequence number.
+        now_ns : int
+            Send stamp t0 (ns, monotonic clock).
+
+        Returns
+        -------
+        bytes
+        """
         self.tracker.sent(seq, now_ns)
         return encode(KIND_REQUEST, seq, now_ns, key=self.key)
 
     def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None:
+        """The sample of a reply: RTT with the server's dwell removed and the NTP offset.
+
+        Parameters
+        ----------
+        data : bytes
+            The datagram.
+        recv_ns : int
+            Its receive stamp t3 (ns, monotonic clock).
+
+        Returns
+        -------
+        Sample or None
+            None for anything but a valid, matching reply (counted).
+        """
         p = decode(data, self.key)
         if isinstance(p, str) or p.kind != KIND_REPLY:
             self.tracker.stats.malformed += 1
@@ -285,7 +514,24 @@ class EchoClientCore:
 
 
 class UdpEchoProber(SocketProber):
-    """Probe a UDP echo server at ``target`` (host or host:port)."""
+    """Probe a UDP echo server (:class:`~probe.prober.SocketProber`).
+
+    Parameters
+    ----------
+    target : str
+        Host or host:port.
+    port : int, optional
+        Overrides the target's port (default 7450).
+    timeout_s : float
+        Wait before a probe counts as lost (s).
+    key : bytes, optional
+        HMAC key (the server's).
+
+    Raises
+    ------
+    ProberError
+        The host does not resolve.
+    """
 
     def __init__(self, target: str, port: int | None = None, timeout_s: float = 1.0,
                  key: bytes | None = None):

@@ -17,7 +17,22 @@ DIRECTIONS = ("egress", "ingress")
 
 
 def netem_args(spec: NetemSpec) -> list[str]:
-    """The ``netem ...`` option list for a constant/jitter spec (trace replay is NFQUEUE-only)."""
+    """The ``netem ...`` option list for a constant/jitter spec (trace replay is NFQUEUE-only).
+
+    Parameters
+    ----------
+    spec : NetemSpec
+        The impairment.
+
+    Returns
+    -------
+    list of str
+
+    Raises
+    ------
+    InjectorError
+        A trace spec.
+    """
     if spec.trace:
         raise InjectorError("trace replay needs the nfqueue backend")
     args = ["netem", "limit", "100000", "delay", f"{spec.delay_ms:g}ms"]
@@ -31,11 +46,45 @@ def netem_args(spec: NetemSpec) -> list[str]:
 
 
 def ifb_name(dev: str) -> str:
+    """The IFB device an ingress impairment of a device goes through.
+
+    Parameters
+    ----------
+    dev : str
+        The device.
+
+    Returns
+    -------
+    str
+        ``ifb`` + its alphanumerics, at most 15 characters (IFNAMSIZ).
+    """
     return ("ifb" + re.sub(r"[^A-Za-z0-9]", "", dev))[:15]
 
 
 def tc_commands(dev: str, direction: str, spec: NetemSpec, action: str = "add") -> list[list[str]]:
-    """The commands that install (``add``), retune (``change``) or remove (``del``) netem."""
+    """The commands that install (``add``), retune (``change``) or remove (``del``) netem.
+
+    Parameters
+    ----------
+    dev : str
+        The device.
+    direction : str
+        ``egress`` (on the device) or ``ingress`` (on an IFB fed by a mirred redirect).
+    spec : NetemSpec
+        The impairment (a ``pfifo`` child keeps FIFO order when jitter is on and ``reorder`` is not).
+    action : str
+        ``add``, ``change`` or ``del``.
+
+    Returns
+    -------
+    list of list of str
+        Argument vectors, in order.
+
+    Raises
+    ------
+    ValueError
+        A bad direction or action.
+    """
     if direction not in DIRECTIONS:
         raise ValueError(f"direction must be egress or ingress, not {direction!r}")
     if action not in ("add", "change", "del"):
@@ -73,7 +122,24 @@ def tc_commands(dev: str, direction: str, spec: NetemSpec, action: str = "add") 
 
 def nfqueue_rules(dev: str, direction: str, queue: int, chain: str
                   ) -> tuple[list[list[str]], list[list[str]]]:
-    """(install, remove) iptables commands for the NFQUEUE backend."""
+    """The iptables commands of the NFQUEUE backend.
+
+    Parameters
+    ----------
+    dev : str
+        The device.
+    direction : str
+        ``egress`` (POSTROUTING -o) or ``ingress`` (PREROUTING -i).
+    queue : int
+        NFQUEUE number.
+    chain : str
+        Our mangle chain's name.
+
+    Returns
+    -------
+    install, remove : list of list of str
+        Argument vectors, in order (remove: the jump rule first).
+    """
     hook, flag = ("POSTROUTING", "-o") if direction == "egress" else ("PREROUTING", "-i")
     ipt = ["iptables", "-w", "5", "-t", "mangle"]
     install = [
@@ -102,7 +168,21 @@ def _run(netns: str | None, cmd: list[str], check: bool = True) -> subprocess.Co
 
 
 def netem_available(netns: str | None, dev: str) -> tuple[bool, str]:
-    """Does ``tc`` accept a netem qdisc on ``dev``? (Tries one and removes it.)"""
+    """Whether ``tc`` accepts a netem qdisc on a device (tries one and removes it).
+
+    Parameters
+    ----------
+    netns : str or None
+        Network namespace (None: the current one).
+    dev : str
+        The device.
+
+    Returns
+    -------
+    ok : bool
+    why : str
+        tc's message when not ("" when ok).
+    """
     r = _run(netns, ["tc", "qdisc", "add", "dev", dev, "root", "netem", "delay", "0ms"], check=False)
     if r.returncode == 0:
         _run(netns, ["tc", "qdisc", "del", "dev", dev, "root"], check=False)

@@ -74,12 +74,32 @@ def _stop_live() -> None:
 
 
 class Injector:
-    """Impair one direction of ``dev`` inside ``netns`` (None: the current namespace).
+    """Impair one direction of a device (module docstring).
 
-    ``backend``: 'auto' (netem if the kernel accepts it, else nfqueue), 'netem' or 'nfqueue'.
-    Use as a context manager or call start()/stop(). ``set(spec)`` retunes it while running;
-    ``stats()`` returns the counters (nfqueue backend: seen, delayed, dropped, duplicated, held,
-    release lateness percentiles in microseconds).
+    Use as a context manager or call start()/stop(). ``set(spec)`` retunes it while running.
+
+    Parameters
+    ----------
+    netns : str or None
+        Network namespace (None: the current one).
+    dev : str
+        The device.
+    spec : NetemSpec
+        The impairment.
+    direction : str
+        ``egress`` or ``ingress``.
+    backend : str
+        'auto' (netem if the kernel accepts it, else nfqueue), 'netem' or 'nfqueue'.
+    seed : int, optional
+        Random seed of the worker's delay law.
+    reinject : bool
+        nfqueue: re-send held egress packets through a raw socket (default) rather than accept them late
+        (ingress always re-sends).
+
+    Raises
+    ------
+    ValueError
+        A bad direction or backend.
     """
 
     def __init__(self, netns: str | None, dev: str, spec: NetemSpec, direction: str = "egress",
@@ -107,6 +127,18 @@ class Injector:
 
     # -- lifecycle
     def start(self) -> Injector:
+        """Install the impairment (the backend chosen now).
+
+        Returns
+        -------
+        Injector
+            Itself.
+
+        Raises
+        ------
+        InjectorError
+            Already started, or a command or the worker failed (what was installed is removed).
+        """
         if self.backend is not None:
             raise InjectorError("injector already started")
         want = self.requested_backend
@@ -199,7 +231,18 @@ class Injector:
         return rep
 
     def set(self, spec: NetemSpec) -> None:
-        """Change the impairment while running (takes effect for packets arriving from now on)."""
+        """Change the impairment while running (takes effect for packets arriving from now on).
+
+        Parameters
+        ----------
+        spec : NetemSpec
+            The new impairment.
+
+        Raises
+        ------
+        InjectorError
+            Not started, or the change failed.
+        """
         if self.backend == "netem":
             for cmd in tc_commands(self.dev, self.direction, spec, "change"):
                 _run(self.netns, cmd)
@@ -210,6 +253,15 @@ class Injector:
         self.spec = spec
 
     def stats(self) -> dict:
+        """The counters.
+
+        Returns
+        -------
+        dict
+            nfqueue: seen, passed, delayed, dropped, duplicated, held, max_held, dup_errors, reinject_errors,
+            the spec, the release lateness percentiles (``lateness_us``, us) and the wake-up compensation
+            (``wake_comp_us``); netem: tc's statistics; stopped: the final counters.
+        """
         if self.backend == "nfqueue":
             return self._call({"op": "stats"})
         if self.backend == "netem":
@@ -244,7 +296,13 @@ class Injector:
         return final
 
     def stop(self) -> dict:
-        """Remove the impairment; returns the final counters (nfqueue)."""
+        """Remove the impairment (the jump rule first, then the worker drains, then the chain).
+
+        Returns
+        -------
+        dict
+            The final counters (nfqueue).
+        """
         if self.backend is None and self._proc is None:
             return dict(self.final_stats or {})
         self.final_stats = self._teardown()
@@ -260,8 +318,20 @@ class Injector:
 
 
 def clear(netns: str | None, dev: str | None = None) -> list[str]:
-    """Remove every injector/partition chain (ours by name prefix) and netem qdisc left on ``dev``
-    (all devices' chains if ``dev`` is None). Returns what was removed."""
+    """Remove every injector/partition chain (ours by name prefix) and netem qdisc left on a device.
+
+    Parameters
+    ----------
+    netns : str or None
+        Network namespace (None: the current one).
+    dev : str, optional
+        The device (None: all devices' chains; no qdiscs).
+
+    Returns
+    -------
+    list of str
+        What was removed (``mangle/WTQ...``, ``netem on DEV``, ...).
+    """
     removed = []
     for table, prefix in (("mangle", CHAIN_PREFIX), ("filter", PART_PREFIX)):
         ipt = ["iptables", "-w", "5", "-t", table]
@@ -296,8 +366,16 @@ def clear(netns: str | None, dev: str | None = None) -> list[str]:
 
 
 class Partition:
-    """Drop all IPv4 traffic in and out of ``dev`` (iptables filter DROP both ways) until removed.
-    ``with Partition(ns, dev): ...`` or ``p = Partition(ns, dev).apply(); ...; p.remove()``."""
+    """Drop all IPv4 traffic in and out of a device (iptables filter DROP both ways) until removed.
+    ``with Partition(ns, dev): ...`` or ``p = Partition(ns, dev).apply(); ...; p.remove()``.
+
+    Parameters
+    ----------
+    netns : str or None
+        Network namespace (None: the current one).
+    dev : str
+        The device.
+    """
 
     def __init__(self, netns: str | None, dev: str):
         self.netns, self.dev = netns, dev
@@ -322,6 +400,18 @@ class Partition:
         self.active = False
 
     def apply(self) -> Partition:
+        """Cut the device.
+
+        Returns
+        -------
+        Partition
+            Itself.
+
+        Raises
+        ------
+        InjectorError
+            A rule could not be installed (what was installed is removed).
+        """
         try:
             for cmd in self._install:
                 _run(self.netns, cmd)
@@ -332,6 +422,7 @@ class Partition:
         return self
 
     def remove(self) -> None:
+        """Heal the device (harmless when not applied)."""
         for cmd in self._remove:
             _run(self.netns, cmd, check=False)
         self.active = False

@@ -26,14 +26,47 @@ class InjectorError(RuntimeError):
 
 
 def parse_ms(text: str) -> float:
-    """'50ms', '0.05s', '500us', '50' (ms) -> milliseconds (``common.units``: one grammar for every command)."""
+    """A duration in milliseconds (``common.units``: one grammar for every command).
+
+    Parameters
+    ----------
+    text : str
+        '50ms', '0.05s', '500us' or '50' (a bare number is ms).
+
+    Returns
+    -------
+    float
+        Milliseconds.
+
+    Raises
+    ------
+    ValueError
+        Not a duration, or negative.
+    """
     from common.units import parse_duration
 
     return parse_duration(text, default_unit="ms") * 1e3
 
 
 def parse_fraction(text: str) -> float:
-    """'1%' or '0.01' -> 0.01 (``common.units.parse_loss``: a bare number is a fraction, as everywhere)."""
+    """A loss or duplication probability (``common.units.parse_loss``: a bare number is a fraction, as
+    everywhere).
+
+    Parameters
+    ----------
+    text : str
+        '1%' or '0.01'.
+
+    Returns
+    -------
+    float
+        The fraction (0..1).
+
+    Raises
+    ------
+    ValueError
+        Not a fraction (a bare number above 1 says: did you mean N%).
+    """
     from common.units import parse_loss
 
     return parse_loss(text)
@@ -41,7 +74,32 @@ def parse_fraction(text: str) -> float:
 
 @dataclass(frozen=True)
 class NetemSpec:
-    """One direction's impairment. Fractions in [0, 1]; times in ms; ``trace`` a canonical CSV path."""
+    """One direction's impairment.
+
+    Parameters
+    ----------
+    delay_ms : float
+        Mean one-way delay (ms, 0..60000).
+    jitter_ms : float
+        Jitter standard deviation (ms, 0..60000), truncated at 0 delay.
+    loss : float
+        Bernoulli loss probability (0..1).
+    duplicate : float
+        Duplication probability (0..1).
+    trace : str, optional
+        A canonical RTT trace CSV to replay: one-way delay = RTT/2 (NFQUEUE backend only).
+    reorder : bool
+        i.i.d. jitter per packet, which reorders (netem's own law); default: correlated FIFO jitter.
+    jitter_tau_ms : float
+        Time constant of the correlated jitter (ms).
+    trace_hold : bool
+        Step-hold the trace instead of interpolating.
+
+    Raises
+    ------
+    ValueError
+        A value out of its range.
+    """
 
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
@@ -65,10 +123,32 @@ class NetemSpec:
                 raise ValueError(f"{k} must be a fraction in [0, 1], got {v}")
 
     def to_json(self) -> dict:
+        """The spec as a JSON object (the worker's command line and control pipe).
+
+        Returns
+        -------
+        dict
+        """
         return asdict(self)
 
     @classmethod
     def from_json(cls, d: dict) -> NetemSpec:
+        """A spec from its JSON object.
+
+        Parameters
+        ----------
+        d : dict
+            As :meth:`to_json` writes it.
+
+        Returns
+        -------
+        NetemSpec
+
+        Raises
+        ------
+        ValueError
+            Unknown keys or a value out of range.
+        """
         unknown = set(d) - {"delay_ms", "jitter_ms", "loss", "duplicate", "trace", "reorder", "jitter_tau_ms",
                             "trace_hold"}
         if unknown:
@@ -77,8 +157,24 @@ class NetemSpec:
 
 
 class NetemDelay:
-    """Pure delay law. ``decide(now_ns)`` -> list of delays in ns, one per copy to release:
-    ``[]`` drop, ``[d]`` deliver after d, ``[d, d2]`` deliver and duplicate."""
+    """The pure delay law (module docstring).
+
+    Parameters
+    ----------
+    spec : NetemSpec
+        The impairment.
+    t0_ns : int
+        When the spec was set (ns, monotonic clock): the trace's time zero.
+    rng : random.Random, optional
+        Random stream (seeded in tests).
+    trace : (ndarray, ndarray), optional
+        (t_s, rtt_ms) of the trace (default: read from ``spec.trace``).
+
+    Raises
+    ------
+    ValueError
+        An empty trace.
+    """
 
     def __init__(self, spec: NetemSpec, t0_ns: int, rng: random.Random | None = None,
                  trace: tuple[np.ndarray, np.ndarray] | None = None):
@@ -108,7 +204,18 @@ class NetemDelay:
             self._t = t - t[0]
 
     def base_ms(self, now_ns: int) -> float:
-        """The mean one-way delay at ``now_ns`` (NaN: this interval of the trace is a loss)."""
+        """The mean one-way delay at a time.
+
+        Parameters
+        ----------
+        now_ns : int
+            Time (ns, monotonic clock).
+
+        Returns
+        -------
+        float
+            Delay (ms); NaN: this interval of the trace is a loss.
+        """
         if self.trace is None:
             return self.spec.delay_ms
         tau = ((now_ns - self.t0_ns) / 1e9) % self._period
@@ -121,6 +228,19 @@ class NetemDelay:
         return float(r[i] + (r[i + 1] - r[i]) * min(max(f, 0.0), 1.0)) / 2  # interpolated, as the simulator
 
     def one(self, now_ns: int) -> float | None:
+        """One copy's delay: the base plus jitter, truncated at 0, never due before the packet queued ahead of
+        it unless ``reorder``.
+
+        Parameters
+        ----------
+        now_ns : int
+            Arrival time (ns, monotonic clock).
+
+        Returns
+        -------
+        float or None
+            Delay (ns); None: lost (a lost trace sample).
+        """
         base = self.base_ms(now_ns)
         if math.isnan(base):
             return None
@@ -137,6 +257,19 @@ class NetemDelay:
         return d_ns
 
     def decide(self, now_ns: int) -> list[float]:
+        """What happens to a packet arriving now.
+
+        Parameters
+        ----------
+        now_ns : int
+            Arrival time (ns, monotonic clock).
+
+        Returns
+        -------
+        list of float
+            One delay (ns) per copy to release: ``[]`` drop, ``[d]`` deliver after d, ``[d, d2]`` deliver and
+            duplicate.
+        """
         s = self.spec
         if s.loss > 0 and self.rng.random() < s.loss:
             return []
