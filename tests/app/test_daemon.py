@@ -29,11 +29,10 @@ def test_deploy_examples_load():
     ("[probe]\nkind = \"carrier-pigeon\"\n", "probe.kind"),
     ("[control]\nb = \"ten\"\n", "control.b"),
 ])
-def test_bad_master_config_is_refused_naming_the_key(tmp_path, capsys, text, match):
-    f = tmp_path / "m.toml"
-    f.write_text(text)
-    assert main(["master", "--config", str(f), "--insecure", "--sigma-fixed", "0", "--print-config"]) == 2
-    assert match in capsys.readouterr().err
+def test_bad_master_config_is_refused_naming_the_key(refused_file, text, match):
+    # even --print-config: load_daemon_config refuses before anything is printed
+    refused_file(["master", "--config", "{file}", "--insecure", "--sigma-fixed", "0", "--print-config"], text,
+                 match, "m.toml", daemon=False)
 
 
 def test_bad_table_is_refused_at_start(tmp_path, capsys):

@@ -1,6 +1,6 @@
-"""Helpers shared by the fault and attack tests: a hand-made gain table and readers of the daemons'
-MCAP state rows (safe onsets, watchdog gaps, peaks, port power). Everything works on what the logs
-hold; nothing here talks to the daemons."""
+"""Helpers shared by the fault and attack tests: a hand-made gain table, the attacker runner and readers
+of the daemons' MCAP state rows (safe onsets, watchdog gaps, peaks, port power). The readers work on what
+the logs hold; nothing here talks to the daemons."""
 
 from __future__ import annotations
 
@@ -17,6 +17,14 @@ SIGMA_HI = 3.0
 B_HI = 6.0  # the table's b from 80 ms on (10 N s/m below): the schedule switches b too
 FLAG_SAFE = 0x01
 REPO = Path(__file__).resolve().parents[2]
+
+
+def attacker(host, *args, timeout=30.0) -> dict:
+    """Run tests/integration/attacker.py inside the lab host ``host`` with ``args``; its final JSON report."""
+    r = host.run(["env", f"PYTHONPATH={REPO}", sys.executable, "-m", "tests.integration.attacker",
+                  *map(str, args)], timeout=timeout, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def write_table(path: Path) -> Path:

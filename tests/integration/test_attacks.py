@@ -30,13 +30,6 @@ def _report(name: str, **numbers) -> None:
     print(f"MEASURED {name} " + json.dumps(numbers, default=float))
 
 
-def _attacker(host, *args, timeout=30.0) -> dict:
-    r = host.run(["env", f"PYTHONPATH={fl.REPO}", sys.executable, "-m", "tests.integration.attacker",
-                  *map(str, args)], timeout=timeout, check=False)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return json.loads(r.stdout.strip().splitlines()[-1])
-
-
 def _udp_snmp(host) -> dict:
     """The namespace's kernel UDP counters (/proc/net/snmp): RcvbufErrors counts datagrams dropped
     because a socket's receive buffer was full -- they never reach any decoder."""
@@ -49,11 +42,6 @@ def _last_json(text: str, role: str) -> dict:
         if line.startswith('{"role": "' + role + '"'):
             return json.loads(line)
     raise AssertionError(f"no final report from the {role}: {text[-2000:]}")
-
-
-@pytest.fixture
-def table(tmp_path):
-    return fl.write_table(tmp_path / "table.json")
 
 
 def test_attacks_from_a_third_namespace(tmp_path, table, require):
@@ -69,12 +57,12 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
         fl.capture_master_stream(lab, pcap)
         marks["snmp0"] = _udp_snmp(b)
         marks["raw0"] = time.monotonic_ns()
-        marks["raw"] = _attacker(c, "raw", b.addr, "--replay", pcap, "--n", N, "--rate", 4 * RATE)
+        marks["raw"] = fl.attacker(c, "raw", b.addr, "--replay", pcap, "--n", N, "--rate", 4 * RATE)
         marks["raw1"] = time.monotonic_ns()
         time.sleep(0.3)
         marks["snmp1"] = _udp_snmp(b)
         marks["z0"] = time.monotonic_ns()
-        marks["zenoh"] = _attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", N, "--rate", RATE)
+        marks["zenoh"] = fl.attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", N, "--rate", RATE)
         marks["z1"] = time.monotonic_ns()
 
     res = run_pair(tmp_path / "run", table, 14.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
@@ -238,9 +226,9 @@ def test_zenoh_mutual_tls_between_namespaces(tmp_path, table, require):
         time.sleep(0.5)
         marks["tcp"] = lab.b.run(["ss", "-Htln", f"src {lab.b.addr}:7447"]).stdout
         marks["udp"] = lab.b.run(["ss", "-Huan", f"src {lab.b.addr}:7447"]).stdout
-        marks["rogue"] = _attacker(lab.c, "tls", lab.b.addr, "--ca", files["ca.pem"], "--cert", files["rogue.pem"],
+        marks["rogue"] = fl.attacker(lab.c, "tls", lab.b.addr, "--ca", files["ca.pem"], "--cert", files["rogue.pem"],
                                    "--key", files["rogue.key"])
-        marks["genuine"] = _attacker(lab.c, "tls", lab.b.addr, "--ca", files["ca.pem"], "--cert",
+        marks["genuine"] = fl.attacker(lab.c, "tls", lab.b.addr, "--ca", files["ca.pem"], "--cert",
                                      files["master.pem"], "--key", files["master.key"])
 
     res = run_pair(tmp_path / "run", table, 8.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",

@@ -32,11 +32,6 @@ SLACK_MS = 10.0
 WD_TOL_MS = 3.0
 
 
-@pytest.fixture
-def table(tmp_path):
-    return fl.write_table(tmp_path / "table.json")
-
-
 # Resuming re-engages two plants that drifted apart during the outage (the master kept moving under the
 # operator's push), so some transient is physical: measured 0.1-1.6 x the pre-fault peaks over 9 runs.
 # A dumped integral would add sigma x Delta_outage to the wave (reported as wave_kick_without_resync:

@@ -18,14 +18,8 @@ import pytest
 from app.pair import run_pair
 from common.io.mcaplog import read_log
 from tests.integration import faultlib as fl
-from tests.integration.test_attacks import _attacker
 
 pytestmark = [pytest.mark.root, pytest.mark.slow]
-
-
-@pytest.fixture
-def table(tmp_path):
-    return fl.write_table(tmp_path / "table.json")
 
 
 def test_replay_of_a_captured_stream_after_a_master_restart_is_never_accepted(tmp_path, table, require):
@@ -42,14 +36,14 @@ def test_replay_of_a_captured_stream_after_a_master_restart_is_never_accepted(tm
         ctx.master.wait(timeout=5)
         # phase A: the master is dead; the capture is all the slave gets
         marks["a0"] = time.monotonic_ns()
-        marks["a"] = _attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", 1500, "--rate", 2000, "--kinds", "replay")
+        marks["a"] = fl.attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", 1500, "--rate", 2000, "--kinds", "replay")
         marks["a1"] = time.monotonic_ns()
         ctx.restart("master", wrap=["unshare", "--time", f"--monotonic=-{int(time.monotonic()) - 5}"])
         marks["restart_ns"] = time.monotonic_ns()
         time.sleep(4.5)  # a restarted master links up 0.9-4.4 s later (measured, load 3-8)
         # phase B: the new master is up; the old capture again, interleaved with its genuine packets
         marks["b0"] = time.monotonic_ns()
-        marks["b"] = _attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", 3000, "--rate", 2000, "--kinds", "replay")
+        marks["b"] = fl.attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", 3000, "--rate", 2000, "--kinds", "replay")
         marks["b1"] = time.monotonic_ns()
 
     res = run_pair(tmp_path / "run", table, 16.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",

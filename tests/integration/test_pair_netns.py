@@ -9,17 +9,11 @@ import pytest
 
 from app.pair import run_pair
 from common.io.mcaplog import read_log
-from tests.integration.faultlib import B_HI, write_table
+from tests.integration.faultlib import B_HI
 
 pytestmark = [pytest.mark.root, pytest.mark.slow]
 
 SIGMA_HI = 3.0
-
-
-@pytest.fixture
-def table(tmp_path):
-    """A hand-made table: (10, 0) up to 50 ms, (B_HI, SIGMA_HI) from 80 to 400 ms (the master must follow it)."""
-    return write_table(tmp_path / "table.json")
 
 
 def _rows(log, topic):

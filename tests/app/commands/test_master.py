@@ -50,12 +50,8 @@ MASTER_CONFIGS = [
 
 
 @pytest.mark.parametrize("text,match", MASTER_CONFIGS)
-def test_bad_master_config_refused(tmp_path, refused, text, match):
-    f = tmp_path / "m.toml"
-    f.write_text(text)
-    log = tmp_path / "m.mcap"
-    refused(["master", "--config", str(f), "--insecure", "--sigma-fixed", "0", "--duration", "0.2",
-             "--log", str(log)], match, log)
+def test_bad_master_config_refused(refused_file, text, match):
+    refused_file(["master", "--config", "{file}", "--insecure", "--sigma-fixed", "0"], text, match, "m.toml")
 
 
 def _no_key(o):
@@ -84,28 +80,19 @@ BAD_TABLES = [
 
 
 @pytest.mark.parametrize("text,match", BAD_TABLES)
-def test_bad_table_refused(tmp_path, refused, text, match):
-    t = tmp_path / "t.json"
-    t.write_text(text)
-    log = tmp_path / "m.mcap"
-    err = refused(["master", "--insecure", "--table", str(t), "--duration", "0.2", "--log", str(log)], match, log)
+def test_bad_table_refused(refused_file, text, match):
+    err, t = refused_file(["master", "--insecure", "--table", "{file}"], text, match, "t.json")
     assert "gain table refused" in err and str(t) in err
 
 
-def test_bad_policy_mode_refused(tmp_path, refused):
-    f = tmp_path / "m.toml"
-    f.write_text('[policy]\nmode = "psychic"\n')
-    log = tmp_path / "m.mcap"
-    refused(["master", "--config", str(f), "--insecure", "--table", "default", "--duration", "0.2",
-             "--log", str(log)], "policy mode must be one of", log)
-    refused(["master", "--insecure", "--gains-fixed", "14", "--duration", "0.2", "--log", str(log)],
-            "--gains-fixed: expected B,SIGMA", log)
+def test_bad_policy_mode_refused(refused_file):
+    refused_file(["master", "--config", "{file}", "--insecure", "--table", "default"], '[policy]\nmode = "psychic"\n',
+                 "policy mode must be one of", "m.toml")
+    refused_file(["master", "--insecure", "--gains-fixed", "14"], "", "--gains-fixed: expected B,SIGMA")
 
 
-def test_missing_table_file_refused(tmp_path, refused):
-    log = tmp_path / "m.mcap"
-    refused(["master", "--insecure", "--table", str(tmp_path / "nope.json"), "--duration", "0.2",
-             "--log", str(log)], "cannot read", log)
+def test_missing_table_file_refused(refused_file, tmp_path):
+    refused_file(["master", "--insecure", "--table", str(tmp_path / "nope.json")], "", "cannot read")
 
 
 def test_help_names_the_masters_own_flags(teleop):

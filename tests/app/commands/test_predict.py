@@ -74,12 +74,8 @@ def test_table_two_traces_with_options(tmp_path, capsys):
         ("\x00\x01binary", "bad.csv:1"),
     ],
 )
-def test_corrupt_trace_is_a_clean_user_error(tmp_path, capsys, content, message):
-    bad = tmp_path / "bad.csv"
-    bad.write_text(content)
-    assert main(["predict", str(bad)]) == 2
-    err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err
+def test_corrupt_trace_is_a_clean_user_error(refused_file, content, message):
+    refused_file(["predict", "{file}"], content, message, "bad.csv", daemon=False)
 
 
 def test_bad_options_are_user_errors(tmp_path, capsys):

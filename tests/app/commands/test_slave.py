@@ -20,12 +20,8 @@ SLAVE_CONFIGS = [
 
 
 @pytest.mark.parametrize("text,match", SLAVE_CONFIGS)
-def test_bad_slave_config_refused(tmp_path, refused, text, match):
-    f = tmp_path / "s.toml"
-    f.write_text(text)
-    log = tmp_path / "s.mcap"
-    refused(["slave", "--config", str(f), "--insecure", "--echo-bind", "", "--duration", "0.2",
-             "--log", str(log)], match, log)
+def test_bad_slave_config_refused(refused_file, text, match):
+    refused_file(["slave", "--config", "{file}", "--insecure", "--echo-bind", ""], text, match, "s.toml")
 
 
 @pytest.mark.parametrize("content,match", [
@@ -33,13 +29,11 @@ def test_bad_slave_config_refused(tmp_path, refused, text, match):
     ("abcd\n", "key too short"),
     (None, "cannot read key file"),
 ])
-def test_bad_key_file_refused(tmp_path, refused, content, match):
-    k = tmp_path / "key.hex"
-    if content is not None:
-        k.write_text(content)
-    log = tmp_path / "s.mcap"
-    refused(["slave", "--key-file", str(k), "--echo-bind", "", "--duration", "0.2", "--log", str(log)],
-            match, log)
+def test_bad_key_file_refused(refused_file, tmp_path, content, match):
+    if content is None:  # no such file
+        refused_file(["slave", "--key-file", str(tmp_path / "key.hex"), "--echo-bind", ""], "", match)
+    else:
+        refused_file(["slave", "--key-file", "{file}", "--echo-bind", ""], content, match, "key.hex")
 
 
 def test_help_names_the_slaves_own_flags(teleop):

@@ -18,22 +18,24 @@ def test_encode_decode_round_trip(xdot, F, b):
     assert np.isclose(F2, F, rtol=1e-9, atol=1e-7)
 
 
+def assert_port_is_eq1(xdot, F, b, u_port, v_port):
+    """The port's waves are eq. (1) of its velocity and force, and the power identity holds:
+    F * xdot = (u^2 - v^2)/2."""
+    u, v = encode(xdot, F, b)
+    assert np.isclose(u, u_port, rtol=1e-9, atol=1e-6) and np.isclose(v, v_port, rtol=1e-9, atol=1e-6)
+    assert np.isclose(F * xdot, port_power(u_port, v_port), rtol=1e-9, atol=1e-5)
+
+
 @given(fin, fin, imp)
 def test_master_port_is_eq1_and_power_identity(xdot_m, v_m, b):
     F_m, u_m = master_transform(xdot_m, v_m, b)
-    u, v = encode(xdot_m, F_m, b)
-    assert np.isclose(u, u_m, rtol=1e-9, atol=1e-6) and np.isclose(v, v_m, rtol=1e-9, atol=1e-6)
-    # power the master puts into the channel: F_m * xdot_m = (u^2 - v^2)/2
-    assert np.isclose(F_m * xdot_m, port_power(u_m, v_m), rtol=1e-9, atol=1e-5)
+    assert_port_is_eq1(xdot_m, F_m, b, u_m, v_m)  # the power the master puts into the channel
 
 
 @given(fin, fin, imp)
 def test_slave_port_is_eq1_and_power_identity(u_s, F_s, b):
     xdot_sd, v_s = slave_transform(u_s, F_s, b)
-    u, v = encode(xdot_sd, F_s, b)
-    assert np.isclose(u, u_s, rtol=1e-9, atol=1e-6) and np.isclose(v, v_s, rtol=1e-9, atol=1e-6)
-    # power the channel delivers to the slave: F_s * xdot_sd = (u^2 - v^2)/2
-    assert np.isclose(F_s * xdot_sd, port_power(u_s, v_s), rtol=1e-9, atol=1e-5)
+    assert_port_is_eq1(xdot_sd, F_s, b, u_s, v_s)  # the power the channel delivers to the slave
 
 
 def test_transforms_vectorise():

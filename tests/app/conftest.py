@@ -1,4 +1,4 @@
-"""What the command modules' tests share: the real ``teleop`` entry run in-process, and the check that a
+"""What the app's tests share: the real ``teleop`` entry run in-process, and the check that a
 refusal is one clean line (exit 2) that names the problem and starts nothing."""
 
 from __future__ import annotations
@@ -35,5 +35,23 @@ def refused(teleop):
         if log is not None:
             assert not log.exists(), "a refused daemon must not start logging"
         return err
+
+    return check
+
+
+@pytest.fixture
+def refused_file(tmp_path, refused):
+    """``refused_file(argv, text, match, name="input", daemon=True)``: the command ``argv``, where ``{file}``
+    stands for a file ``name`` holding ``text``, is refused naming ``match``; a daemon (``daemon``) runs for
+    0.2 s with a log in ``tmp_path`` and must be refused before the log exists. Returns (stderr, the file)."""
+
+    def check(argv: list, text: str, match: str, name: str = "input", daemon: bool = True) -> tuple[str, Path]:
+        f = tmp_path / name
+        f.write_text(text)
+        argv = [a.replace("{file}", str(f)) for a in argv]
+        log = tmp_path / "daemon.mcap" if daemon else None
+        if daemon:
+            argv += ["--duration", "0.2", "--log", str(log)]
+        return refused(argv, match, log), f
 
     return check
