@@ -98,24 +98,24 @@ class MasterCore:
 
     # -- the peer port -----------------------------------------------------------------------------------
     def receive(self, datagram: bytes, now_ns: int):
-        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`).
+        """A datagram from the slave (:meth:`common.proto.peer.PeerPort.receive`).
 
         Parameters
         ----------
         datagram : bytes
-            What arrived.
+            The slave's bytes as received.
         now_ns : int
             Arrival time (ns, monotonic clock).
 
         Returns
         -------
         Packet or None
-            The packet if it was accepted.
+            The slave's packet (its wave is v) when the link accepted it.
         """
         return self.port.receive(datagram, now_ns)
 
     def bye(self, now_ns: int) -> bytes:
-        """The last packet: the slave goes safe at once.
+        """The last packet, sent on shutdown: the slave goes safe at once instead of after its watchdog.
 
         Parameters
         ----------
@@ -125,6 +125,7 @@ class MasterCore:
         Returns
         -------
         bytes
+            A BYE packet (:meth:`common.proto.peer.PeerPort.bye`).
         """
         return self.port.bye(now_ns)
 

@@ -63,24 +63,24 @@ class SlaveCore:
         return pkt.sigma if pkt is not None and pkt.sigma >= 0 else 0.0
 
     def receive(self, datagram: bytes, now_ns: int):
-        """A datagram from the network (see :meth:`common.proto.peer.PeerPort.receive`).
+        """A datagram from the master (:meth:`common.proto.peer.PeerPort.receive`).
 
         Parameters
         ----------
         datagram : bytes
-            What arrived.
+            The master's bytes as received.
         now_ns : int
             Arrival time (ns, monotonic clock).
 
         Returns
         -------
         Packet or None
-            The packet if it was accepted.
+            The master's packet (its wave is u) when the link accepted it.
         """
         return self.port.receive(datagram, now_ns)
 
     def bye(self, now_ns: int) -> bytes:
-        """The last packet: the master goes safe at once.
+        """The last packet, sent on shutdown: the master goes safe at once instead of after its watchdog.
 
         Parameters
         ----------
@@ -90,6 +90,7 @@ class SlaveCore:
         Returns
         -------
         bytes
+            A BYE packet (:meth:`common.proto.peer.PeerPort.bye`).
         """
         return self.port.bye(now_ns)
 
