@@ -62,7 +62,8 @@ def kernel_stamp(ancdata: list, clock: Callable[[], int] = time.monotonic_ns) ->
     ancdata : list
         ``recvmsg``'s ancillary data.
     clock : callable
-        Monotonic clock (ns); a clock other than ``time.monotonic_ns`` (a test's) is used as it is.
+        Monotonic clock (ns); with any other clock than ``time.monotonic_ns`` (a test's) the kernel stamp
+        is ignored and ``clock()`` returned.
 
     Returns
     -------
