@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "master": ("master", "run the master (operator side) daemon"),
     "slave": ("slave", "run the slave (robot side) daemon"),
     "log": ("log", "inspect MCAP logs: info, export, plot, metrics"),
+    "router": ("router", "run the Zenoh router between sites, with per-pair access control"),
     "certs": ("certs", "make a CA and per-host TLS certificates (v3, subjectAltName) for mutual TLS"),
     "demo": ("demo", "run master + slave locally with a changing delay"),
     "experiment": ("experiment", "compare gain schedules with plain, best fixed and oracle on delay traces"),

@@ -337,6 +337,9 @@ def add_common_arguments(p, role: str) -> None:
                    help="Zenoh endpoint to listen on (the slave's role), e.g. udp/0.0.0.0:7447")
     p.add_argument("--connect", action="append",
                    help=f"Zenoh endpoint of the {peer} (the master's role), e.g. udp/10.0.0.2:7447")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"),
+                   help="peer: reach the peer directly (default); client: through a Zenoh router at --connect "
+                        "(`teleop router`), e.g. --zenoh-mode client --connect tls/ROUTER:7447")
     p.add_argument("--key-file", help="HMAC key file (hex); else $TELEOP_KEY")
     p.add_argument("--insecure", action="store_true", default=None, help="no packet authentication (loopback)")
     p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")
@@ -358,7 +361,8 @@ def load_daemon_config(cls, args, overrides: dict):
     ov = {"session": args.session, "link.key_file": args.key_file, "link.insecure": args.insecure,
           "link.emulate_delay": args.emulate_delay, "control.timeout_ms": args.timeout_ms, "run.log": args.log,
           "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
-          "transport.listen": args.listen, "transport.connect": args.connect, **overrides}
+          "transport.listen": args.listen, "transport.connect": args.connect,
+          "transport.mode": getattr(args, "zenoh_mode", None), **overrides}
     cfg = load_config(cls, args.config, ov)
     check_finite(cfg)
     check_bounds(cfg)

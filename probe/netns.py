@@ -3,7 +3,11 @@
 ``with NetnsLab() as lab:`` creates two namespaces ``a`` and ``b`` joined by a veth pair on a
 random private /24 (``10.R.S.0/24``; a = .1, b = .2); ``NetnsLab(attacker=True)`` adds a third
 host ``c`` joined to ``b`` by its own veth pair on a second random /24, so an attacker can reach
-the slave side without sharing (or being delayed by) the a-b link. Every name carries a random
+the slave side without sharing (or being delayed by) the a-b link. ``NetnsLab(router=True)`` instead
+makes a star around a third host ``r`` (issue 16: sites that cannot reach each other): ``a`` and ``b``
+each linked only to ``r`` on their own /24, IP forwarding off in ``r`` (a new namespace's default), so
+``a`` and ``b`` have **no route** to each other and meet only through a Zenoh router run in ``r``; there
+``attacker=True`` links ``c`` to ``r`` (an outsider on the router's network). Every name carries a random
 suffix, so several labs (other engineers' tests included) coexist on one machine. Teardown deletes
 the namespaces, which removes their veths, addresses, qdiscs and iptables rules with them; it runs
 even when setup failed half-way.
@@ -118,12 +122,14 @@ def _random_subnets(n: int, rng: random.Random) -> list[str]:
 class NetnsLab:
     """Two (or three) hosts in fresh network namespaces; a context manager that always cleans up.
 
-    Attributes after ``__enter__``: ``a``, ``b`` (and ``c`` with ``attacker=True``) as :class:`Host`.
-    ``a.addr``/``b.addr`` are the two ends of the main link, ``a.dev``/``b.dev`` its interfaces.
+    Attributes after ``__enter__``: ``a``, ``b`` (``c`` with ``attacker=True``, ``r`` with ``router=True``) as
+    :class:`Host`. ``a.addr``/``b.addr`` are the two ends of the main link (with ``router``: each one's address
+    towards ``r``; ``r.addr_to("a")``/``r.addr_to("b")`` are the router's), ``a.dev``/``b.dev`` its interfaces.
     """
 
-    def __init__(self, attacker: bool = False, prefix: str = "wt", mtu: int = 1500):
+    def __init__(self, attacker: bool = False, prefix: str = "wt", mtu: int = 1500, router: bool = False):
         self.attacker = attacker
+        self.router = router
         self.suffix = secrets.token_hex(3)
         self.prefix = prefix
         self.mtu = mtu
@@ -153,7 +159,9 @@ class NetnsLab:
 
     def create(self) -> NetnsLab:
         roles = ["a", "b", "c"] if self.attacker else ["a", "b"]
-        subnets = _random_subnets(2, random.Random(secrets.randbits(64)))
+        if self.router:
+            roles.append("r")
+        subnets = _random_subnets(3, random.Random(secrets.randbits(64)))
         try:
             for role in roles:
                 ns = self.ns_name(role)
@@ -161,15 +169,26 @@ class NetnsLab:
                 self._created.append(ns)
                 _ip("-n", ns, "link", "set", "lo", "up")
                 self.hosts[role] = Host(role, ns, "", "")
-            self._link("a", "b", subnets[0])
+            hub = "r" if self.router else "b"
+            if self.router:
+                self._link("a", "r", subnets[0])
+                self._link("b", "r", subnets[1])
+            else:
+                self._link("a", "b", subnets[0])
             if self.attacker:
-                self._link("c", "b", subnets[1])
+                self._link("c", hub, subnets[2])
             a, b = self.hosts["a"], self.hosts["b"]
-            a.dev, a.addr = a.links["b"]
-            b.dev, b.addr = b.links["a"]
+            a.dev, a.addr = a.links["r" if self.router else "b"]
+            b.dev, b.addr = b.links["r" if self.router else "a"]
+            if self.router:
+                r = self.hosts["r"]
+                r.dev, r.addr = r.links["a"]
+                # the point of this topology: r must not forward between the sites (a fresh namespace
+                # starts with forwarding off; say so explicitly rather than rely on it)
+                _ip("netns", "exec", r.ns, "sysctl", "-q", "-w", "net.ipv4.ip_forward=0")
             if self.attacker:
                 c = self.hosts["c"]
-                c.dev, c.addr = c.links["b"]
+                c.dev, c.addr = c.links[hub]
         except BaseException:
             self.destroy()
             raise

@@ -6,6 +6,11 @@ Settings and why (zenoh-python 1.10, see ../shared/guides/zenoh-mcap.md, re-chec
 
 - peer mode with explicit ``listen``/``connect`` endpoints, multicast and gossip scouting off: the two
   daemons find each other only where told (udp/ by default; tcp/; tls/ and quic/ with cert/key/CA).
+- ``mode = "client"`` (issue 16): both daemons connect to a Zenoh router instead of each other (sites that
+  cannot reach each other, fleets). Measured on 1.10: a client opens one link, to the first router endpoint
+  that answers (no udp/+tcp/ pair), fails ``zenoh.open`` at once when no router answers, and after the
+  router restarts re-dials it (``connect/retry``) and re-declares its subscriber and liveliness token
+  itself, ~0.5 s after the router is back. ``mode = "router"`` is ``teleop router`` (app/router.py).
 - ``transport/link/tx/lease`` (ms) on both sides: a silently dead or hung peer is detected after *its own*
   lease (measured: ~1.0 x its lease_ms), so each daemon's lease is what the other side's liveliness waits for.
 - publisher ``express=True``, ``Priority.REAL_TIME``, ``CongestionControl.DROP``: never batch, never block
@@ -43,6 +48,9 @@ class TransportConfig:
     """Where to listen/connect and how; all optional except the session name."""
 
     session: str = "default"  # key expressions teleop/<session>/...
+    # "peer": the daemons reach each other directly (the slave listens, the master connects); "client":
+    # both connect to a Zenoh router (different sites, fleets: `teleop router`); "router": the router itself
+    mode: str = field(default="peer", metadata={"choices": ("peer", "client", "router")})
     listen: tuple[str, ...] = ()  # e.g. ("udp/0.0.0.0:7447",)
     connect: tuple[str, ...] = ()  # e.g. ("udp/192.168.1.10:7447",)
     # upper bounds (issue 8): a lease of 2^63-1 ms meant a dead peer's session was never closed; a ring
@@ -76,6 +84,21 @@ class TransportConfig:
     def __post_init__(self):
         if not self.session or any(c in self.session for c in "/*$?#"):
             raise ValueError(f"session {self.session!r} must be a non-empty key-expression chunk")
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"mode {self.mode!r}: expected peer, client or router")
+        if self.mode == "client":
+            if not self.connect and self.zenoh_config is None:
+                raise ValueError("mode client: give the router's endpoint in connect, e.g. tls/ROUTER:7447")
+            for ep in self.connect:
+                # measured (zenoh 1.10): a client opens ONE link, to the first router endpoint that answers,
+                # so the udp/+tcp/ pairing below cannot happen; a udp/-only link would carry the
+                # declarations (subscriptions, liveliness) unrepeated, and one lost datagram would leave the
+                # peer never subscribed. Through a router the link is TCP (tcp/ or tls/).
+                if ep.split("/", 1)[0] in ("udp", "quic"):
+                    raise ValueError(f"connect {ep}: in client mode use tcp/ or tls/ (a Zenoh client opens one "
+                                     "link to the router; over udp/ its declarations are never repeated)")
+        if self.mode == "router" and not self.listen and self.zenoh_config is None:
+            raise ValueError("mode router: give the endpoints to listen on, e.g. tls/0.0.0.0:7447")
         if self.zenoh_config is None:  # a user's file may carry the TLS keys itself
             for ep in self.listen:
                 if ep.split("/", 1)[0] in ("tls", "quic") and self.tls_cert is None:
@@ -99,7 +122,7 @@ def with_tcp_control(endpoints: tuple[str, ...], cfg: TransportConfig) -> list[s
     """``udp/H:P`` -> ``[tcp/H:P?rel=1, udp/H:P?rel=0]`` when ``cfg.tcp_control`` (see TransportConfig)."""
     out: list[str] = []
     for ep in endpoints:
-        if cfg.tcp_control and ep.startswith("udp/") and "?" not in ep and "#" not in ep:
+        if cfg.tcp_control and cfg.mode != "client" and ep.startswith("udp/") and "?" not in ep and "#" not in ep:
             out += [f"tcp/{ep[4:]}?rel=1", f"{ep}?rel=0"]
         else:
             out.append(ep)
@@ -130,7 +153,7 @@ def build_zenoh_config(cfg: TransportConfig):
         except Exception as e:  # noqa: BLE001
             raise UserError(f"zenoh config {key}={value!r}: {e}") from None
 
-    put("mode", "peer")
+    put("mode", cfg.mode, force=cfg.mode != "peer")
     put("scouting/multicast/enabled", False)
     put("scouting/gossip/enabled", False)
     put("transport/link/tx/lease", cfg.lease_ms)
@@ -139,7 +162,10 @@ def build_zenoh_config(cfg: TransportConfig):
     listen, connect = with_tcp_control(cfg.listen, cfg), with_tcp_control(cfg.connect, cfg)
     if cfg.tcp_control and any("?rel=" in e for e in (*listen, *connect)):
         put("transport/unicast/max_links", 2)
-    if cfg.listen:
+    if cfg.mode == "client":
+        # a client does not listen (the master's loopback listener is a peer-mode workaround)
+        put("listen/endpoints", [], force=True)
+    elif cfg.listen:
         put("listen/endpoints", listen, force=True)
     elif c.get_json("listen/endpoints") == default.get_json("listen/endpoints"):
         put("listen/endpoints", [], force=True)  # do not open the default tcp/[::]:0 listener
