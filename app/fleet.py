@@ -17,7 +17,6 @@ daemons at 1 kHz; the router's own capacity at 1 kHz is measured by bench/bench_
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import threading
@@ -102,11 +101,7 @@ def run_fleet(out: Path, n: int, table: Path, duration: float, *, rate_hz: float
                       "[acl]\nenabled = true\n"
                       + "".join(f'[[acl.pair]]\nsession = "pair{i}"\nmaster = ["m{i}"]\nslave = ["s{i}"]\n'
                                 for i in (*range(n), *extra_pairs)))
-        # real-time as the daemons (root here): on 2 shared cores, 20+ processes starting up (imports, TLS
-        # handshakes) stalled every loop and the router for 40-110 ms at once (measured: all 20 daemons safe
-        # at the same moments); SCHED_FIFO for the router's threads (inherited) and the loops holds them
-        chrt = ["chrt", "-f", "20"] if RT and shutil.which("chrt") else []
-        r_cmd = ["ip", "netns", "exec", lab.r.ns, *chrt, *base, "router", "--json", "--config", str(rt)]
+        r_cmd = ["ip", "netns", "exec", lab.r.ns, *base, "router", "--json", "--config", str(rt)]
         lines["router"] = []
         plist: list = []
         try:
@@ -136,6 +131,9 @@ def run_fleet(out: Path, n: int, table: Path, duration: float, *, rate_hz: float
                     name = f"{role}{i}"
                     cfg = config(name, f"pair{i}", role, cn, key)
                     res.logs[(role, i)] = out / f"{name}.mcap"
+                    # real-time loops as in app.pair (root here): on 2 shared cores, 20+ processes starting
+                    # (imports, TLS handshakes) stalled every SCHED_OTHER loop for 40-110 ms at once
+                    # (measured: all 20 daemons safe at the same moments)
                     args = [role, "--json", "--config", str(cfg), *RT,
                             "--duration", f"{duration + startup_timeout + 30:g}"]
                     args += (["--gains-fixed", "10,0", "--probe", "none"] if role == "master"

@@ -59,8 +59,13 @@ def test_systemd_units_are_hardened_and_notify(unit):
                  ("PrivateTmp", "yes")):
         assert keys[k] == v, k
     caps = keys["AmbientCapabilities"]
-    assert "CAP_SYS_NICE" in caps and keys["CapabilityBoundingSet"] == caps
-    assert "RestrictRealtime" not in keys  # it would forbid SCHED_FIFO
+    if unit.name == "waveteleop-router.service":
+        # the router needs no capability (unprivileged port, no real-time priority)
+        assert caps == "" and keys["CapabilityBoundingSet"] == "" and keys["RestrictRealtime"] == "yes"
+        assert "teleop router --config /etc/waveteleop/router.toml" in keys["ExecStart"]
+    else:
+        assert "CAP_SYS_NICE" in caps and keys["CapabilityBoundingSet"] == caps
+        assert "RestrictRealtime" not in keys  # it would forbid SCHED_FIFO
     if shutil.which("systemd-analyze") is None:
         pytest.skip("systemd-analyze not installed")
     r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True)
@@ -72,3 +77,40 @@ def test_systemd_units_are_hardened_and_notify(unit):
     if m is None:
         pytest.skip("this systemd-analyze has no offline security report")
     assert float(m.group(1)) < 5.0, r.stdout[-500:]
+
+
+def test_router_toml_parses_and_has_tls_and_an_acl():
+    from app.router import load_router_config
+
+    cfg = load_router_config(DEPLOY / "router.toml", {})
+    t = cfg.transport
+    assert t.mode == "router" and t.mtls and all(ep.startswith("tls/") for ep in t.listen)
+    assert cfg.acl.enabled and len(cfg.acl.pair) >= 2
+    assert len({cn for p in cfg.acl.pair for cn in (*p.master, *p.slave)}) == 2 * len(cfg.acl.pair)
+
+
+def test_router_json5_is_the_toml_in_zenoh_form():
+    """deploy/zenoh/router.json5 (for zenohd) parses as a Zenoh config and carries exactly the ACL, TLS files and
+    endpoints that deploy/router.toml makes `teleop router` build."""
+    zenoh = pytest.importorskip("zenoh")
+    from app.router import fleet_acl, load_router_config
+
+    cfg = load_router_config(DEPLOY / "router.toml", {})
+    z = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "router.json5"))
+    assert json.loads(z.get_json("mode")) == "router"
+    assert json.loads(z.get_json("listen/endpoints")) == list(cfg.transport.listen)
+    tls = json.loads(z.get_json("transport/link/tls"))
+    t = cfg.transport
+    assert (tls["root_ca_certificate"], tls["listen_certificate"], tls["listen_private_key"], tls["enable_mtls"]) == \
+        (str(t.tls_ca), str(t.tls_cert), str(t.tls_key), True)
+    got = json.loads(z.get_json("access_control"))
+    want = fleet_acl(cfg.acl.pair)
+    assert got["enabled"] and got["default_permission"] == "deny"
+    for k in ("rules", "subjects", "policies"):  # Zenoh fills in the optional fields it knows: compare ours
+        assert [{f: x[f] for f in w} for x, w in zip(got[k], want[k], strict=True)] == want[k], k
+
+
+@pytest.mark.parametrize("name", ["peer-udp.json5", "tls-peer.json5", "router.json5"])
+def test_zenoh_configs_parse(name):
+    zenoh = pytest.importorskip("zenoh")
+    zenoh.Config.from_file(str(DEPLOY / "zenoh" / name))
