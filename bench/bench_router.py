@@ -367,11 +367,12 @@ def main() -> int:
         print(f"fleet: N pairs through one router at 1 kHz, mTLS + ACL, "
               f"{'three namespaces' if os.geteuid() == 0 else 'loopback'}, {FLEET_S:g} s each:", flush=True)
         fl = fleet(tmp)
-        ok = [r["n"] for r in fl if r["ok"]]
         first_bad = next((r["n"] for r in fl if not r["ok"]), None)
-        print(f"bench_router: one router sustained up to {max(ok) if ok else 0} pairs at 1 kHz with >= 99 % delivery "
-              f"(every pair, both directions){'' if first_bad is None else f'; not {first_bad}'} on this shared "
-              "2-core machine (router and both sites on it)")
+        upto = max([r["n"] for r in fl if first_bad is None or r["n"] < first_bad], default=0)
+        also = [r["n"] for r in fl if r["ok"] and first_bad is not None and r["n"] > first_bad]
+        print(f"bench_router: one router sustained every N up to {upto} pairs at 1 kHz with >= 99 % delivery "
+              f"(every pair, both directions){'' if first_bad is None else f'; not {first_bad}'}"
+              f"{f' (but {also} did)' if also else ''}, on this shared 2-core machine (router and both sites on it)")
     return 0
 
 

@@ -93,7 +93,9 @@ def test_through_router_no_route_inband_rtt_and_router_restart(tmp_path, table, 
     assert abs(np.median(fc) - true_mean) < 4.0, np.median(fc)
 
     # the router killed: both sides go safe (the watchdog, not a hang), and resume once it is back
-    for st in (ms, ss):
+    report = {"m2s_ms": float(np.median(m2s)), "s2m_ms": float(np.median(s2m)), "rtt_half_ms": float(half),
+              "forecast_ms": float(np.median(fc))}
+    for role, st in (("master", ms), ("slave", ss)):
         onsets = [i for i in fl.safe_onsets(st) if kill <= int(st["t_ns"][i]) < back + 500_000_000]
         assert onsets, "no safe state after the router died"
         assert (int(st["t_ns"][onsets[0]]) - kill) / 1e6 < 300 + M2S_MS + 50
@@ -101,10 +103,15 @@ def test_through_router_no_route_inband_rtt_and_router_restart(tmp_path, table, 
         assert again, "no resume after the router restarted"
         resume_s = (int(st["t_ns"][again[0]]) - back) / 1e9
         assert resume_s < 4.0, resume_s
+        report[f"{role}_safe_after_kill_ms"] = (int(st["t_ns"][onsets[0]]) - kill) / 1e6
+        report[f"{role}_resume_after_restart_s"] = resume_s
         end = int(st["t_ns"][-1])
         tail = fl.window(st, int(st["t_ns"][again[0]]) + 500_000_000, end - 200_000_000)
         assert len(tail) > 1000 and not fl.safe_mask(tail).any(), "not teleoperating after the restart"
     assert "ready" in res.stderr["router"]
+    import json
+
+    print(json.dumps({"router_netns": report}))
 
 
 def _client(host, ep: str, key_expr: str, tls: dict, seconds: float) -> dict:
