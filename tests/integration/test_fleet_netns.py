@@ -107,9 +107,11 @@ def test_ten_pairs_on_one_router_each_isolated(tmp_path, require):
 
     t0 = time.monotonic()
     res = run_fleet(tmp_path / "fleet", N, table, dur, rate_hz=RATE, during=during, extra_cns=("outsider",),
-                    extra_pairs=(VICTIM,))
+                    extra_pairs=(VICTIM,), startup_timeout=120.0)
     wall = time.monotonic() - t0
-    assert res.t_up_ns is not None, {k: v[-400:] for k, v in res.stderr.items()}
+    if res.t_up_ns is None:  # name the daemons that never came up, with their last words
+        down = {k: (res.returncodes.get(k), v[-300:]) for k, v in res.stderr.items() if '"link_up"' not in v}
+        pytest.fail(f"not every pair came up: {down}")
     for k, rc in res.returncodes.items():
         assert rc == 0, (k, rc, res.stderr.get(k, "")[-600:])
     up = res.t_up_ns
