@@ -168,3 +168,24 @@ def test_real_router_on_loopback_keeps_each_pair_to_its_keys(tmp_path, require):
     assert got["intruder"] == 0, got
     assert counts["outsider"] == 0 and counts["mb"] == 0, counts
     assert counts["sa"] > 250, counts
+
+
+def test_print_zenoh_config_carries_the_acl(tmp_path, require):
+    """`teleop router --print-zenoh-config` (the zenohd route): the JSON holds the TOML's ACL and TLS files."""
+    require("openssl")
+    from app.commands.certs import make_certs
+
+    f = make_certs(tmp_path / "tls", [("router", ["127.0.0.1"])])
+    toml = tmp_path / "r.toml"
+    toml.write_text(f'[transport]\nlisten = ["tls/0.0.0.0:7447"]\ntls_cert = "{f["router.crt"]}"\n'
+                    f'tls_key = "{f["router.key"]}"\ntls_ca = "{f["ca.crt"]}"\nmtls = true\n[acl]\nenabled = true\n'
+                    '[[acl.pair]]\nsession = "c1"\nmaster = ["op1"]\nslave = ["rb1"]\n')
+    r = subprocess.run([sys.executable, "-m", "app.cli", "router", "--config", str(toml), "--print-zenoh-config"],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    z = json.loads(r.stdout)
+    assert z["mode"] == "router" and z["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert z["transport"]["link"]["tls"]["listen_certificate"] == str(f["router.crt"])
+    want = fleet_acl([PairAcl("c1", ("op1",), ("rb1",))])
+    assert [x["id"] for x in z["access_control"]["policies"]] == [x["id"] for x in want["policies"]]
+    assert z["access_control"]["default_permission"] == "deny" and z["access_control"]["enabled"]
