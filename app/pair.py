@@ -207,7 +207,7 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
         readers: list = []
         ctx.router = None
         if r_cmd is not None:
-            # the clients' zenoh.open fails at once when no router answers: start it first, wait for "ready"
+            # start the router first and wait for "ready": the clients then connect at their first dial
             ctx.router = _start_router(r_cmd, env, lines["router"], procs, readers, startup_timeout)
         slave = subprocess.Popen(s_cmd, env=env, stderr=subprocess.PIPE, text=True)
         master = subprocess.Popen(m_cmd, env=env, stderr=subprocess.PIPE, text=True)

@@ -8,7 +8,8 @@ Settings and why (zenoh-python 1.10, see ../shared/guides/zenoh-mcap.md, re-chec
   daemons find each other only where told (udp/ by default; tcp/; tls/ and quic/ with cert/key/CA).
 - ``mode = "client"`` (issue 16): both daemons connect to a Zenoh router instead of each other (sites that
   cannot reach each other, fleets). Measured on 1.10: a client opens one link, to the first router endpoint
-  that answers (no udp/+tcp/ pair), fails ``zenoh.open`` at once when no router answers, and after the
+  that answers (no udp/+tcp/ pair), fails ``zenoh.open`` at once when no router answers (so we keep dialing
+  for ``router_wait_ms``, 10 s, through Zenoh's ``connect/timeout_ms``), and after the
   router restarts re-dials it (``connect/retry``) and re-declares its subscriber and liveliness token
   itself, ~0.5 s after the router is back. ``mode = "router"`` is ``teleop router`` (app/router.py).
 - ``transport/link/tx/lease`` (ms) on both sides: a silently dead or hung peer is detected after *its own*
@@ -78,6 +79,10 @@ class TransportConfig:
     # included -- are refused. Idle connections renewed faster than the timeout still fill the slots:
     # the firewall rules in deploy/README.md limit connections per source; mTLS keeps strangers out.
     accept_timeout_ms: int = field(default=2500, metadata={"min": 100, "max": 600_000})
+    # client mode: how long zenoh.open keeps dialing the router (every 0.1-1 s) before the daemon gives up
+    # with one line (Zenoh's client default: one attempt). Measured: 20 daemons of a fleet opening their
+    # TLS links at once on 2 loaded cores, one attempt of open_timeout_ms was not always enough.
+    router_wait_ms: int = field(default=10_000, metadata={"min": 0, "max": 600_000})
     accept_pending: int = field(default=100, metadata={"min": 1, "max": 10_000})
     max_sessions: int = field(default=1000, metadata={"min": 1, "max": 10_000})
 
@@ -165,6 +170,7 @@ def build_zenoh_config(cfg: TransportConfig):
     if cfg.mode == "client":
         # a client does not listen (the master's loopback listener is a peer-mode workaround)
         put("listen/endpoints", [], force=True)
+        put("connect/timeout_ms", cfg.router_wait_ms)
     elif cfg.listen:
         put("listen/endpoints", listen, force=True)
     elif c.get_json("listen/endpoints") == default.get_json("listen/endpoints"):

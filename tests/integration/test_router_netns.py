@@ -176,7 +176,7 @@ def test_mtls_to_the_router_and_the_watchdog_through_it(tmp_path, table, require
         marks["nocert"] = _client(lab.a, ep, "teleop/default/m2s", {"root_ca_certificate": files["ca.crt"]}, 1.0)
         marks["slavecert"] = _client(lab.a, ep, "teleop/default/m2s", {
             "root_ca_certificate": files["ca.crt"], "enable_mtls": True,
-            "connect_certificate": files["slave.crt"], "connect_private_key": files["slave.key"]}, 1.0)
+            "connect_certificate": files["slave.crt"], "connect_private_key": files["slave.key"]}, 1.5)
         marks["kill_ns"] = time.monotonic_ns()
         ctx.master.send_signal(signal.SIGKILL)
         ctx.master.wait(timeout=5)
@@ -187,7 +187,9 @@ def test_mtls_to_the_router_and_the_watchdog_through_it(tmp_path, table, require
     assert res.t_up_ns is not None, res.stderr
     assert res.returncodes["master"] == -signal.SIGKILL and res.returncodes["slave"] == 0, res.stderr
     assert not marks["nocert"]["opened"], marks["nocert"]
-    assert marks["slavecert"]["opened"] and marks["slavecert"]["samples"] > 200, marks["slavecert"]
+    # the control: the same client with a certificate gets the master's samples (> 20 in 1.5 s; 1500 when
+    # quiet, 94 in 1 s measured with the load average at 18)
+    assert marks["slavecert"]["opened"] and marks["slavecert"]["samples"] > 20, marks["slavecert"]
     s = read_log(res.slave_log)
     st = s.channels["/slave/state"]
     live = st[~fl.safe_mask(st)]
