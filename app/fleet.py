@@ -189,6 +189,8 @@ def run_fleet(out: Path, n: int, table: Path, duration: float, *, rate_hz: float
             for t in readers:
                 t.join(timeout=5)
             res.stderr = {k: "".join(v) for k, v in lines.items()}
+            for k, v in res.stderr.items():  # beside the logs, for a failure's post-mortem
+                (out / f"{k}.stderr").write_text(v)
         finally:
             for p in [*procs.values(), *plist]:
                 if p.poll() is None:

@@ -180,7 +180,7 @@ def test_mtls_to_the_router_and_the_watchdog_through_it(tmp_path, table, require
         marks["kill_ns"] = time.monotonic_ns()
         ctx.master.send_signal(signal.SIGKILL)
         ctx.master.wait(timeout=5)
-        time.sleep(1.0)
+        time.sleep(2.0)  # the slave comes to rest (safe: damping only)
 
     res = run_pair(tmp_path / "run", table, 5.0, delay_ms=10, step_to_ms=None, jitter_frac=0.0, mode="netns",
                    router=True, proto="tls", before_start=before_start, during=during, startup_timeout=90.0)
