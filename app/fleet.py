@@ -42,9 +42,9 @@ class FleetResult:
 
 
 def _daemon_toml(path: Path, session: str, role: str, connect: str, cert: str, key: str, ca: str,
-                 key_file: Path, log: Path, rate_hz: float) -> Path:
+                 key_file: Path, log: Path, rate_hz: float, timeout_ms: float) -> Path:
     path.write_text(
-        f'session = "{session}"\n[control]\nrate_hz = {rate_hz:g}\n'
+        f'session = "{session}"\n[control]\nrate_hz = {rate_hz:g}\ntimeout_ms = {timeout_ms:g}\n'
         f'[transport]\nmode = "client"\nconnect = ["{connect}"]\n'
         f'tls_cert = "{cert}"\ntls_key = "{key}"\ntls_ca = "{ca}"\nmtls = true\n'
         f'[link]\nkey_file = "{key_file}"\n[run]\nlog = "{log}"\nspin_us = 0\n')
@@ -59,10 +59,14 @@ def _proc_cpu_s(pid: int) -> float | None:
         return None
 
 
-def run_fleet(out: Path, n: int, table: Path, duration: float, *, rate_hz: float = 100.0, during=None,
+def run_fleet(out: Path, n: int, table: Path, duration: float, *, rate_hz: float = 100.0, timeout_ms: float = 300.0,
+              during=None,
               startup_timeout: float = 90.0, extra_cns: tuple[str, ...] = (),
               extra_pairs: tuple[int, ...] = ()) -> FleetResult:
     """N pairs for ``duration`` s after every daemon reported its link up (see the module's docstring).
+    ``timeout_ms``: the daemons' watchdog (300 ms by default, not 100: measured with 25 processes starting
+    on 2 shared cores, loops stalled 125-145 ms again and again, and a pair whose two daemons kept stalling
+    from the start refused every packet as late for 85 s; the fleet tests isolation, not the watchdog).
     ``extra_cns``: more certificates to make (e.g. an outsider's, in the operators' site), found in
     ``ctx.files``; ``extra_pairs``: indices of pairs put in the ACL (certificates ``m<i>``, ``s<i>``) whose
     daemons are not started (``during`` may start them)."""
@@ -123,7 +127,7 @@ def run_fleet(out: Path, n: int, table: Path, duration: float, *, rate_hz: float
                 log = out / f"{name}.mcap"
                 return _daemon_toml(out / f"{name}.toml", session, role,
                                     f"tls/{ra if role == 'master' else rb}:{PORT}", files[f"{cn}.crt"],
-                                    files[f"{cn}.key"], ca, key_file, log, rate_hz)
+                                    files[f"{cn}.key"], ca, key_file, log, rate_hz, timeout_ms)
 
             for i in range(n):
                 key = write_key(out / f"pair{i}.key")
