@@ -32,6 +32,10 @@ except ImportError:  # pragma: no cover - depends on the scipy release
     _scipy_levinson = None
 # The kernel is a Cython fused function; its float64 specialisation skips the per-call type dispatch.
 _levinson64 = getattr(_scipy_levinson, "__signatures__", {}).get("float64_t", _scipy_levinson)
+try:  # LAPACK's Cholesky solve (public scipy API); only a fallback path runs without it
+    from scipy.linalg.lapack import dposv as _dposv
+except ImportError:  # pragma: no cover
+    _dposv = None
 
 
 def autocovariance(x: np.ndarray, maxlag: int, demean: bool = True) -> tuple[np.ndarray, float]:
@@ -257,16 +261,26 @@ class IncrementalYuleWalker:
     """Rolling Yule-Walker AR(``order``) over the last ``window`` values, updated sample by sample.
 
     The lag sums S[k] = sum_t z_t z_{t-k} (k = 0..N) of the anchored window z = y - c are kept up to
-    date: a new value adds its N + 1 lag products, the value leaving the window subtracts its own
-    (O(N) per sample instead of the O(N W) autocovariance of :class:`YuleWalkerKernel`). So are P[k]
-    and Q[k], the sums of the first and the last k values. :meth:`fit` turns them into the biased
-    autocovariance of the *demeaned* window exactly,
+    date: a new value adds its N + 1 lag products, the values leaving the window subtract theirs
+    (O(N) per sample instead of the O(N W) autocovariance of :class:`YuleWalkerKernel`). The update
+    is lazy: :meth:`push` only stores the value (and a running prefix sum when demeaning), and the
+    next fit folds all pending values in at once with two ``np.correlate`` calls (the newest ``b``
+    values against their N predecessors, the ``b`` leaving values against their N successors). That
+    is the same arithmetic as one update per sample, but a predictor refitting every 4th sample pays
+    the numpy call overhead once per fit, not per sample. With the prefix sums C of z, the biased
+    autocovariance of the *demeaned* window is, exactly,
 
-        n r[k] = S[k] + m (P[k] + Q[k]) - (2 T m - n m^2) - m^2 k,     m = T / n, T = sum z,
+        n r[k] = S[k] + m (C[s + k] - C[e - k]) - m^2 k,      m = T / n, T = C[e] - C[s]
 
-    one matrix-vector product over the stacked rows [S, P, Q, 1, k], and solves the Toeplitz system
-    with the compiled Levinson kernel (O(N^2)), so the coefficients are those of
-    ``statsmodels.regression.linear_model.yule_walker(window, N, method="mle", demean=...)``.
+    for the window z[s:e] (the first-k and last-k sums of the demeaning identity written through C;
+    the constant terms cancel at m = T / n): one matrix-vector product over the rows [S, D, -k].
+
+    Two solvers: :meth:`fit` (the compiled Levinson kernel, O(N^2), with the reflection coefficients)
+    and :meth:`fit_checked` (one LAPACK ``dposv`` on the (N+1) x (N+1) Toeplitz matrix of r[0..N]:
+    its Cholesky factorisation succeeds iff that matrix is positive definite, iff every reflection
+    coefficient is inside the unit circle, i.e. the fit is stable; the first column of the inverse
+    is [1, -a_1 .. -a_N] / sigma^2). Both give the coefficients of
+    ``statsmodels.regression.linear_model.yule_walker(window, N, method="mle", demean=...)`` to 1e-10.
 
     Rounding: adding and subtracting products accumulates error proportional to their size. So the
     sums are recomputed from the window (and the anchor c moved to the window mean) every ``window``
@@ -282,24 +296,34 @@ class IncrementalYuleWalker:
         if order < 1 or window <= order + 1:
             raise ValueError(f"need 1 <= order < window - 1, got order={order}, window={window}")
         self.order, self.window, self.demean = order, window, demean
-        p1 = order + 1
-        self._buf = np.zeros(2 * window)  # the window is always the contiguous view [end - n, end)
-        self._end = 0
+        p, p1 = order, order + 1
+        # The window is always the contiguous view buf[end - n : end]. The first value goes to index p,
+        # behind p zeros, so the products of a growing window with "values before it" are zero.
+        self._cap = 2 * window + p
+        self._buf = np.zeros(self._cap)
+        self._cs = np.zeros(self._cap + 1)  # prefix sums: cs[i + 1] - cs[i] = buf[i] (demean only)
+        self._pad = np.zeros(window + p)  # scratch for the exact recomputation
+        self._end = p
         self.n = 0
+        self._e0 = self._s0 = p  # the lag sums cover buf[s0:e0]; buf[e0:end] are pending
+        # At most window - N values pending: then a pair of a pending value and its partner is never
+        # split across the window start (see _sync).
+        self._maxpend = window - p
         self._c = 0.0  # anchor: z = y - c
-        # rows S, P, Q, 1, k (P has one element more, so that it can slide: see push)
-        self._M = np.zeros((5, p1))
-        self._M[3] = 1.0
-        self._M[4] = np.arange(p1)
-        self._S, self._P, self._Q = self._M[0], self._M[1], self._M[2]
-        self._Pl = 0.0  # P[N + 1]: the sum of the first N + 1 values (P slides onto it)
-        self._coef = np.zeros(5)
-        self._T = 0.0
+        self._cum = 0.0  # cs[end]
+        # rows S, D, -k; n r = [1, m, m^2] @ M
+        self._M = np.zeros((3, p1))
+        self._M[2] = -np.arange(p1)
+        self._S = self._M[0]
+        self._coef = np.ones(3)
         self._mag = 0.0
         self._since = 0
-        self._tmp = np.empty(p1)
         # [r_{N-1} .. r_1, r_0 .. r_{N-1}]: the layout of the Levinson kernel's Toeplitz argument
         self._lev_idx = np.concatenate((np.arange(order - 1, 0, -1), np.arange(order)))
+        # |i - j| for the (N+1) x (N+1) Toeplitz matrix of r[0..N], and its right-hand side e_1
+        self._toep = np.abs(np.subtract.outer(np.arange(p1), np.arange(p1)))
+        self._e1 = np.zeros(p1)
+        self._e1[0] = 1.0
         self.recomputes = 0
 
     def values(self) -> np.ndarray:
@@ -316,76 +340,85 @@ class IncrementalYuleWalker:
 
     def push(self, y: float) -> None:
         z = y - self._c
-        p1 = self.order + 1
-        buf = self._buf
-        tmp = self._tmp
-        S = self._S
-        n = self.n
-        end = self._end
-        if n == self.window:
-            start = end - n
-            old = buf[start]
-            np.multiply(buf[start : start + p1], old, out=tmp)
-            S -= tmp
-            self._T -= old
-            self._mag += old * old
-            # P[k] of the window without `old` = P[k + 1] - old; the new last element adds one value
-            P = self._P
-            np.subtract(P[2:], old, out=P[1:-1])
-            pl = self._Pl - old
-            P[-1] = pl
-            self._Pl = pl + buf[start + p1]
-            if end == 2 * self.window:  # shift the window down (once every W values)
-                buf[: n - 1] = buf[start + 1 : end]
-                end = n - 1
-        else:
-            n += 1
-            self.n = n
-        buf[end] = z
-        end += 1
-        self._end = end
-        if n > p1:
-            np.multiply(buf[end - 1 : end - p1 - 1 : -1], z, out=tmp)
-            S += tmp
-        else:
-            np.multiply(buf[end - n : end][::-1], z, out=tmp[:n])
-            S[:n] += tmp[:n]
-            if n < p1:  # the head of the window is still growing
-                self._P[n] = self._P[n - 1] + z
-            else:
-                self._Pl = self._P[-1] + z
-        Q = self._Q
-        np.add(Q[:-1], z, out=Q[1:])  # the last k values: the newest one plus the last k - 1
-        self._T += z
-        self._mag += z * z
+        e = self._end
+        if e == self._cap:
+            e = self._shift()
+        self._buf[e] = z
+        e += 1
+        self._end = e
+        if self.n < self.window:
+            self.n += 1
+        if self.demean:
+            cum = self._cum + z
+            self._cum = cum
+            self._cs[e] = cum
         self._since += 1
         if self._since >= self.window:
             self.recompute()
+        elif e - self._e0 >= self._maxpend:
+            self._sync()
+
+    def _shift(self) -> int:
+        """Move buf[s0:end] (the summed window and the pending values) to the front (once every
+        ~W values); returns the new end."""
+        s0, e = self._s0, self._end
+        k = e - s0
+        self._buf[:k] = self._buf[s0:e]
+        if self.demean:
+            cs = self._cs
+            base = float(cs[s0])
+            np.subtract(cs[s0 : e + 1], base, out=cs[: k + 1])
+            self._cum -= base
+        self._e0 -= s0
+        self._s0 = 0
+        self._end = k
+        return k
+
+    def _sync(self) -> None:
+        """Fold the pending values into the lag sums (and the values that left since the last sync
+        out of them).
+
+        New pairs: each pending value z_u with z_{u-k}, k = 0..N. Since at most W - N values are
+        pending, u - k is inside the current window (or, while it is still filling, in the zeros in
+        front of it). Leaving pairs: each value z_a that left with z_{a+k}; a + k is older than every
+        pending value, so each pair in the old sums but not in the new ones is subtracted once.
+        """
+        e, e0 = self._end, self._e0
+        if e == e0:
+            return
+        buf, p, S = self._buf, self.order, self._S
+        s, s0 = e - self.n, self._s0
+        new = np.correlate(buf[e0 - p : e], buf[e0:e])  # new[j]: the lag-(N - j) products
+        S += new[::-1]
+        mag = float(new[p])
+        if s > s0:
+            old = np.correlate(buf[s0 : s + p], buf[s0:s])  # old[k]: the lag-k products
+            S -= old
+            mag += float(old[0])
+        self._mag += mag
+        self._e0, self._s0 = e, s
 
     def revise_last(self, y: float) -> None:
         """Replace the newest value by ``y`` (O(N))."""
         n = self.n
         if n == 0:
             raise ValueError("no value to revise")
-        end = self._end
-        old = self._buf[end - 1]
+        e = self._end
+        buf = self._buf
+        old = float(buf[e - 1])
         z = y - self._c
         dz = z - old
-        p1 = self.order + 1
-        m = min(p1, n)
-        S = self._S
-        S[0] += z * z - old * old
-        if m > 1:
-            np.multiply(self._buf[end - m : end - 1][::-1], dz, out=self._tmp[: m - 1])
-            S[1:m] += self._tmp[: m - 1]
-        self._buf[end - 1] = z
-        self._T += dz
-        self._mag += z * z + old * old
-        self._Q[1:] += dz  # every "last k" sum holds the newest value
-        if n < p1:  # ... and so do the "first k" sums that reach it
-            self._P[n:] += dz
-        if n <= p1:
-            self._Pl += dz
+        buf[e - 1] = z
+        if self.demean:
+            self._cum += dz
+            self._cs[e] = self._cum
+        if self._e0 == e:  # already in the lag sums: correct its products
+            m = min(self.order + 1, n)
+            S = self._S
+            S[0] += z * z - old * old
+            if m > 1:
+                S[1:m] += buf[e - 2 : e - m - 1 : -1] * dz
+            self._mag += z * z + old * old
 
     def recompute(self) -> None:
         """Exact lag sums from the window, re-anchored at its mean (or 0 without demeaning)."""
@@ -393,62 +426,74 @@ class IncrementalYuleWalker:
         self._since = 0
         self._mag = 0.0
         self.recomputes += 1
+        e = self._end
+        s = e - n
+        self._e0, self._s0 = e, s
         if n == 0:
             return
-        w = self._buf[self._end - n : self._end]
+        w = self._buf[s:e]
         if self.demean:
             shift = float(w.sum()) / n
             w -= shift
             self._c += shift
-        p1 = self.order + 1
-        m = min(p1, n)
-        S = self._S
-        S[:] = 0.0
-        S[:m] = [float(w[k:] @ w[: n - k]) for k in range(m)]
-        P, Q = self._P, self._Q
-        # P[k] / Q[k]: the sums of the first / last min(k, n) values, k = 0..N (P[N + 1] in _Pl)
-        head = np.concatenate(([0.0], np.add.accumulate(w[: min(p1, n)])))
-        P[:] = head[np.minimum(np.arange(p1), head.size - 1)]
-        self._Pl = float(head[-1])
-        tail = np.concatenate(([0.0], np.add.accumulate(w[::-1][: min(p1 - 1, n)])))
-        Q[:] = tail[np.minimum(np.arange(p1), tail.size - 1)]
-        self._T = float(w.sum())
+            cs = self._cs
+            cs[s] = 0.0
+            np.add.accumulate(w, out=cs[s + 1 : e + 1])
+            self._cum = float(cs[e])
+        p = self.order
+        pad = self._pad
+        pad[:n] = w
+        pad[n : n + p] = 0.0
+        self._S[:] = np.correlate(pad[: n + p], w)  # S[k] = sum_i w[i + k] w[i]
 
     def _lagsums(self) -> tuple[np.ndarray, float]:
-        """``n r[0..N]`` (unscaled: the coefficients do not need the 1/n) and the mean removed."""
+        """``n r[0..N]`` (unscaled: the coefficients do not need the 1/n) and the mean removed.
+        The array may be the internal lag sums: read it, do not keep or change it."""
         n = self.n
         p = self.order
         if n <= p:
             raise ValueError(f"need more than {p} values, have {n}")
-        m = self._T / n if self.demean else -self._c
-        T = self._T
-        r0n = self._S[0] - m * (2 * T) + n * m * m
+        self._sync()
+        S = self._S
+        if not self.demean:  # the anchor stays 0: r is the lag sums
+            if self._mag > 1e4 * S[0]:
+                self.recompute()
+            return S, 0.0
+        e = self._end
+        s = e - n
+        cs = self._cs
+        T = self._cum - cs.item(s)
+        m = T / n
+        r0n = S.item(0) - T * m
         if self._mag > 1e4 * r0n or n * m * m > 1e3 * r0n:
             self.recompute()
-            T = self._T
-            m = T / n if self.demean else -self._c
+            T = self._cum - cs.item(s)
+            m = T / n
         M = self._M
+        np.subtract(cs[s : s + p + 1], cs[e : e - p - 1 : -1], out=M[1])
         c = self._coef
-        c[0] = 1.0
-        c[1] = c[2] = m
-        c[3] = n * m * m - 2.0 * T * m
-        c[4] = -m * m
-        return c @ M, (m + self._c if self.demean else 0.0)
+        c[1] = m
+        c[2] = m * m
+        return np.dot(c, M), m + self._c
 
     def autocovariance(self) -> tuple[np.ndarray, float]:
         """Biased autocovariance r[0..N] of the (demeaned if ``demean``) window, and the mean removed."""
         rn, mean = self._lagsums()
         return rn / self.n, mean
 
+    def _degenerate(self, r: np.ndarray) -> bool:
+        # A constant window (r0 at rounding level): no correlation to model, the forecast is the mean.
+        r0 = r.item(0)
+        return not r0 > 1e-300 or not r0 > 1e-12 * abs(self._S.item(0))
+
     def fit(self, sigma2: bool = True) -> tuple[np.ndarray, np.ndarray, float, float]:
         """``(coef, reflection, sigma2, mean)`` of the window's Yule-Walker AR(N) fit (as
-        :meth:`YuleWalkerKernel.fit`); all-zero coefficients for a constant window. ``sigma2=False``
-        skips the noise variance (returned as NaN) for callers that do not use it."""
+        :meth:`YuleWalkerKernel.fit`) by Levinson; all-zero coefficients for a constant window.
+        ``sigma2=False`` skips the noise variance (returned as NaN) for callers that do not use it."""
         r, mean = self._lagsums()
         p = self.order
         n = self.n
-        # A constant window (r0 at rounding level): no correlation to model, the forecast is the mean.
-        if not r[0] > 1e-300 or not r[0] > 1e-12 * abs(self._S[0]):
+        if self._degenerate(r):
             z = np.zeros(p)
             return z, z.copy(), 0.0, mean
         rhs = r[1:]
@@ -460,3 +505,26 @@ class IncrementalYuleWalker:
                 pass
         a, k = _solve(r / n, p)
         return a, k, max(float(r[0] - rhs @ a) / n, 0.0), mean
+
+    def fit_checked(self) -> tuple[np.ndarray, bool, float, float]:
+        """``(coef, stable, sigma2, mean)``: the same fit as :meth:`fit`, with ``stable`` (every
+        reflection coefficient inside the unit circle) instead of the reflection coefficients.
+
+        One LAPACK ``dposv`` on the (N+1) x (N+1) Toeplitz matrix R of r[0..N] solves R x = e_1:
+        x = [1, -a_1 .. -a_N] / (n sigma^2). The Cholesky factorisation inside it succeeds iff R is
+        positive definite, i.e. iff the fit is stable. Measured (bench_ar): half the time of the
+        Levinson kernel call at N = 8, a fifth less at N = 24, where the kernel's fixed cost
+        (argument checks, four output allocations) dominates. If R is not positive definite (a
+        singular or rounding-level window), :meth:`fit` decides, as before.
+        """
+        r, mean = self._lagsums()
+        if self._degenerate(r):
+            return np.zeros(self.order), True, 0.0, mean
+        if _dposv is not None:
+            # r.take(...) is symmetric, so its transpose is the Fortran-ordered matrix dposv works in
+            x, info = _dposv(r.take(self._toep).T, self._e1, overwrite_a=1)[1:]
+            if info == 0:
+                x0 = x.item(0)
+                return x[1:] * (-1.0 / x0), True, 1.0 / (self.n * x0), mean
+        a, k, s2, mean = self.fit()
+        return a, bool(np.all(np.abs(k) < 1.0)), s2, mean

@@ -56,13 +56,6 @@ def _valid(x: float) -> bool:
     return 0.0 <= x <= MAX_RTT_MS  # False for NaN
 
 
-def _stable(k: np.ndarray) -> bool:
-    """All reflection coefficients inside the unit circle (so the AR poles are; NaN is not stable).
-    sum k^2 < 1 is sufficient and one call; the element-wise test only runs when it fails."""
-    ss = float(k @ k)
-    return ss < 1.0 or bool(np.abs(k).max() < 1.0)
-
-
 def _laplace_z(q: float) -> float:
     """The q-quantile of a Laplace error with mean |error| = 1: -ln(2(1 - q)) above the median."""
     return -math.log(2.0 * (1.0 - q)) if q >= 0.5 else math.log(2.0 * q)
@@ -379,6 +372,7 @@ class RollingAR(Predictor):
         self.unstable = 0
         self.replaced = 0
         self._rev = np.zeros(spec.order)
+        self._revsum = 0.0
         self._mean = 0.0
         self._last_raw = math.nan
         self._last_clean = math.nan
@@ -458,15 +452,16 @@ class RollingAR(Predictor):
             self._refit()
 
     def _refit(self) -> None:
-        a, k, sigma2, mean = self._yw.fit()
+        a, stable, sigma2, mean = self._yw.fit_checked()
         self._since = 0
         self.refits += 1
-        if not _stable(k):
+        if not stable:
             self.unstable += 1  # keep the previous (stable) fit; the first fit is taken regardless
             if self.coef is not None:
                 return
         self.coef, self.sigma2, self._mean = a, sigma2, mean
         self._rev = a[::-1]
+        self._revsum = float(a.sum())
         if self.on_refit is not None:
             self.on_refit(self)
 
@@ -476,13 +471,12 @@ class RollingAR(Predictor):
         p = self.spec.order
         yw = self._yw
         # the fitting series' newest p values, demeaned with the fit's mean (the window is anchored)
-        hist = yw.last(p) + (yw.anchor - self._mean)
         rev = self._rev
-        if h == 1:
-            y = float(rev @ hist) + self._mean
+        if h == 1:  # rev @ (z + anchor - mean) + mean, the constant term from the sum of the coefficients
+            y = float(rev @ yw.last(p)) + (yw.anchor - self._mean) * self._revsum + self._mean
             return self._last_clean + y if self.spec.diff else y
         buf = np.empty(p + h)
-        buf[:p] = hist
+        buf[:p] = yw.last(p) + (yw.anchor - self._mean)
         for j in range(h):
             buf[p + j] = rev @ buf[j : p + j]
         fut = buf[p:] + self._mean
@@ -647,10 +641,10 @@ class JumpAR(Predictor):
         self._x = v
         self._since += 1
         if self._yw.n >= 2 * s.order + 2 and (self._rev is None or self._since >= s.refit_every):
-            a, k, _, _ = self._yw.fit(sigma2=False)
+            a, stable, _, _ = self._yw.fit_checked()
             self._since = 0
             self.refits += 1
-            if _stable(k):
+            if stable:
                 self.coef = a
                 self._rev = a[::-1]
 

@@ -130,11 +130,62 @@ def test_incremental_equals_statsmodels_sample_by_sample(order, window, demean):
             rho, sigma = _yw_ref(w, order, demean)
             worst = max(worst, float(np.max(np.abs(a - rho))))
             assert np.sqrt(s2) == pytest.approx(sigma, rel=1e-9, abs=1e-9)
+            ac, stable, s2c, meanc = inc.fit_checked()  # the Cholesky solve: same fit, stability flag
+            worst = max(worst, float(np.max(np.abs(ac - rho))))
+            assert stable == bool(np.all(np.abs(k) < 1.0))
+            assert np.sqrt(s2c) == pytest.approx(sigma, rel=1e-9, abs=1e-9) and meanc == mean
             assert mean == pytest.approx(w.mean() if demean else 0.0, abs=1e-9)
             r, _ = inc.autocovariance()
             np.testing.assert_allclose(r, autocovariance(w, order, demean)[0], rtol=1e-10, atol=1e-12)
     assert worst < 1e-10
     assert inc.recomputes >= len(x) // window  # the periodic exact recomputation ran
+
+
+@pytest.mark.parametrize("demean", [True, False])
+def test_incremental_stays_exact_over_a_long_stream_with_irregular_fits(demean):
+    # 60k samples (~4 h at 4 Hz): a drifting level, bursts, 100 s spikes, revisions; fits at irregular
+    # gaps of 1..300 samples, so the lazy update folds in anything from one value to the most it may
+    # (W - N) and the buffer wraps many times. Checked against statsmodels on the exact window.
+    order, window = 24, 256
+    rng = np.random.default_rng(7)
+    n = 60_000
+    x = 200 + 50 * np.sin(np.arange(n) / 3000) + np.cumsum(rng.normal(size=n)) * 0.05
+    x += rng.standard_t(2, size=n) * 3
+    x[rng.integers(0, n, 200)] += 1e5  # 100 s timeouts: their squares dwarf the jitter's
+    inc = IncrementalYuleWalker(order, window, demean)
+    worst, checks, gap = 0.0, 0, 1
+    for v in x:
+        inc.push(v)
+        if rng.random() < 0.05:
+            inc.revise_last(v + rng.normal() * 20)
+        gap -= 1
+        if gap == 0 and inc.n > order:
+            gap = int(rng.integers(1, 300))
+            a, stable, s2, _ = inc.fit_checked()
+            if checks % 4 == 0:  # statsmodels is the slow side: every 4th fit
+                rho, sigma = _yw_ref(inc.values(), order, demean)
+                worst = max(worst, float(np.max(np.abs(a - rho))))
+                assert np.sqrt(s2) == pytest.approx(sigma, rel=1e-9)
+            checks += 1
+        elif gap == 0:
+            gap = 1
+    assert checks > 300 and worst < 1e-10, (checks, worst)
+
+
+def test_lazy_update_equals_a_fit_after_every_sample():
+    # folding b pending values in at once is the same arithmetic as b single updates
+    rng = np.random.default_rng(3)
+    x = 50 + np.cumsum(rng.normal(size=3000))
+    x[::131] += 800
+    for order, window in ((8, 256), (24, 256), (3, 6)):
+        a1, a2 = IncrementalYuleWalker(order, window), IncrementalYuleWalker(order, window)
+        for i, v in enumerate(x):
+            a1.push(v)
+            a2.push(v)
+            if a1.n > order:
+                c1 = a1.fit_checked()[0]
+                if i % 5 == 0:
+                    np.testing.assert_allclose(a2.fit_checked()[0], c1, atol=1e-11, rtol=0)
 
 
 @settings(max_examples=40, deadline=None)
@@ -147,10 +198,13 @@ def test_incremental_matches_the_batch_fit_on_arbitrary_data(values, order, wind
     w = x[-window:]
     a, k, s2, mean = inc.fit()
     ref = ARSpec(order).fit(w)
+    ac, stable, _, _ = inc.fit_checked()
     if np.var(w) > 1e-6 * max(1.0, np.mean(w) ** 2):
         np.testing.assert_allclose(a, ref.coef, atol=1e-9 * max(1.0, np.abs(ref.coef).max()), rtol=0)
+        np.testing.assert_allclose(ac, ref.coef, atol=1e-9 * max(1.0, np.abs(ref.coef).max()), rtol=0)
+        assert stable == ref.stable
     else:  # (near-)constant window: no correlation to model
-        assert np.all(np.isfinite(a))
+        assert np.all(np.isfinite(a)) and np.all(np.isfinite(ac))
 
 
 def test_incremental_rejects_bad_use():
