@@ -1,8 +1,18 @@
 """Fixed-rate loop scheduler on the monotonic clock, with deadline accounting.
 
 Each tick k has the deadline ``t0 + k * period``. The ticker sleeps (``time.sleep``, which CPython runs on
-CLOCK_MONOTONIC via clock_nanosleep) until ``spin_ns`` before the deadline, then busy-waits the rest:
-the kernel's sleep wake-up jitter (~50-100 us here) would otherwise be the period error.
+CLOCK_MONOTONIC via clock_nanosleep) until a spin margin before the deadline, then busy-waits the rest:
+the kernel's sleep wake-up jitter would otherwise be the period error.
+
+The spin margin adapts (``adaptive=True``, the default): the loop records how late each sleep woke
+(the oversleep) over the last ``spin_window`` sleeps and spins for a high quantile (``spin_quantile``)
+of it plus ``spin_pad_ns``, between ``spin_min_ns`` and ``spin_ns``. A wake later than the current
+margin raises it at once (fast attack); the quantile, recomputed every ``spin_every`` sleeps, lowers it
+again (slow release). So a quiet machine spins tens of microseconds per tick instead of a fixed 250 us
+(the CPU a 1 kHz loop burns is mostly that spin), and a loaded one spins up to ``spin_ns``, as before.
+The calling thread's timer slack is set to 1 ns (``prctl(PR_SET_TIMERSLACK)``, unprivileged): a
+SCHED_OTHER thread's sleeps otherwise end up to 50 us late by design, which the spin would have to
+cover (SCHED_FIFO threads have no slack anyway).
 
 Overruns: when the work of one tick runs past the *next* tick's whole period, the missed deadlines are
 skipped (not run back to back) and counted in ``overruns``; the yielded tick number is the deadline's
@@ -14,7 +24,9 @@ step per tick then keeps its time equal to wall time through the millisecond sta
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -53,25 +65,110 @@ class LoopStats:
     mean_us: float
     elapsed_s: float
     late: int = 0  # ticks run a period or more after their deadline (catch-up)
+    spin_us: float = float("nan")  # the current spin margin
+    spun_us: float = float("nan")  # mean busy-wait per tick (the CPU the margin costs)
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
+_PR_SET_TIMERSLACK = 29
+
+
+def set_timer_slack(ns: int = 1) -> bool:
+    """Set the calling thread's timer slack (Linux ``prctl(PR_SET_TIMERSLACK)``); False where unavailable."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+class AdaptiveSpin:
+    """The spin margin from the recent oversleeps (ns): a high quantile of the last ``window`` wakes plus
+    ``pad_ns``, clamped to [``min_ns``, ``max_ns``]; raised at once by a wake later than the margin.
+
+    Pure (no clock): ``observe(oversleep_ns)`` after each sleep (O(1): a 1 us histogram of the window),
+    ``margin_ns`` before the next one; ``update()`` recomputes the quantile when ``every`` wakes have
+    been seen since the last time (O(max_ns / 1 us), called by the Ticker after a tick's work, not in
+    the spin window). Starts at ``max_ns`` until the first ``every`` wakes.
+    """
+
+    def __init__(self, max_ns: int, min_ns: int = 20_000, quantile: float = 0.995, pad_ns: int = 20_000,
+                 window: int = 2000, every: int = 100):
+        if not 0.0 < quantile <= 1.0:
+            raise ValueError(f"spin quantile must be in (0, 1], got {quantile}")
+        if window < 1 or every < 1:
+            raise ValueError("spin window and every must be >= 1")
+        self.max_ns = int(max_ns)
+        self.min_ns = min(int(min_ns), self.max_ns)
+        self.quantile, self.pad_ns, self.every = float(quantile), int(pad_ns), int(every)
+        self._top = self.max_ns // 1000 + 1  # the last bin holds every oversleep >= max_ns
+        self._hist = [0] * (self._top + 1)
+        self._ring = [-1] * int(window)  # bin of each of the last `window` wakes (-1: none yet)
+        self._i = 0
+        self._seen = 0
+        self._due = self.every
+        self.margin_ns = self.max_ns
+
+    def observe(self, over_ns: int) -> None:
+        b = over_ns // 1000
+        b = 0 if b < 0 else (self._top if b > self._top else b)
+        ring, i = self._ring, self._i
+        old = ring[i]
+        if old >= 0:
+            self._hist[old] -= 1
+        ring[i] = b
+        self._hist[b] += 1
+        self._i = i + 1 if i + 1 < len(ring) else 0
+        self._seen += 1
+        self._due -= 1
+        want = over_ns + self.pad_ns
+        if want > self.margin_ns:  # woke later than the margin covers: raise it now
+            self.margin_ns = want if want < self.max_ns else self.max_ns
+
+    def update(self) -> None:
+        if self._due > 0:
+            return
+        self._due = self.every
+        n = min(self._seen, len(self._ring))
+        allowed = (1.0 - self.quantile) * n  # wakes that may lie above the quantile
+        h = self._hist
+        above = 0
+        b = self._top
+        while b > 0:
+            above += h[b]
+            if above > allowed:
+                break
+            b -= 1
+        m = (b + 1) * 1000 + self.pad_ns  # the bin's upper edge
+        self.margin_ns = self.min_ns if m < self.min_ns else (self.max_ns if m > self.max_ns else m)
+
+
 class Ticker:
     """``t = Ticker(1000); for tick, now_ns in t.ticks(): ...; t.stats()``.
 
+    ``spin_ns``: the busy-wait margin before each deadline; with ``adaptive`` (default) its upper bound,
+    the margin itself following the wake-up lateness (module doc, :class:`AdaptiveSpin`).
     ``clock``/``sleep`` are injectable for tests (defaults: ``time.monotonic_ns``/``time.sleep``).
     """
 
     def __init__(self, rate_hz: float = 1000.0, spin_ns: int = 250_000,
                  clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
-                 max_catch_up: int = 0):
+                 max_catch_up: int = 0, adaptive: bool = True, spin_min_ns: int = 20_000,
+                 spin_quantile: float = 0.995, spin_pad_ns: int = 20_000, spin_window: int = 2000,
+                 spin_every: int = 100, timer_slack: bool = True):
         if not rate_hz > 0:
             raise ValueError("rate_hz must be > 0")
         self.rate_hz = float(rate_hz)
         self.period_ns = round(1e9 / rate_hz)
         self.spin_ns = int(spin_ns)
+        self.adaptive = (AdaptiveSpin(self.spin_ns, spin_min_ns, spin_quantile, spin_pad_ns, spin_window,
+                                      spin_every) if adaptive and self.spin_ns > 0 else None)
+        self.timer_slack = timer_slack
+        self._spun_ns = 0
         self._clock, self._sleep = clock, sleep
         self.t0_ns: int | None = None
         self.ticks_run = 0
@@ -91,19 +188,29 @@ class Ticker:
     def ticks(self, n: int | None = None, start_ns: int | None = None) -> Iterator[tuple[int, int]]:
         """Yield ``(tick, now_ns)`` at each deadline, ``n`` times (None: until ``stop()``)."""
         clock, sleep, period, spin = self._clock, self._sleep, self.period_ns, self.spin_ns
+        ad = self.adaptive
+        if self.timer_slack and self._clock is time.monotonic_ns:
+            set_timer_slack(1)
         t0 = clock() if start_ns is None else start_ns
         self.t0_ns = t0
         k = 0
         done = 0
         while not self._stop and (n is None or done < n):
             deadline = t0 + k * period
+            if ad is not None:
+                spin = ad.margin_ns
             now = clock()
             rem = deadline - now
             if rem > spin:
                 sleep((rem - spin) / 1e9)
                 now = clock()
-            while now < deadline:
-                now = clock()
+                if ad is not None:
+                    ad.observe(now - (deadline - spin))
+            if now < deadline:
+                woke = now
+                while now < deadline:
+                    now = clock()
+                self._spun_ns += now - woke
             late = now - deadline
             if late >= period:
                 self.late += 1
@@ -115,6 +222,8 @@ class Ticker:
             done += 1
             self._last_ns = now
             yield k, now
+            if ad is not None:
+                ad.update()  # after the tick's work: the deadline is furthest away now
             # Skip deadlines already a full period behind us instead of bursting through them
             # (beyond max_catch_up of them, when catching up).
             behind = (clock() - t0) // period
@@ -138,12 +247,14 @@ class Ticker:
     def stats(self) -> LoopStats:
         n = self.ticks_run
         el = 0.0 if self.t0_ns is None else (self._last_ns - self.t0_ns) / 1e9
+        spin = self.adaptive.margin_ns if self.adaptive is not None else self.spin_ns
         return LoopStats(self.rate_hz, n, self.overruns, self.percentile_us(0.5), self.percentile_us(0.99),
-                         self._max_ns / 1000, (self._sum_ns / n / 1000) if n else float("nan"), el, self.late)
+                         self._max_ns / 1000, (self._sum_ns / n / 1000) if n else float("nan"), el, self.late,
+                         spin / 1000, (self._spun_ns / n / 1000) if n else float("nan"))
 
     def reset_stats(self) -> None:
-        """Zero the accounting (e.g. after start-up), keeping the schedule."""
-        self.ticks_run = self.overruns = self.late = self._max_ns = self._sum_ns = 0
+        """Zero the accounting (e.g. after start-up), keeping the schedule (and the learned spin margin)."""
+        self.ticks_run = self.overruns = self.late = self._max_ns = self._sum_ns = self._spun_ns = 0
         self._hist = [0] * _NBINS
 
 

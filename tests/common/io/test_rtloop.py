@@ -89,3 +89,93 @@ def test_try_realtime_reports_what_it_got():
     else:
         assert got["policy"] == "SCHED_OTHER" and got["errors"]
     assert try_realtime(0)["policy"] == "SCHED_OTHER"
+
+
+# --- the adaptive spin margin (deterministic: fake clock and a sleep that oversleeps by a script) ---
+
+from common.io.rtloop import AdaptiveSpin  # noqa: E402
+
+
+class OversleepClock(FakeClock):
+    """Each sleep ends `over(i)` ns later than asked (the kernel's wake-up lateness)."""
+
+    def __init__(self, over):
+        super().__init__()
+        self.over, self.i = over, 0
+
+    def sleep(self, s: float) -> None:
+        self.slept.append(s)
+        self.t += int(s * 1e9) + self.over(self.i)
+        self.i += 1
+
+
+def test_adaptive_spin_follows_a_high_quantile_of_the_oversleep():
+    a = AdaptiveSpin(250_000, min_ns=20_000, quantile=0.99, pad_ns=20_000, window=1000, every=100)
+    assert a.margin_ns == 250_000  # nothing learned yet: the full margin
+    for _ in range(100):
+        a.observe(30_000)
+    a.update()
+    assert a.margin_ns == 31_000 + 20_000  # the 1 us bin's upper edge + pad
+    a.observe(180_000)  # one late wake raises the margin at once ...
+    assert a.margin_ns == 200_000
+    for _ in range(99):
+        a.observe(30_000)
+    a.update()  # ... and 1 in 200 is within the 1 % the quantile may leave out: back down
+    assert a.margin_ns == 51_000
+    for i in range(1000):  # 3 % of wakes at 120 us: the 99 % quantile covers them
+        a.observe(120_000 if i % 33 == 0 else 30_000)
+    a.update()
+    assert a.margin_ns == 141_000
+    for _ in range(1000):
+        a.observe(900_000)  # beyond the bound: clamped
+    a.update()
+    assert a.margin_ns == 250_000
+    for _ in range(1000):
+        a.observe(-5_000)  # (a wake before the asked time counts as 0)
+    a.update()
+    assert a.margin_ns == 21_000
+
+
+def test_adaptive_spin_rejects_bad_parameters():
+    import pytest
+
+    for kw in ({"quantile": 0.0}, {"quantile": 1.5}, {"window": 0}, {"every": 0}):
+        with pytest.raises(ValueError):
+            AdaptiveSpin(250_000, **kw)
+
+
+def _run(clock, n=3000, **kw):
+    t = Ticker(1000, spin_ns=250_000, clock=clock, sleep=clock.sleep, **kw)
+    late = [now - (t.t0_ns + k * 1_000_000) for k, now in t.ticks(n)]
+    return t, late
+
+
+def test_ticker_spins_only_as_long_as_the_wake_up_lateness_needs():
+    # wakes 40 us late, every 500th 110 us late (0.2 %, inside the 0.5 % the quantile leaves out). The
+    # fixed 250 us margin busy-waits ~210 us per tick; the learned one (~40 us + 1 us bin + 20 us pad)
+    # a fraction of that, every tick still starts on time except the rare long wakes, which start late
+    # by their excess over the margin (~50 us) -- no missed tick. (Each fake clock read costs 1 us.)
+    def over(i):
+        return 110_000 if i % 500 == 499 else 40_000
+
+    fixed, late_f = _run(OversleepClock(over), n=2000, adaptive=False)
+    ad, late_a = _run(OversleepClock(over), n=2000)
+    sf, sa = fixed.stats(), ad.stats()
+    assert sf.spin_us == 250 and max(late_f) < 5_000
+    assert abs(sa.spin_us - (41 + 1 + 20)) <= 2
+    late_a = late_a[100:]  # (the first 100 wakes use the full margin)
+    assert sum(v > 5_000 for v in late_a) <= 4 and max(late_a) < 60_000
+    assert sa.overruns == 0 and sa.late == 0
+    assert sf.spun_us > 190 and sa.spun_us < 0.3 * sf.spun_us, (sf.spun_us, sa.spun_us)
+
+
+def test_ticker_adaptive_margin_rises_at_once_after_a_late_wake():
+    # quiet (10 us), then from sleep 500 on the machine is loaded: 200 us wakes. The first loaded
+    # wake is late by its excess over the margin; from the next one on the margin covers it.
+    def over(i):
+        return 10_000 if i < 500 else 200_000
+
+    t, late = _run(OversleepClock(over), n=800)
+    assert late[501] > 100_000  # the first loaded wake overshoots the small margin
+    assert max(late[503:]) < 5_000
+    assert abs(t.stats().spin_us - 221) <= 2
