@@ -1,52 +1,163 @@
-"""Both daemons and the prober at 1 kHz on this machine, with the bare-loop floor measured in the same run.
+"""Both daemons and the prober at 1 kHz on this machine: quiet, then with two CPU hogs, against a floor
+measured in the same run.
 
 As root: two network namespaces, 20 ms one-way delay injected on the link, UDP-echo probing at 20 Hz,
-SCHED_FIFO (what `teleop demo` does); otherwise loopback with emulated delay. Prints per daemon the
-miss rate (ticks run a period or more late, plus skipped), p50/p99/max lateness and its CPU share, then
-the same for a bare sleep+spin loop run alone just before, as the floor; ratio = daemon p99 / floor p99.
+SCHED_FIFO (what `teleop demo` does); otherwise loopback with emulated delay.
+
+1. Floor: a bare ``Ticker`` (no work) in its own process, with the daemons' scheduling (SCHED_FIFO when
+   root), measured by the same lateness histogram as the daemons' loops (1 us bins, so its p99 is
+   >= 1 us and a ratio to it is meaningful) and its CPU share.
+2. Quiet: per daemon the miss rate (ticks run a period or more late, plus skipped), p50/p99/max
+   lateness and CPU share of a core, with ratios to the floor. Targets: <= 0.1 % missed, <= 25 % CPU.
+3. Contention: the same run while two CPU-bound hog processes at normal priority (SCHED_OTHER, nice 0)
+   keep both cores busy; the hogs end themselves after the run's length (bounded even if this process
+   dies) and are killed when it ends. Per daemon: missed ticks (target <= 0.5 %), p99 (<= 1 ms), the
+   longest stall (the largest tick lateness: <= 10 ms) and the share of the peer's packets, sent after
+   link-up, that the link accepted (>= 90 %); ratios to the quiet run.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
-from app.pair import run_pair
-from bench.bench_loop import bare_spin
+from app.pair import RT, run_pair
+from bench import ratio
 from common.io.mcaplog import read_log
 
 DURATION = float(os.environ.get("BENCH_DAEMON_S", "10"))
+FLOOR_TICKS = 5000
+HOGS = 2
+
+_FLOOR = """
+import json, os, sys, time
+from common.io.rtloop import Ticker, try_realtime
+rt = try_realtime(50) if sys.argv[1] == "1" else {}
+t = Ticker(1000)
+c0, w0 = os.times(), time.monotonic()
+for _ in t.ticks(int(sys.argv[2])):
+    pass
+c1, w1 = os.times(), time.monotonic()
+st = t.stats().as_dict()
+st["cpu_fraction"] = (c1.user + c1.system - c0.user - c0.system) / (w1 - w0)
+st["policy"] = rt.get("policy", "SCHED_OTHER")
+print(json.dumps(st))
+"""
+
+_HOG = "import time\nend = time.monotonic() + float({s})\nwhile time.monotonic() < end:\n    pass\n"
+
+
+def floor(realtime: bool) -> dict:
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", _FLOOR, "1" if realtime else "0", str(FLOOR_TICKS)],
+                         capture_output=True, text=True, timeout=120, cwd=root,
+                         env={**os.environ, "PYTHONPATH": str(root)})
+    if out.returncode != 0:
+        raise RuntimeError(f"floor loop failed: {out.stderr.strip()[-300:]}")
+    return json.loads(out.stdout)
+
+
+def start_hogs(n: int, seconds: float) -> list[subprocess.Popen]:
+    """``n`` busy-loop processes at normal priority that exit by themselves after ``seconds``."""
+    def normal():  # the bench may itself run under SCHED_FIFO: the hogs must not
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    return [subprocess.Popen([sys.executable, "-c", _HOG.format(s=seconds)], preexec_fn=normal)
+            for _ in range(n)]
+
+
+def stop_hogs(hogs: list[subprocess.Popen]) -> None:
+    for h in hogs:
+        if h.poll() is None:
+            h.kill()
+        h.wait()
+
+
+def _window(log, topic: str, t_up: int):
+    tab = log.channels[topic]
+    return tab[tab["t_ns"].astype(np.int64) >= t_up]
+
+
+def analyse(res) -> dict:
+    """Per role: loop statistics, CPU share, and the packets of the peer accepted after link-up."""
+    t_up = res.t_up_ns or 0
+    logs = {r: read_log(p) for r, p in (("master", res.master_log), ("slave", res.slave_log))}
+    counters = {r: _window(logs[r], "/net/counters", t_up) for r in logs}
+    out = {}
+    for role, log in logs.items():
+        stop = [e for e in log.events if e.get("kind") == "stop"][-1]
+        lp, cpu = stop["loop"], stop.get("cpu", {})
+        st = _window(log, f"/{role}/state", t_up)
+        span = (int(st["t_ns"][-1]) - int(st["t_ns"][0])) / 1e9
+        gaps = np.diff(st["t_ns"].astype(np.int64))
+        peer = "slave" if role == "master" else "master"
+        mine, theirs = counters[role], counters[peer]
+        rx = int(mine["rx_ok"][-1]) - int(mine["rx_ok"][0])
+        tx = int(theirs["tx"][-1]) - int(theirs["tx"][0])
+        out[role] = {
+            "ticks": int(st.shape[0]), "span": span,
+            "miss": (lp.get("late", 0) + lp["overruns"]) / max(lp["ticks"] + lp["overruns"], 1),
+            "p50": lp["p50_us"], "p99": lp["p99_us"], "max": lp["max_us"], "spun": lp.get("spun_us", float("nan")),
+            "gap_ms": float(gaps.max()) / 1e6 if gaps.size else float("nan"),
+            "cpu": cpu.get("cpu_fraction", float("nan")), "used": rx / tx if tx > 0 else float("nan"),
+        }
+    return out
 
 
 def main() -> int:
-    floor = bare_spin()
     root = Path(__file__).resolve().parents[1]
-    with tempfile.TemporaryDirectory() as d:
-        res = run_pair(Path(d) / "run", root / "master" / "table_default.json", DURATION, delay_ms=20,
-                       step_to_ms=None, jitter_frac=0.1)
-        if res.returncodes != {"master": 0, "slave": 0}:
-            print(f"daemon pair failed: {res.returncodes}")
-            return 1
-        print(f"mode {res.mode}: {DURATION:g} s of teleoperation, 20 ms one-way, probe "
-              f"{'udp 20 Hz' if res.mode == 'netns' else 'in-band'}")
-        print(f"bare sleep+spin floor (alone): miss {100 * floor['miss']:.2f} %, p50 {floor['p50']:.0f} us, "
-              f"p99 {floor['p99']:.0f} us, max {floor['max']:.0f} us")
-        for role, path in (("master", res.master_log), ("slave", res.slave_log)):
-            log = read_log(path)
-            stop = [e for e in log.events if e.get("kind") == "stop"][-1]
-            lp, cpu = stop["loop"], stop.get("cpu", {})
-            st = log.channels[f"/{role}/state"]
-            sel = st["t_ns"].astype(np.int64) >= (res.t_up_ns or 0)
-            span = (int(st["t_ns"][sel][-1]) - int(st["t_ns"][sel][0])) / 1e9
-            miss = (lp.get("late", 0) + lp["overruns"]) / max(lp["ticks"] + lp["overruns"], 1)
-            print(f"{role}: {sel.sum()} ticks in {span:.2f} s ({sel.sum() / span:.1f} Hz), miss {100 * miss:.2f} %, "
-                  f"p50 {lp['p50_us']:.0f} us, p99 {lp['p99_us']:.0f} us, max {lp['max_us']:.0f} us, "
-                  f"CPU {100 * cpu.get('cpu_fraction', float('nan')):.0f} % of a core; "
-                  f"p99 vs floor {lp['p99_us'] / max(floor['p99'], 1e-9):.1f}x")
-    return 0
+    realtime = os.geteuid() == 0 and bool(RT)
+    fl = floor(realtime)
+    print(f"floor: bare Ticker alone, {FLOOR_TICKS} ticks at 1 kHz, {fl['policy']}: miss "
+          f"{100 * (fl['late'] + fl['overruns']) / max(fl['ticks'], 1):.2f} %, p50 {fl['p50_us']:.0f} us, "
+          f"p99 {fl['p99_us']:.0f} us, max {fl['max_us']:.0f} us, spin margin {fl['spin_us']:.0f} us "
+          f"(busy-wait {fl['spun_us']:.0f} us/tick), CPU {100 * fl['cpu_fraction']:.1f} % of a core")
+    runs = {}
+    rc = 0
+    for label in ("quiet", "contention"):
+        hogs = start_hogs(HOGS, DURATION + 60) if label == "contention" else []
+        try:
+            with tempfile.TemporaryDirectory() as d:
+                res = run_pair(Path(d) / "run", root / "master" / "table_default.json", DURATION, delay_ms=20,
+                               step_to_ms=None, jitter_frac=0.1)
+                if res.returncodes != {"master": 0, "slave": 0} or res.t_up_ns is None:
+                    print(f"{label}: daemon pair failed: {res.returncodes}")
+                    rc = 1
+                    continue
+                runs[label] = analyse(res)
+        finally:
+            stop_hogs(hogs)
+        print(f"{label}: mode {res.mode}, {DURATION:g} s of teleoperation, 20 ms one-way, probe "
+              f"{'udp 20 Hz' if res.mode == 'netns' else 'in-band'}"
+              + (f", {HOGS} CPU hogs at normal priority, realtime {'on' if realtime else 'off'}"
+                 if label == "contention" else ""))
+        for role, m in runs[label].items():
+            line = (f"  {label} {role}: {m['ticks']} ticks in {m['span']:.2f} s ({m['ticks'] / m['span']:.1f} Hz), "
+                    f"miss {100 * m['miss']:.2f} %, p50 {m['p50']:.0f} us, p99 {m['p99']:.0f} us, "
+                    f"max {m['max']:.0f} us, busy-wait {m['spun']:.0f} us/tick, CPU {100 * m['cpu']:.0f} % of a core, "
+                    f"packets used {100 * m['used']:.1f} %; ")
+            if label == "quiet":
+                line += (f"p99 vs floor {ratio(m['p99'], fl['p99_us'])}, "
+                         f"CPU vs floor {ratio(m['cpu'], fl['cpu_fraction'])}; "
+                         f"targets: miss <= 0.1 % {'met' if m['miss'] <= 0.001 else 'MISSED'}, "
+                         f"CPU <= 25 % {'met' if m['cpu'] <= 0.25 else 'MISSED'}")
+            else:
+                q = runs.get("quiet", {}).get(role)
+                if q is not None:
+                    line += f"p99 vs quiet {ratio(m['p99'], q['p99'])}, max vs quiet {ratio(m['max'], q['max'])}; "
+                ok = {"miss <= 0.5 %": m["miss"] <= 0.005, "p99 <= 1 ms": m["p99"] <= 1000,
+                      "stall <= 10 ms": m["max"] <= 10_000, "used >= 90 %": m["used"] >= 0.9}
+                line += "targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in ok.items())
+            print(line)
+        time.sleep(1.0)  # let the namespaces' teardown settle before the next pair
+    return rc
 
 
 if __name__ == "__main__":

@@ -1,9 +1,13 @@
-"""Loop timing at 1 kHz: our Ticker vs a bare time.sleep loop and a bare sleep+spin loop, same run.
+"""Loop timing and CPU at 1 kHz: our Ticker vs a bare time.sleep loop and a bare sleep+spin loop, same run.
 
 Lateness = how late each tick starts after its absolute deadline t0 + k*period (us). A "miss" is a tick
-started a full period or more late (or skipped). The ratio is the Ticker's p99 over the bare sleep+spin
-floor's p99 (1.0x = no overhead from our accounting). A fourth line runs the Ticker while an McapLog logger
-thread encodes 3 channels per tick, to show what the logger's GIL use costs the loop.
+started a full period or more late (or skipped). CPU = process CPU time / wall time of the loop (a
+share of one core; the loops do no work, so it is the cost of sleeping and spinning). The Ticker runs
+twice: with the fixed 250 us spin margin (``adaptive=False``, the old behaviour) and with the adaptive
+margin (the default, common/io/rtloop.py). Ratios: the Ticker's p99 over the bare sleep+spin floor's
+p99 (clamped to the 1 us resolution), and the adaptive Ticker's CPU over the fixed one's. A last line
+runs the Ticker while an McapLog logger thread encodes 3 channels per tick (the logger's GIL use).
+Each loop runs in its own thread, so the timer slack the Ticker sets does not leak into the bare loops.
 """
 
 from __future__ import annotations
@@ -11,9 +15,12 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
+
+from bench import ratio
 
 RATE = 1000
 N = int(os.environ.get("BENCH_LOOP_TICKS", "3000"))
@@ -26,6 +33,21 @@ def _stats(late_ns: np.ndarray, skipped: int = 0) -> dict:
     miss = (int((late_ns >= PERIOD).sum()) + skipped) / (len(late_ns) + skipped)
     return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
             "max": float(us.max()), "miss": miss}
+
+
+def _timed(fn, *args, **kw) -> dict:
+    """Run ``fn`` in a fresh thread; adds its CPU share (thread CPU time / wall time)."""
+    box: dict = {}
+
+    def body():
+        c0, w0 = time.thread_time(), time.monotonic()
+        box["r"] = fn(*args, **kw)
+        box["r"]["cpu"] = (time.thread_time() - c0) / (time.monotonic() - w0)
+
+    th = threading.Thread(target=body)
+    th.start()
+    th.join()
+    return box["r"]
 
 
 def bare_sleep() -> dict:
@@ -56,7 +78,7 @@ def bare_spin() -> dict:
     return _stats(late)
 
 
-def ticker(with_log: bool = False) -> dict:
+def ticker(with_log: bool = False, adaptive: bool = True) -> dict:
     from common.io.rtloop import Ticker
 
     log = chs = None
@@ -72,7 +94,7 @@ def ticker(with_log: bool = False) -> dict:
         row_s = logschema.row("/master/state", t_ns=1, x=0.5)
         row_d = logschema.row("/master/delay", t_ns=1)
         row_c = logschema.counters_row(1, {"ok": 1})
-    t = Ticker(RATE, spin_ns=SPIN)
+    t = Ticker(RATE, spin_ns=SPIN, adaptive=adaptive)
     late = []
     for k, now in t.ticks(N):
         late.append(now - (t.t0_ns + k * PERIOD))
@@ -86,23 +108,28 @@ def ticker(with_log: bool = False) -> dict:
         tmp.cleanup()
     out = _stats(np.asarray(late, np.int64), st.overruns)
     out["ticker_p99"] = st.p99_us
+    out["spin"], out["spun"] = st.spin_us, st.spun_us
     return out
 
 
 def _line(name: str, s: dict) -> str:
-    return (f"  {name:<26} p50 {s['p50']:7.1f} us  p99 {s['p99']:7.1f} us  max {s['max']:8.1f} us  "
-            f"miss {100 * s['miss']:5.2f} %")
+    extra = f"  margin {s['spin']:4.0f} us, busy-wait {s['spun']:4.0f} us/tick" if "spin" in s else ""
+    return (f"  {name:<30} p50 {s['p50']:7.1f} us  p99 {s['p99']:7.1f} us  max {s['max']:8.1f} us  "
+            f"miss {100 * s['miss']:5.2f} %  CPU {100 * s['cpu']:5.1f} %{extra}")
 
 
 def main() -> int:
-    res = {"bare time.sleep": bare_sleep(), "bare sleep+spin (floor)": bare_spin(), "Ticker": ticker(),
-           "Ticker + McapLog 3 ch": ticker(with_log=True)}
+    res = {"bare time.sleep": _timed(bare_sleep), "bare sleep+spin 250 (floor)": _timed(bare_spin),
+           "Ticker fixed 250 us spin": _timed(ticker, adaptive=False), "Ticker adaptive spin": _timed(ticker),
+           "Ticker adaptive + McapLog 3ch": _timed(ticker, with_log=True)}
     for name, s in res.items():
         print(_line(name, s))
-    floor = max(res["bare sleep+spin (floor)"]["p99"], 1.0)
-    r_log = res["Ticker + McapLog 3 ch"]["p99"] / floor
-    print(f"bench_loop: {N} ticks at {RATE} Hz; Ticker p99 {res['Ticker']['p99']:.1f} us vs floor "
-          f"{floor:.1f} us, with logger x{r_log:.1f}; ratio {res['Ticker']['p99'] / floor:.1f}x")
+    floor = max(res["bare sleep+spin 250 (floor)"]["p99"], 1.0)
+    fixed, ad = res["Ticker fixed 250 us spin"], res["Ticker adaptive spin"]
+    print(f"bench_loop: {N} ticks at {RATE} Hz; Ticker p99 fixed {fixed['p99']:.1f} / adaptive {ad['p99']:.1f} us vs "
+          f"floor {floor:.1f} us: {ratio(fixed['p99'], floor)} / {ratio(ad['p99'], floor)}, with logger "
+          f"{ratio(res['Ticker adaptive + McapLog 3ch']['p99'], floor)}; CPU adaptive vs fixed "
+          f"{100 * ad['cpu']:.1f} vs {100 * fixed['cpu']:.1f} %: {ratio(ad['cpu'], fixed['cpu'], 2)}")
     return 0
 
 

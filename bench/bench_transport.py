@@ -1,10 +1,20 @@
 """One-way latency of our packet path (Link.encode + Zenoh + Link.receive) vs a raw UDP socket carrying the
-same encoded packets, loopback, two processes (spawn), 1 kHz, same run.
+same encoded packets, loopback, two processes (spawn), 1 kHz, same run, for Zenoh's data-path options.
 
 Latency = receiver's monotonic clock after ``Link.receive`` accepted the packet minus the packet's send_ns
 (CLOCK_MONOTONIC is system-wide, so the two processes share it). Both receivers poll the same way:
 drain without blocking, then sleep 50 us when empty (the daemons poll once per tick instead, which adds
-up to one period, identically for both). Ratio = Zenoh median / UDP median (target <= 1.5x).
+up to one period, identically for both).
+
+Variants (``TransportConfig`` fields; both sides alike): the default (``udp/`` with its ``tcp/`` control
+sibling, express, REAL_TIME, DROP, real-time queue 16), ``tcp/``, Zenoh's low-latency unicast mode
+(``lowlatency``, QoS off) on ``tcp/`` and on a bare ``udp/`` link (low-latency mode keeps one link per
+peer, so with the tcp control sibling it runs everything over TCP: the only ``udp/`` variant is without
+the sibling, whose declarations are unprotected -- measured for the record, not eligible as default),
+express off and tx batching off. ``BENCH_TRANSPORT_ALL=1`` runs them all, otherwise the default, tcp/ and
+the two low-latency ones. ``BENCH_TRANSPORT_ROUNDS`` (default 2) rounds interleave the variants; each
+line gives the median over rounds of the per-round median / p99 and their range, and the ratio to the
+raw UDP socket of the same round (target: median <= 1.5x, p99 <= 2x).
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ import time
 import numpy as np
 
 N = int(os.environ.get("BENCH_TRANSPORT_N", "3000"))
+ROUNDS = int(os.environ.get("BENCH_TRANSPORT_ROUNDS", "2"))
 WARM = 300
 KEY = bytes(range(32))
 
@@ -28,7 +39,7 @@ def _free_port(kind: int) -> int:
         return s.getsockname()[1]
 
 
-def _receiver(kind: str, ep: str, total: int, ready, done, out) -> None:
+def _receiver(kind: str, ep: str, total: int, ready, done, out, opts: dict) -> None:
     from common.proto.link import Link
 
     link = Link(1, KEY, "slave")
@@ -55,7 +66,7 @@ def _receiver(kind: str, ep: str, total: int, ready, done, out) -> None:
     else:
         from common.io.transport import TransportConfig, ZenohTransport
 
-        t = ZenohTransport(TransportConfig(session="bench", listen=(ep,)), "slave")
+        t = ZenohTransport(TransportConfig(session="bench", listen=(ep,), **opts), "slave")
         poll, close = t.poll, t.close
     ready.set()
     while n < total and time.monotonic() < deadline and not done.is_set():
@@ -73,7 +84,7 @@ def _receiver(kind: str, ep: str, total: int, ready, done, out) -> None:
     out.put((seqs[:n].tolist(), lat[:n].tolist(), link.counters.as_dict()))
 
 
-def _sender(kind: str, ep: str, total: int, rt_queue: int = 16) -> None:
+def _sender(kind: str, ep: str, total: int, opts: dict) -> None:
     from common.proto.link import Link
 
     link = Link(1, KEY, "master")
@@ -87,7 +98,7 @@ def _sender(kind: str, ep: str, total: int, rt_queue: int = 16) -> None:
     else:
         from common.io.transport import TransportConfig, ZenohTransport
 
-        t = ZenohTransport(TransportConfig(session="bench", connect=(ep,), rt_queue=rt_queue), "master")
+        t = ZenohTransport(TransportConfig(session="bench", connect=(ep,), **opts), "master")
         t0 = time.monotonic()
         while t.peer_alive is not True and time.monotonic() - t0 < 10:
             t.poll_liveliness()
@@ -105,16 +116,17 @@ def _sender(kind: str, ep: str, total: int, rt_queue: int = 16) -> None:
     close()
 
 
-def measure(kind: str, ep: str, rt_queue: int = 16) -> dict:
+def measure(kind: str, ep: str, opts: dict | None = None) -> dict:
+    opts = opts or {}
     ctx = mp.get_context("spawn")  # never fork a process that may hold a Zenoh session
     ready, done, out = ctx.Event(), ctx.Event(), ctx.Queue()
     total = WARM + N
-    p = ctx.Process(target=_receiver, args=(kind, ep, total, ready, done, out))
+    p = ctx.Process(target=_receiver, args=(kind, ep, total, ready, done, out, opts))
     p.start()
     try:
         if not ready.wait(30):
             raise RuntimeError(f"{kind} receiver did not start")
-        _sender(kind, ep, total, rt_queue)  # returns 0.3 s after the last send
+        _sender(kind, ep, total, opts)  # returns 0.3 s after the last send
         done.set()
         seqs, lat, counters = out.get(timeout=60)
     finally:
@@ -128,19 +140,62 @@ def measure(kind: str, ep: str, rt_queue: int = 16) -> dict:
             "max": float(us.max()), "drops": sum(v for k, v in counters.items() if k not in ("ok", "tx"))}
 
 
+def _ep(proto: str) -> str:
+    return f"{proto}/127.0.0.1:{_free_port(socket.SOCK_STREAM if proto == 'tcp' else socket.SOCK_DGRAM)}"
+
+
+# (label, proto, TransportConfig overrides, in the short run)
+VARIANTS = [
+    ("Zenoh udp/ (default)", "udp", {}, True),
+    ("Zenoh tcp/", "tcp", {}, True),
+    ("Zenoh tcp/ lowlatency", "tcp", {"lowlatency": True}, True),
+    ("Zenoh udp/ lowlatency*", "udp", {"lowlatency": True, "tcp_control": False}, True),
+    ("Zenoh udp/ express off", "udp", {"express": False}, False),
+    ("Zenoh udp/ no batching", "udp", {"batching": False}, False),
+    ("Zenoh tcp/ express off", "tcp", {"express": False}, False),
+]
+
+
 def main() -> int:
-    res = {
-        "raw UDP socket": measure("udp", f"127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"),
-        "Zenoh udp/": measure("zenoh", f"udp/127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"),
-        "Zenoh tcp/": measure("zenoh", f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"),
-    }
-    for name, r in res.items():
-        print(f"  {name:<15} n={r['n']:5d}/{N} median {r['median']:7.1f} us  p99 {r['p99']:7.1f} us  "
-              f"max {r['max']:8.1f} us  rejected {r['drops']}")
-    u, z = res["raw UDP socket"], res["Zenoh udp/"]
-    print(f"bench_transport: encode+Zenoh(udp/)+decode median {z['median']:.1f} us vs raw UDP "
-          f"{u['median']:.1f} us, p99 {z['p99']:.1f} vs {u['p99']:.1f} us ({z['p99'] / u['p99']:.1f}x); "
-          f"ratio {z['median'] / u['median']:.1f}x")
+    run_all = os.environ.get("BENCH_TRANSPORT_ALL") == "1"
+    variants = [v for v in VARIANTS if run_all or v[3]]
+    names = ["raw UDP socket"] + [v[0] for v in variants]
+    rounds: list[dict] = []
+    for _ in range(max(1, ROUNDS)):
+        res = {"raw UDP socket": measure("udp", f"127.0.0.1:{_free_port(socket.SOCK_DGRAM)}")}
+        for label, proto, opts, _short in variants:
+            try:
+                res[label] = measure("zenoh", _ep(proto), opts)
+            except Exception as e:  # noqa: BLE001 -- one variant failing must not hide the others
+                res[label] = {"error": repr(e)}
+        rounds.append(res)
+
+    def agg(name: str, key: str) -> tuple[float, float, float]:
+        v = [r[name][key] for r in rounds if key in r[name]]
+        return (float(np.median(v)), min(v), max(v)) if v else (float("nan"),) * 3
+
+    def ratio(name: str, key: str) -> tuple[float, float, float]:
+        v = [r[name][key] / r["raw UDP socket"][key] for r in rounds
+             if key in r[name] and r["raw UDP socket"][key] > 0]
+        return (float(np.median(v)), min(v), max(v)) if v else (float("nan"),) * 3
+
+    for name in names:
+        if all("error" in r[name] for r in rounds):
+            print(f"  {name:<24} FAILED: {rounds[0][name]['error']}")
+            continue
+        md, p9 = agg(name, "median"), agg(name, "p99")
+        rm, rp = ratio(name, "median"), ratio(name, "p99")
+        n = min(r[name].get("n", 0) for r in rounds)
+        rej = max(r[name].get("drops", 0) for r in rounds)
+        print(f"  {name:<24} n>={n:5d}/{N} median {md[0]:6.1f} us ({md[1]:.0f}-{md[2]:.0f}) {rm[0]:4.2f}x raw UDP "
+              f"({rm[1]:.2f}-{rm[2]:.2f})  p99 {p9[0]:7.1f} us ({p9[1]:.0f}-{p9[2]:.0f}) {rp[0]:4.2f}x "
+              f"({rp[1]:.2f}-{rp[2]:.2f})  rejected {rej}")
+    d = "Zenoh udp/ (default)"
+    rm, rp = ratio(d, "median"), ratio(d, "p99")
+    print(f"bench_transport: {len(rounds)} rounds; default path (encode + Zenoh udp/ + decode) median "
+          f"{agg(d, 'median')[0]:.1f} us vs raw UDP {agg('raw UDP socket', 'median')[0]:.1f} us: ratio {rm[0]:.2f}x "
+          f"(target 1.5x {'met' if rm[0] <= 1.5 else 'MISSED'}), p99 ratio {rp[0]:.2f}x "
+          f"(target 2x {'met' if rp[0] <= 2.0 else 'MISSED'}); * = udp-only link, declarations unprotected")
     return 0
 
 

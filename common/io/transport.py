@@ -72,6 +72,13 @@ class TransportConfig:
     accept_timeout_ms: int = field(default=2500, metadata={"min": 100, "max": 600_000})
     accept_pending: int = field(default=100, metadata={"min": 1, "max": 10_000})
     max_sessions: int = field(default=1000, metadata={"min": 1, "max": 10_000})
+    # The data path's Zenoh options (issue 10, measured in bench/bench_transport.py, docs/benchmarks.md):
+    # lowlatency: Zenoh's low-latency unicast transport (no tx queue, no batching; needs QoS off, so the
+    # REAL_TIME priority is ignored); express: the publisher skips the batching window; batching: the tx
+    # queue may batch messages (only under backpressure, and not express ones).
+    lowlatency: bool = False
+    express: bool = True
+    batching: bool = True
 
     def __post_init__(self):
         if not self.session or any(c in self.session for c in "/*$?#"):
@@ -136,6 +143,11 @@ def build_zenoh_config(cfg: TransportConfig):
     put("transport/link/tx/lease", cfg.lease_ms)
     put("transport/link/tx/keep_alive", cfg.keep_alive)
     put("transport/link/tx/queue/size/real_time", cfg.rt_queue)
+    if cfg.lowlatency:
+        put("transport/unicast/lowlatency", True)
+        put("transport/unicast/qos/enabled", False)  # Zenoh refuses lowlatency with QoS on
+    if not cfg.batching:
+        put("transport/link/tx/queue/batching/enabled", False)
     listen, connect = with_tcp_control(cfg.listen, cfg), with_tcp_control(cfg.connect, cfg)
     if cfg.tcp_control and any("?rel=" in e for e in (*listen, *connect)):
         put("transport/unicast/max_links", 2)
@@ -203,7 +215,7 @@ class ZenohTransport:
         try:
             self._pub = self.session.declare_publisher(
                 self.tx_key, priority=zenoh.Priority.REAL_TIME,
-                congestion_control=zenoh.CongestionControl.DROP, express=True,
+                congestion_control=zenoh.CongestionControl.DROP, express=cfg.express,
                 reliability=zenoh.Reliability.BEST_EFFORT)
             self._sub = self.session.declare_subscriber(self.rx_key, zenoh.handlers.RingChannel(cfg.ring))
             self._token = self.session.liveliness().declare_token(self.alive_key)
