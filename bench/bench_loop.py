@@ -7,7 +7,8 @@ twice: with the fixed 250 us spin margin (``adaptive=False``, the old behaviour)
 margin (the default, common/io/rtloop.py). Ratios: the Ticker's p99 over the bare sleep+spin floor's
 p99 (clamped to the 1 us resolution), and the adaptive Ticker's CPU over the fixed one's. A last line
 runs the Ticker while an McapLog logger thread encodes 3 channels per tick (the logger's GIL use).
-Each loop runs in its own thread, so the timer slack the Ticker sets does not leak into the bare loops.
+Each loop runs in its own thread, so the timer slack the Ticker sets does not leak into the bare loops;
+as root that thread runs under SCHED_FIFO, as the daemons' loops do.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ RATE = 1000
 N = int(os.environ.get("BENCH_LOOP_TICKS", "3000"))
 PERIOD = 1_000_000
 SPIN = 250_000
+# As root the loops run under SCHED_FIFO 50, as the daemons do (``teleop demo``); BENCH_LOOP_RT=0: not.
+REALTIME = os.geteuid() == 0 and os.environ.get("BENCH_LOOP_RT", "1") != "0"
 
 
 def _stats(late_ns: np.ndarray, skipped: int = 0) -> dict:
@@ -40,6 +43,8 @@ def _timed(fn, *args, **kw) -> dict:
     box: dict = {}
 
     def body():
+        if REALTIME:  # this thread only (Linux: pid 0 is the calling thread), as the daemons' loops run
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
         c0, w0 = time.thread_time(), time.monotonic()
         box["r"] = fn(*args, **kw)
         box["r"]["cpu"] = (time.thread_time() - c0) / (time.monotonic() - w0)
@@ -126,10 +131,12 @@ def main() -> int:
         print(_line(name, s))
     floor = max(res["bare sleep+spin 250 (floor)"]["p99"], 1.0)
     fixed, ad = res["Ticker fixed 250 us spin"], res["Ticker adaptive spin"]
-    print(f"bench_loop: {N} ticks at {RATE} Hz; Ticker p99 fixed {fixed['p99']:.1f} / adaptive {ad['p99']:.1f} us vs "
-          f"floor {floor:.1f} us: {ratio(fixed['p99'], floor)} / {ratio(ad['p99'], floor)}, with logger "
-          f"{ratio(res['Ticker adaptive + McapLog 3ch']['p99'], floor)}; CPU adaptive vs fixed "
-          f"{100 * ad['cpu']:.1f} vs {100 * fixed['cpu']:.1f} %: {ratio(ad['cpu'], fixed['cpu'], 2)}")
+    pol = "SCHED_FIFO" if REALTIME else "SCHED_OTHER"
+    logged = res["Ticker adaptive + McapLog 3ch"]["p99"]
+    print(f"bench_loop: {N} ticks at {RATE} Hz, {pol}; Ticker p99 fixed {fixed['p99']:.1f} / adaptive "
+          f"{ad['p99']:.1f} us vs floor {floor:.1f} us: {ratio(fixed['p99'], floor)} / {ratio(ad['p99'], floor)}, "
+          f"with logger {ratio(logged, floor)}; CPU adaptive vs fixed {100 * ad['cpu']:.1f} vs "
+          f"{100 * fixed['cpu']:.1f} %: {ratio(ad['cpu'], fixed['cpu'], 2)}")
     return 0
 
 

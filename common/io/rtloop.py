@@ -5,11 +5,14 @@ CLOCK_MONOTONIC via clock_nanosleep) until a spin margin before the deadline, th
 the kernel's sleep wake-up jitter would otherwise be the period error.
 
 The spin margin adapts (``adaptive=True``, the default): the loop records how late each sleep woke
-(the oversleep) over the last ``spin_window`` sleeps and spins for a high quantile (``spin_quantile``)
-of it plus ``spin_pad_ns``, between ``spin_min_ns`` and ``spin_ns``. A wake later than the current
-margin raises it at once (fast attack); the quantile, recomputed every ``spin_every`` sleeps, lowers it
-again (slow release). So a quiet machine spins tens of microseconds per tick instead of a fixed 250 us
-(the CPU a 1 kHz loop burns is mostly that spin), and a loaded one spins up to ``spin_ns``, as before.
+(the oversleep) over the last ``spin_window`` sleeps and, every ``spin_every`` sleeps, sets the margin
+to a quantile (``spin_quantile``) of it plus ``spin_pad_ns``, between ``spin_min_ns`` and ``spin_ns``.
+The wakes above that quantile start their tick late by their excess over the margin -- tens to
+hundreds of microseconds, far from a missed tick -- and each tick saves the busy-wait a fixed margin
+sized for the tail would burn (a fixed 250 us margin is a quarter of a core at 1 kHz). Measured
+(bench_loop, docs/benchmarks.md) on this VM: the 0.9 quantile keeps the p99 lateness well under
+100 us at a few percent of a core. No fast attack on a single late wake: under load the outliers
+come every few hundred ticks, and raising the margin for each kept it at its bound (measured).
 The calling thread's timer slack is set to 1 ns (``prctl(PR_SET_TIMERSLACK)``, unprivileged): a
 SCHED_OTHER thread's sleeps otherwise end up to 50 us late by design, which the spin would have to
 cover (SCHED_FIFO threads have no slack anyway).
@@ -87,8 +90,8 @@ def set_timer_slack(ns: int = 1) -> bool:
 
 
 class AdaptiveSpin:
-    """The spin margin from the recent oversleeps (ns): a high quantile of the last ``window`` wakes plus
-    ``pad_ns``, clamped to [``min_ns``, ``max_ns``]; raised at once by a wake later than the margin.
+    """The spin margin from the recent oversleeps (ns): a quantile of the last ``window`` wakes plus
+    ``pad_ns``, clamped to [``min_ns``, ``max_ns``].
 
     Pure (no clock): ``observe(oversleep_ns)`` after each sleep (O(1): a 1 us histogram of the window),
     ``margin_ns`` before the next one; ``update()`` recomputes the quantile when ``every`` wakes have
@@ -96,8 +99,8 @@ class AdaptiveSpin:
     the spin window). Starts at ``max_ns`` until the first ``every`` wakes.
     """
 
-    def __init__(self, max_ns: int, min_ns: int = 20_000, quantile: float = 0.995, pad_ns: int = 20_000,
-                 window: int = 2000, every: int = 100):
+    def __init__(self, max_ns: int, min_ns: int = 10_000, quantile: float = 0.9, pad_ns: int = 10_000,
+                 window: int = 1000, every: int = 100):
         if not 0.0 < quantile <= 1.0:
             raise ValueError(f"spin quantile must be in (0, 1], got {quantile}")
         if window < 1 or every < 1:
@@ -125,16 +128,13 @@ class AdaptiveSpin:
         self._i = i + 1 if i + 1 < len(ring) else 0
         self._seen += 1
         self._due -= 1
-        want = over_ns + self.pad_ns
-        if want > self.margin_ns:  # woke later than the margin covers: raise it now
-            self.margin_ns = want if want < self.max_ns else self.max_ns
 
     def update(self) -> None:
         if self._due > 0:
             return
         self._due = self.every
         n = min(self._seen, len(self._ring))
-        allowed = (1.0 - self.quantile) * n  # wakes that may lie above the quantile
+        allowed = int((1.0 - self.quantile) * n + 1e-9)  # wakes that may lie above the quantile
         h = self._hist
         above = 0
         b = self._top
@@ -157,8 +157,8 @@ class Ticker:
 
     def __init__(self, rate_hz: float = 1000.0, spin_ns: int = 250_000,
                  clock: Callable[[], int] = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
-                 max_catch_up: int = 0, adaptive: bool = True, spin_min_ns: int = 20_000,
-                 spin_quantile: float = 0.995, spin_pad_ns: int = 20_000, spin_window: int = 2000,
+                 max_catch_up: int = 0, adaptive: bool = True, spin_min_ns: int = 10_000,
+                 spin_quantile: float = 0.9, spin_pad_ns: int = 10_000, spin_window: int = 1000,
                  spin_every: int = 100, timer_slack: bool = True):
         if not rate_hz > 0:
             raise ValueError("rate_hz must be > 0")

@@ -109,18 +109,20 @@ class OversleepClock(FakeClock):
         self.i += 1
 
 
-def test_adaptive_spin_follows_a_high_quantile_of_the_oversleep():
+def test_adaptive_spin_follows_a_quantile_of_the_oversleep():
     a = AdaptiveSpin(250_000, min_ns=20_000, quantile=0.99, pad_ns=20_000, window=1000, every=100)
     assert a.margin_ns == 250_000  # nothing learned yet: the full margin
-    for _ in range(100):
-        a.observe(30_000)
-    a.update()
-    assert a.margin_ns == 31_000 + 20_000  # the 1 us bin's upper edge + pad
-    a.observe(180_000)  # one late wake raises the margin at once ...
-    assert a.margin_ns == 200_000
     for _ in range(99):
         a.observe(30_000)
-    a.update()  # ... and 1 in 200 is within the 1 % the quantile may leave out: back down
+    a.update()
+    assert a.margin_ns == 250_000  # recomputed only every 100 wakes
+    a.observe(30_000)
+    a.update()
+    assert a.margin_ns == 31_000 + 20_000  # the 1 us bin's upper edge + pad
+    a.observe(180_000)  # one late wake in 200: within the 1 % the quantile leaves out
+    for _ in range(99):
+        a.observe(30_000)
+    a.update()
     assert a.margin_ns == 51_000
     for i in range(1000):  # 3 % of wakes at 120 us: the 99 % quantile covers them
         a.observe(120_000 if i % 33 == 0 else 30_000)
@@ -131,9 +133,14 @@ def test_adaptive_spin_follows_a_high_quantile_of_the_oversleep():
     a.update()
     assert a.margin_ns == 250_000
     for _ in range(1000):
-        a.observe(-5_000)  # (a wake before the asked time counts as 0)
+        a.observe(-5_000)  # a wake before the asked time counts as 0; the margin stops at min_ns
     a.update()
     assert a.margin_ns == 21_000
+    b = AdaptiveSpin(250_000, min_ns=40_000, quantile=0.9, pad_ns=0, window=100, every=100)
+    for i in range(100):
+        b.observe(i * 1000)  # 0..99 us: 10 of them above 89 us
+    b.update()
+    assert b.margin_ns == 90_000
 
 
 def test_adaptive_spin_rejects_bad_parameters():
@@ -151,31 +158,37 @@ def _run(clock, n=3000, **kw):
 
 
 def test_ticker_spins_only_as_long_as_the_wake_up_lateness_needs():
-    # wakes 40 us late, every 500th 110 us late (0.2 %, inside the 0.5 % the quantile leaves out). The
-    # fixed 250 us margin busy-waits ~210 us per tick; the learned one (~40 us + 1 us bin + 20 us pad)
-    # a fraction of that, every tick still starts on time except the rare long wakes, which start late
-    # by their excess over the margin (~50 us) -- no missed tick. (Each fake clock read costs 1 us.)
+    # wakes 40 us late, every 50th 110 us late (2 %, inside the 10 % the default 0.9 quantile leaves
+    # out). The fixed 250 us margin busy-waits ~210 us per tick; the learned one (~40 us + 1 us bin +
+    # 10 us pad) a fraction of that. Every tick still starts on time except the long wakes, which start
+    # late by their excess over the margin (~60 us): no missed tick. (Each fake clock read costs 1 us.)
     def over(i):
-        return 110_000 if i % 500 == 499 else 40_000
+        return 110_000 if i % 50 == 49 else 40_000
 
     fixed, late_f = _run(OversleepClock(over), n=2000, adaptive=False)
     ad, late_a = _run(OversleepClock(over), n=2000)
     sf, sa = fixed.stats(), ad.stats()
     assert sf.spin_us == 250 and max(late_f) < 5_000
-    assert abs(sa.spin_us - (41 + 1 + 20)) <= 2
+    assert abs(sa.spin_us - (41 + 1 + 10)) <= 2
     late_a = late_a[100:]  # (the first 100 wakes use the full margin)
-    assert sum(v > 5_000 for v in late_a) <= 4 and max(late_a) < 60_000
+    assert sum(v > 5_000 for v in late_a) <= len(late_a) // 50 + 1 and max(late_a) < 70_000
     assert sa.overruns == 0 and sa.late == 0
-    assert sf.spun_us > 190 and sa.spun_us < 0.3 * sf.spun_us, (sf.spun_us, sa.spun_us)
+    assert sf.spun_us > 190 and sa.spun_us < 0.2 * sf.spun_us, (sf.spun_us, sa.spun_us)
 
 
-def test_ticker_adaptive_margin_rises_at_once_after_a_late_wake():
-    # quiet (10 us), then from sleep 500 on the machine is loaded: 200 us wakes. The first loaded
-    # wake is late by its excess over the margin; from the next one on the margin covers it.
+def test_ticker_adaptive_margin_follows_a_change_of_load_within_one_update():
+    # quiet (10 us), then from sleep 500 on the machine is loaded: 200 us wakes. Until the next update
+    # (every 100 wakes) the loaded wakes are late by their excess over the small margin; after the
+    # quantile window holds more than 10 % loaded wakes the margin covers them.
     def over(i):
         return 10_000 if i < 500 else 200_000
 
-    t, late = _run(OversleepClock(over), n=800)
-    assert late[501] > 100_000  # the first loaded wake overshoots the small margin
-    assert max(late[503:]) < 5_000
-    assert abs(t.stats().spin_us - 221) <= 2
+    t, late = _run(OversleepClock(over), n=900)
+    assert all(v > 100_000 for v in late[501:600])
+    assert max(late[620:]) < 5_000
+    assert abs(t.stats().spin_us - 211) <= 2
+
+
+def test_ticker_without_adaptive_spins_the_fixed_margin():
+    t, late = _run(OversleepClock(lambda i: 30_000), n=300, adaptive=False)
+    assert t.adaptive is None and t.stats().spin_us == 250 and 210 < t.stats().spun_us < 225
