@@ -2,14 +2,17 @@
 
 Every update refits on the last 256 samples (refit period 1, the worst case). Both sides fit exactly
 the same windows of a real RIPE Atlas trace (a synthetic AR(2) series with spikes if the shared
-traces are absent). Ours: :class:`probe.ar.IncrementalYuleWalker`, ``push`` (add the newest lag
-products, drop the leaving ones: O(N)) + ``fit`` (autocovariance of the demeaned window from the lag
-sums + the compiled Levinson step: O(N^2)); for reference the O(N W) refit of the whole window
-(:class:`probe.ar.YuleWalkerKernel`, one ``np.correlate``) too. Times are process CPU time (the 2
-cores are shared with other jobs, so wall time would count their slices), interleaved in rounds; the
-best round of each side is kept. The coefficients must agree to 1e-10 (the max difference is
-printed). The line also gives the whole ``ar24`` predictor's cost per update (outlier band, lag-sum
-update, refit, forecast, calibrated-bound bookkeeping) and the floor set by the Levinson call alone.
+traces are absent). Ours: :class:`probe.ar.IncrementalYuleWalker`, ``push`` (store the value) +
+``fit_checked`` (fold the pending lag products in and the leaving ones out: O(N); the autocovariance
+of the demeaned window from the lag sums and prefix sums; one LAPACK ``dposv`` on the (N+1) Toeplitz
+matrix: O(N^3) flops but one call, the fastest solve reachable from Python here). For reference: the
+O(N W) refit of the whole window (:class:`probe.ar.YuleWalkerKernel`), and the solve calls alone
+(``dposv`` with its matrix built, scipy's compiled Levinson kernel), which bound any refit that calls
+them. Times are process CPU time (the 2 cores are shared with other jobs, so wall time would count
+their slices), interleaved in rounds; the best round of each is kept. The coefficients (both solvers)
+must agree with statsmodels to 1e-10. Second and third lines: the whole default ``jump-ar`` and the
+``ar24`` predictor per update, as the master runs them per probe result (update + forecast +
+forecast_upper), against one statsmodels refit of the same run.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ def _cpu_us(fn, count: int) -> float:
 def main() -> int:
     from statsmodels.regression.linear_model import yule_walker
 
-    from probe.ar import IncrementalYuleWalker, YuleWalkerKernel, _levinson64
+    from probe.ar import IncrementalYuleWalker, YuleWalkerKernel, _dposv, _levinson64
     from probe.predictors import make_predictor
 
     x, label = _series()
@@ -59,25 +62,27 @@ def main() -> int:
     inc = IncrementalYuleWalker(ORDER, WINDOW)
     for v in x[:WINDOW - 1]:
         inc.push(v)
-    ours_c = []
+    ours_c, lev_c = [], []
     for v in x[WINDOW - 1 : WINDOW - 1 + UPDATES]:
         inc.push(v)
-        ours_c.append(inc.fit()[0])
+        ours_c.append(inc.fit_checked()[0])
+        lev_c.append(inc.fit()[0])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ref_c = np.array([yule_walker(w, ORDER, method="mle", result_object=True)[0] for w in windows])
-    maxdiff = float(np.max(np.abs(np.array(ours_c) - ref_c)))
+    maxdiff = max(float(np.max(np.abs(np.array(ours_c) - ref_c))), float(np.max(np.abs(np.array(lev_c) - ref_c))))
 
     tail = x[WINDOW - 1 : WINDOW - 1 + UPDATES]
     kernel = YuleWalkerKernel(ORDER, WINDOW)
-    r = inc.autocovariance()[0]
-    toep, rhs = r.take(inc._lev_idx), np.ascontiguousarray(r[1:])
-    best = {"inc": np.inf, "ref": np.inf, "full": np.inf, "pred": np.inf, "lev": np.inf, "fit": np.inf}
+    r = inc._lagsums()[0].copy()
+    toep, rhs, tidx, e1 = r.take(inc._lev_idx), np.ascontiguousarray(r[1:]), inc._toep, inc._e1
+    keys = ("inc", "ref", "full", "lev", "chol", "fit", "ar24", "jump")
+    best = dict.fromkeys(keys, np.inf)
     for _ in range(ROUNDS):
         k = IncrementalYuleWalker(ORDER, WINDOW)
         for v in x[:WINDOW - 1]:
             k.push(v)
-        push, fit = k.push, k.fit
+        push, fit = k.push, k.fit_checked
 
         def run_inc(push=push, fit=fit) -> None:
             for v in tail:
@@ -86,7 +91,7 @@ def main() -> int:
 
         best["inc"] = min(best["inc"], _cpu_us(run_inc, UPDATES))
 
-        def run_fit(fit=fit) -> None:  # the refit alone, from the maintained sums (refit_every > 1)
+        def run_fit(fit=fit) -> None:  # the refit alone, from up-to-date sums (refit_every > 1)
             for _ in range(UPDATES):
                 fit()
 
@@ -110,28 +115,40 @@ def main() -> int:
                 _levinson64(toep, rhs)
 
         best["lev"] = min(best["lev"], _cpu_us(run_lev, UPDATES))
-        p = make_predictor("ar24", order=ORDER, window=WINDOW, refit_every=1)
-        for v in x[:WINDOW]:
-            p.update(v)
-        up, fc = p.update, p.forecast
 
-        def run_pred(up=up, fc=fc) -> None:
-            for v in x[WINDOW:]:
-                up(v)
-                fc()
+        def run_chol() -> None:  # what fit_checked's solve costs: building the matrix + one dposv
+            for _ in range(UPDATES):
+                _dposv(r.take(tidx).T, e1, overwrite_a=1)
 
-        best["pred"] = min(best["pred"], _cpu_us(run_pred, len(x) - WINDOW))
+        best["chol"] = min(best["chol"], _cpu_us(run_chol, UPDATES))
+        for name, key in (("ar24", "ar24"), ("jump-ar", "jump")):
+            p = make_predictor(name)
+            for v in x[:WINDOW]:
+                p.update(v)
+            up, fc, fu = p.update, p.forecast, p.forecast_upper
+
+            def run_pred(up=up, fc=fc, fu=fu) -> None:  # what the master does per probe result
+                for v in x[WINDOW:]:
+                    up(v)
+                    fc(1)
+                    fu(0.95)
+
+            best[key] = min(best[key], _cpu_us(run_pred, len(x) - WINDOW))
     ratio = best["ref"] / best["inc"]
+    floor = best["ref"] / best["chol"]
     print(
-        f"bench_ar: rolling AR({ORDER}) refit, W={WINDOW}, {UPDATES} updates of {label}: "
-        f"incremental {best['inc']:.1f} us/update (push + refit; the refit from the sums alone {best['fit']:.1f}, "
-        f"{best['ref'] / best['fit']:.1f}x; O(W) refit {best['full']:.1f}; Levinson call alone {best['lev']:.1f}), "
-        f"statsmodels yule_walker {best['ref']:.1f} us/update, max |coef diff| {maxdiff:.1e}; "
-        f"whole ar24 predictor {best['pred']:.1f} us/update (target {TARGET_PREDICTOR_US:.0f}: "
-        f"{'met' if best['pred'] <= TARGET_PREDICTOR_US else 'MISSED'}); speedup {ratio:.1f}x "
-        f"(target {TARGET_RATIO:.0f}x {'met' if ratio >= TARGET_RATIO else 'MISSED'}; the Levinson call alone "
-        f"bounds it at {best['ref'] / best['lev']:.1f}x)"
+        f"bench_ar: rolling AR({ORDER}), W={WINDOW}, refit after every one of {UPDATES} updates of {label}: "
+        f"push + refit {best['inc']:.1f} us (the refit alone {best['fit']:.1f} us, {best['ref'] / best['fit']:.1f}x "
+        f"statsmodels; O(N W) refit {best['full']:.1f} us; the solve alone: dposv {best['chol']:.1f} us, Levinson "
+        f"{best['lev']:.1f} us), statsmodels yule_walker {best['ref']:.1f} us, max |coef diff| {maxdiff:.1e}; "
+        f"speedup {ratio:.1f}x (target {TARGET_RATIO:.0f}x {'met' if ratio >= TARGET_RATIO else 'MISSED'}; the "
+        f"solve call alone bounds any refit that calls it at {floor:.1f}x)"
     )
+    for key, name in (("jump", "jump-ar (default)"), ("ar24", "ar24")):
+        us = best[key]
+        print(f"bench_ar: whole {name} predictor, update + forecast + forecast_upper: {us:.1f} us/update "
+              f"(target {TARGET_PREDICTOR_US:.0f} us {'met' if us <= TARGET_PREDICTOR_US else 'MISSED'}); "
+              f"{best['ref'] / us:.1f}x one statsmodels refit")
     return 0 if maxdiff <= 1e-10 else 1
 
 

@@ -42,7 +42,9 @@ def _free_port(kind: int) -> int:
 def _receiver(kind: str, ep: str, total: int, ready, done, out, opts: dict) -> None:
     from common.proto.link import Link
 
-    link = Link(1, KEY, "slave")
+    # prove=False: the one-way bench has no echo path, so the epoch handshake cannot complete; the rest of
+    # the receive path (HMAC, replay window, staleness) runs as in the daemons
+    link = Link(1, KEY, "slave", prove=False)
     lat = np.zeros(total, np.int64)
     seqs = np.full(total, -1, np.int64)
     n = 0
@@ -66,7 +68,9 @@ def _receiver(kind: str, ep: str, total: int, ready, done, out, opts: dict) -> N
     else:
         from common.io.transport import TransportConfig, ZenohTransport
 
-        t = ZenohTransport(TransportConfig(session="bench", listen=(ep,), **opts), "slave")
+        opts = dict(opts)
+        side = {"connect": (ep,)} if opts.pop("reverse", False) else {"listen": (ep,)}
+        t = ZenohTransport(TransportConfig(session="bench", **side, **opts), "slave")
         poll, close = t.poll, t.close
     ready.set()
     while n < total and time.monotonic() < deadline and not done.is_set():
@@ -98,7 +102,9 @@ def _sender(kind: str, ep: str, total: int, opts: dict) -> None:
     else:
         from common.io.transport import TransportConfig, ZenohTransport
 
-        t = ZenohTransport(TransportConfig(session="bench", connect=(ep,), **opts), "master")
+        opts = dict(opts)
+        side = {"listen": (ep,)} if opts.pop("reverse", False) else {"connect": (ep,)}
+        t = ZenohTransport(TransportConfig(session="bench", **side, **opts), "master")
         t0 = time.monotonic()
         while t.peer_alive is not True and time.monotonic() - t0 < 10:
             t.poll_liveliness()
@@ -150,6 +156,8 @@ VARIANTS = [
     ("Zenoh tcp/", "tcp", {}, True),
     ("Zenoh tcp/ lowlatency", "tcp", {"lowlatency": True}, True),
     ("Zenoh udp/ lowlatency*", "udp", {"lowlatency": True, "tcp_control": False}, True),
+    ("Zenoh udp/ to connector", "udp", {"reverse": True}, False),
+    ("Zenoh tcp/ to connector", "tcp", {"reverse": True}, False),
     ("Zenoh udp/ express off", "udp", {"express": False}, False),
     ("Zenoh udp/ no batching", "udp", {"batching": False}, False),
     ("Zenoh tcp/ express off", "tcp", {"express": False}, False),
