@@ -15,6 +15,7 @@ import time
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
+from bench import ratio
 from common.io import logschema
 from common.io.mcaplog import CDR_HEADER, cdr_layout
 
@@ -85,7 +86,7 @@ def main() -> int:
     best_a, best_b = min(a), min(b)
     ok = same and best_a < best_b
     print(f"bench_cdr: {TOPIC} rows ({len(names)} fields), {N} per round, best of {ROUNDS}, CPU time: ours "
-          f"{best_a:.2f} us/msg, mcap_ros2 writer {best_b:.2f} us/msg, ratio {best_b / best_a:.1f}x; "
+          f"{best_a:.2f} us/msg, mcap_ros2 writer {best_b:.2f} us/msg, ratio {ratio(best_b, best_a)}; "
           f"payloads identical: {same}; keep ours: {'yes' if ok else 'NO'}")
     return 0 if ok else 1
 

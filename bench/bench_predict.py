@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import ratio
+
 ROUNDS = 3
 TARGET_US = 20.0
 
@@ -54,11 +56,11 @@ def main() -> int:
             for n in PREDICTOR_NAMES:
                 best[n] = min(best[n], _cost_us(n, x))
         base = best["last"]
-        cells = ", ".join(f"{n} {best[n]:.1f} ({best[n] / base:.1f}x)" for n in PREDICTOR_NAMES)
+        cells = ", ".join(f"{n} {best[n]:.1f} ({ratio(best[n], base)})" for n in PREDICTOR_NAMES)
         d = best[DEFAULT_PREDICTOR]
         status = "met" if d <= TARGET_US else "MISSED"
         print(f"bench_predict: {label}, {x.size} updates, us/update (ratio to last): {cells}; "
-              f"default {DEFAULT_PREDICTOR} {d:.1f} us, target {TARGET_US:.0f} us {status}")
+              f"default {DEFAULT_PREDICTOR} {d:.1f} us ({ratio(d, base)} last), target {TARGET_US:.0f} us {status}")
     return rc
 
 

@@ -2,9 +2,11 @@
 
 1. Highest sustained probe rate per prober with < 0.1 % self-inflicted loss (no injected loss),
    and the same for the UDP prober through an NFQUEUE injector (5 ms each way on host a).
-   Ratio: highest sustained rate / the 1 kHz the brief asks for.
+   Ratios: the UDP prober's rate over the ICMP prober's, the injected run's over the UDP prober's
+   without injector (same run); and each rate over the 1 kHz the brief asks for (a target, not a baseline).
 2. Injector accuracy: RTT through a requested 20 ms egress delay minus the link's own RTT,
-   error p50/p99 vs requested. Ratio: the 1 ms test budget / the p50 error.
+   error p50/p99 vs requested. Ratio: the p50 error over the link's own RTT spread without the injector
+   (p50 |RTT - median RTT|, same run), and the 1 ms test budget / the p50 error (a target).
 3. TCP bulk throughput (8 MB) through egress+ingress injectors, 5 ms each: re-sending held packets
    (default) vs accepting them late. Ratio: re-send / accept-late.
 
@@ -23,12 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import ratio
+
 RATES = (1000, 2000, 4000, 8000, 16000, 32000)
 SECONDS = 1.0
 LOSS_OK = 0.001
 
 
-def _sustained(make_prober, label: str) -> None:
+def _sustained(make_prober, label: str, base: tuple[str, float] | None = None) -> float:
+    """The highest sustained rate (Hz, 0 if none) and one line; ``base``: (name, rate) it is compared to."""
     best = None
     for rate in RATES:
         p = make_prober()
@@ -45,17 +50,19 @@ def _sustained(make_prober, label: str) -> None:
         if not ok:
             break
         best = (rate, achieved, loss)
+    vs = f", vs {base[0]} {ratio(best[0] if best else 0, base[1])}" if base is not None else ""
     if best is None:
-        print(f"{label}: highest sustained rate below {RATES[0]} Hz: 0.0x")
-    else:
-        rate, achieved, loss = best
-        print(f"{label}: highest sustained rate {rate} Hz (achieved {achieved:.0f} Hz, "
-              f"loss {100 * loss:.2f} %) vs 1 kHz target: {rate / 1000:.1f}x")
+        print(f"{label}: highest sustained rate below {RATES[0]} Hz (target 1 kHz missed){vs}")
+        return 0.0
+    rate, achieved, loss = best
+    print(f"{label}: highest sustained rate {rate} Hz (achieved {achieved:.0f} Hz, "
+          f"loss {100 * loss:.2f} %){vs}; vs the 1 kHz target {rate / 1000:.1f}x")
+    return float(rate)
 
 
 def main() -> int:
     if os.geteuid() != 0 or shutil.which("ip") is None or shutil.which("iptables") is None:
-        print("bench_probe: skipped (needs root, iproute2 and iptables): 0.0x")
+        print("bench_probe: skipped (needs root, iproute2 and iptables): nothing measured, no ratio")
         return 0
     from probe.icmp import IcmpProber
     from probe.netem import Injector, NetemSpec
@@ -77,14 +84,16 @@ def main() -> int:
                 with lab.a.entered():
                     return UdpEchoProber(lab.b.addr, 8447, timeout_s=0.5)
 
-            _sustained(icmp, "icmp prober")
-            _sustained(udp, "udp prober")
+            r_icmp = _sustained(icmp, "icmp prober")
+            r_udp = _sustained(udp, "udp prober", ("icmp prober", r_icmp))
             with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5)), \
                     Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5), "ingress"):
-                _sustained(udp, "udp prober through nfqueue injector (2 x 5 ms)")
+                _sustained(udp, "udp prober through nfqueue injector (2 x 5 ms)", ("udp prober alone", r_udp))
 
             p = udp()
-            base = statistics.median(s.rtt_ms for s in p.run(400, 200) if not s.lost)
+            own = [s.rtt_ms for s in p.run(400, 200) if not s.lost]
+            base = statistics.median(own)
+            spread = float(np.median(np.abs(np.array(own) - base)))
             want = 20.0
             with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=want)) as inj:
                 samples = p.run(600, 200)
@@ -94,15 +103,16 @@ def main() -> int:
             p50, p99 = float(np.percentile(err, 50)), float(np.percentile(err, 99))
             print(f"   link RTT without injector {base:.3f} ms; worker release lateness p50 "
                   f"{late.get('p50', float('nan')):.0f} us p99 {late.get('p99', float('nan')):.0f} us")
-            print(f"injector delay error vs requested {want:g} ms: p50 {p50:.3f} ms, p99 {p99:.3f} ms "
-                  f"(1 ms budget / p50): {1.0 / max(p50, 1e-3):.1f}x")
+            print(f"injector delay error vs requested {want:g} ms: p50 {p50:.3f} ms, p99 {p99:.3f} ms; vs the "
+                  f"link's own RTT spread {spread:.3f} ms: {ratio(p50, spread)}; 1 ms budget / p50: "
+                  f"{ratio(1.0, p50)}")
             mb = {}
             for reinject in (True, False):
                 with Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5), reinject=reinject), \
                         Injector(lab.a.ns, lab.a.dev, NetemSpec(delay_ms=5), "ingress"):
                     mb[reinject] = _tcp_mb_s(lab, 8 << 20)
             print(f"tcp bulk through 2 x 5 ms injectors: {mb[True]:.1f} MB/s re-sending vs "
-                  f"{mb[False]:.1f} MB/s accepting late: {mb[True] / mb[False]:.1f}x")
+                  f"{mb[False]:.1f} MB/s accepting late: {ratio(mb[True], mb[False])}")
         finally:
             srv.terminate()
             srv.wait(5)

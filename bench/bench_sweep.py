@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import time
 
+from bench import ratio
 from common.science.sim import simulate_batch, simulate_many
 from master.table import TableSpec, build_table
 
@@ -45,14 +46,16 @@ def main() -> int:
     r_par = total / t_par
     r_single = len(sample) * steps / t_single
     dims = f"{len(spec.tasks)} tasks x {len(spec.delays_s)} delays x {len(spec.bs)} b x {len(spec.sigmas)} sigmas"
-    print(f"per-config loop ({len(sample)} configs of the grid, 1 process): {r_single:,.0f} config-steps/s")
+    print(f"per-config loop ({len(sample)} configs of the grid, 1 process): {r_single:,.0f} config-steps/s "
+          f"(the baseline: {ratio(r_single, r_single)})")
     print(f"batched ({len(scs)} configs x {steps} steps, 1 process): {r_batch:,.0f} config-steps/s "
-          f"in {t_batch:.2f} s")
-    print(f"sweep batched vs per-config: {r_batch:,.0f} vs {r_single:,.0f} config-steps/s, {r_batch / r_single:.1f}x")
+          f"in {t_batch:.2f} s, {ratio(r_batch, r_single)} the per-config loop")
+    print(f"sweep batched vs per-config: {r_batch:,.0f} vs {r_single:,.0f} config-steps/s, {ratio(r_batch, r_single)}")
     print(f"sweep batched x{workers} processes vs per-config: {r_par:,.0f} vs {r_single:,.0f} config-steps/s, "
-          f"{r_par / r_single:.1f}x")
+          f"{ratio(r_par, r_single)}")
     print(f"default table {dims} x {spec.seeds} seeds (+ plain references), {scs[0].duration:g} s at "
-          f"{1 / scs[0].dt:g} Hz: {t_table:.2f} s wall (target <= 10 s), target/actual {10.0 / t_table:.1f}x")
+          f"{1 / scs[0].dt:g} Hz: {t_table:.2f} s wall (target <= 10 s, target/actual {ratio(10.0, t_table)}); "
+          f"vs the per-config loop's time for the same configs {ratio(total / r_single, t_table)}")
     return 0
 
 
