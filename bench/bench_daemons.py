@@ -115,13 +115,15 @@ def main() -> int:
     root = Path(__file__).resolve().parents[1]
     realtime = os.geteuid() == 0 and bool(RT)
     fl = floor(realtime)
-    print(f"floor: bare Ticker alone, {FLOOR_TICKS} ticks at 1 kHz, {fl['policy']}: miss "
+    print(f"floor (load average {os.getloadavg()[0]:.1f}): bare Ticker alone, {FLOOR_TICKS} ticks at 1 kHz, "
+          f"{fl['policy']}: miss "
           f"{100 * (fl['late'] + fl['overruns']) / max(fl['ticks'], 1):.2f} %, p50 {fl['p50_us']:.0f} us, "
           f"p99 {fl['p99_us']:.0f} us, max {fl['max_us']:.0f} us, spin margin {fl['spin_us']:.0f} us "
           f"(busy-wait {fl['spun_us']:.0f} us/tick), CPU {100 * fl['cpu_fraction']:.1f} % of a core")
     runs = {}
     rc = 0
     for label in ("quiet", "contention"):
+        load = os.getloadavg()[0]  # other jobs on the machine: the "quiet" run is only as quiet as they let it
         hogs = start_hogs(HOGS, DURATION + 60) if label == "contention" else []
         try:
             with tempfile.TemporaryDirectory() as d:
@@ -134,7 +136,8 @@ def main() -> int:
                 runs[label] = analyse(res)
         finally:
             stop_hogs(hogs)
-        print(f"{label}: mode {res.mode}, {DURATION:g} s of teleoperation, 20 ms one-way, probe "
+        print(f"{label}: load average {load:.1f} before, mode {res.mode}, {DURATION:g} s of teleoperation, "
+              f"20 ms one-way, probe "
               f"{'udp 20 Hz' if res.mode == 'netns' else 'in-band'}"
               + (f", {HOGS} CPU hogs at normal priority, realtime {'on' if realtime else 'off'}"
                  if label == "contention" else ""))

@@ -133,7 +133,8 @@ def main() -> int:
     fixed, ad = res["Ticker fixed 250 us spin"], res["Ticker adaptive spin"]
     pol = "SCHED_FIFO" if REALTIME else "SCHED_OTHER"
     logged = res["Ticker adaptive + McapLog 3ch"]["p99"]
-    print(f"bench_loop: {N} ticks at {RATE} Hz, {pol}; Ticker p99 fixed {fixed['p99']:.1f} / adaptive "
+    print(f"bench_loop: {N} ticks at {RATE} Hz, {pol}, load average {os.getloadavg()[0]:.1f}; "
+          f"Ticker p99 fixed {fixed['p99']:.1f} / adaptive "
           f"{ad['p99']:.1f} us vs floor {floor:.1f} us: {ratio(fixed['p99'], floor)} / {ratio(ad['p99'], floor)}, "
           f"with logger {ratio(logged, floor)}; CPU adaptive vs fixed {100 * ad['cpu']:.1f} vs "
           f"{100 * fixed['cpu']:.1f} %: {ratio(ad['cpu'], fixed['cpu'], 2)}")

@@ -200,7 +200,8 @@ def main() -> int:
               f"({rp[1]:.2f}-{rp[2]:.2f})  rejected {rej}")
     d = "Zenoh udp/ (default)"
     rm, rp = ratio(d, "median"), ratio(d, "p99")
-    print(f"bench_transport: {len(rounds)} rounds; default path (encode + Zenoh udp/ + decode) median "
+    print(f"bench_transport: {len(rounds)} rounds, load average {os.getloadavg()[0]:.1f}; "
+          f"default path (encode + Zenoh udp/ + decode) median "
           f"{agg(d, 'median')[0]:.1f} us vs raw UDP {agg('raw UDP socket', 'median')[0]:.1f} us: ratio {rm[0]:.2f}x "
           f"(target 1.5x {'met' if rm[0] <= 1.5 else 'MISSED'}), p99 ratio {rp[0]:.2f}x "
           f"(target 2x {'met' if rp[0] <= 2.0 else 'MISSED'}); * = udp-only link, declarations unprotected")

@@ -109,6 +109,35 @@ def test_link_over_zenoh_in_band_rtt():
     assert 10_000 < rtts[len(rtts) // 2] < 50_000_000
 
 
+def test_data_path_knobs_reach_the_zenoh_config():
+    import json
+
+    def get(c, k):
+        return json.loads(c.get_json(k))
+
+    d = build_zenoh_config(TransportConfig(session="k"))
+    assert get(d, "transport/unicast/lowlatency") is False and get(d, "transport/unicast/qos/enabled") is True
+    assert get(d, "transport/link/tx/queue/batching/enabled") is True
+    c = build_zenoh_config(TransportConfig(session="k", lowlatency=True, batching=False))
+    assert get(c, "transport/unicast/lowlatency") is True
+    assert get(c, "transport/unicast/qos/enabled") is False  # Zenoh refuses lowlatency with QoS
+    assert get(c, "transport/link/tx/queue/batching/enabled") is False
+
+
+def test_lowlatency_round_trip_over_tcp():
+    # the low-latency transport (one link, no tx queue) carries data and liveliness; links() must not
+    # raise (Zenoh panics listing a low-latency transport's links: a BaseException)
+    port = free_port(socket.SOCK_STREAM)
+    ep = f"tcp/127.0.0.1:{port}"
+    cfg = {"session": "ll", "lowlatency": True}
+    with ZenohTransport(TransportConfig(listen=(ep,), **cfg), "master") as m, \
+            ZenohTransport(TransportConfig(connect=(ep,), express=False, **cfg), "slave") as s:
+        assert wait_for(lambda: alive_both(m, s)) is not None
+        got_m, got_s = exchange(m, s, 20)
+        assert got_s == [b"m%04d" % i for i in range(20)] and got_m == [b"s%04d" % i for i in range(20)]
+        assert isinstance(m.links(), list)
+
+
 def test_user_config_precedence(tmp_path):
     zf = tmp_path / "z.json5"
     zf.write_text('{ // a comment: JSON5\n transport: { link: { tx: { lease: 3000 } } },\n'
