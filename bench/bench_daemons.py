@@ -8,7 +8,10 @@ SCHED_FIFO (what `teleop demo` does); otherwise loopback with emulated delay.
    root), measured by the same lateness histogram as the daemons' loops (1 us bins, so its p99 is
    >= 1 us and a ratio to it is meaningful) and its CPU share.
 2. Quiet: per daemon the miss rate (ticks run a period or more late, plus skipped), p50/p99/max
-   lateness and CPU share of a core, with ratios to the floor. Targets: <= 0.1 % missed, <= 25 % CPU.
+   lateness and CPU share of a core (the loop process, steady state: ``CpuSampler``; the helper
+   processes -- MCAP writer, prober, echo responder -- beside it), with ratios to the floor. Targets:
+   <= 0.1 % missed, <= 25 % CPU. The load average before each run is printed: other jobs on the
+   machine decide how quiet "quiet" is.
 3. Contention: the same run while two CPU-bound hog processes at normal priority (SCHED_OTHER, nice 0)
    keep both cores busy; the hogs end themselves after the run's length (bounded even if this process
    dies) and are killed when it ends. Per daemon: missed ticks (target <= 0.5 %), p99 (<= 1 ms), the
@@ -80,6 +83,61 @@ def stop_hogs(hogs: list[subprocess.Popen]) -> None:
         h.wait()
 
 
+_HZ = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) of a live process; NaN if it is gone."""
+    try:
+        f = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / _HZ
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/children") as fh:
+                out += [int(c) for c in fh.read().split()]
+    except OSError:
+        pass
+    return out + [g for c in out for g in _children(c)]
+
+
+class CpuSampler:
+    """Steady-state CPU share of each daemon's loop process and of its helper processes (MCAP writer,
+    prober, echo responder), from /proc over the teleoperation window: from 1 s after link-up to 0.5 s
+    before the end. (The stop event's cpu_fraction divides the whole process's CPU, imports and start-up
+    included, by the loop's run time, which overstates a 10 s run.)"""
+
+    def __init__(self, duration: float):
+        self.duration, self.out, self._t = duration, {}, None
+
+    def during(self, ctx) -> None:
+        import threading
+
+        pids = {"master": ctx.master.pid, "slave": ctx.slave.pid}
+
+        def sample():
+            time.sleep(1.0)
+            a = {r: (_cpu_s(p), {c: _cpu_s(c) for c in _children(p)}, time.monotonic()) for r, p in pids.items()}
+            time.sleep(max(0.5, self.duration - 1.5))
+            for r, p in pids.items():
+                own0, kids0, t0 = a[r]
+                dt = time.monotonic() - t0
+                kids = sum(_cpu_s(c) - v for c, v in kids0.items())
+                self.out[r] = {"loop": (_cpu_s(p) - own0) / dt, "helpers": kids / dt, "n_helpers": len(kids0)}
+
+        self._t = threading.Thread(target=sample, daemon=True)
+        self._t.start()
+
+    def join(self) -> None:
+        if self._t is not None:
+            self._t.join(timeout=self.duration + 5)
+
+
 def _window(log, topic: str, t_up: int):
     tab = log.channels[topic]
     return tab[tab["t_ns"].astype(np.int64) >= t_up]
@@ -100,7 +158,11 @@ def analyse(res) -> dict:
         peer = "slave" if role == "master" else "master"
         mine, theirs = counters[role], counters[peer]
         rx = int(mine["rx_ok"][-1]) - int(mine["rx_ok"][0])
-        tx = int(theirs["tx"][-1]) - int(theirs["tx"][0])
+        # the peer's sent count at the times of our first and last rows (the rows are 100 ticks apart and
+        # the two daemons' are not aligned; CLOCK_MONOTONIC is shared by the namespaces)
+        t_me = mine["t_ns"].astype(np.int64)[[0, -1]].astype(float)
+        tx_at = np.interp(t_me, theirs["t_ns"].astype(np.int64).astype(float), theirs["tx"].astype(float))
+        tx = float(tx_at[1] - tx_at[0])
         out[role] = {
             "ticks": int(st.shape[0]), "span": span,
             "miss": (lp.get("late", 0) + lp["overruns"]) / max(lp["ticks"] + lp["overruns"], 1),
@@ -116,8 +178,8 @@ def main() -> int:
     realtime = os.geteuid() == 0 and bool(RT)
     fl = floor(realtime)
     print(f"floor (load average {os.getloadavg()[0]:.1f}): bare Ticker alone, {FLOOR_TICKS} ticks at 1 kHz, "
-          f"{fl['policy']}: miss "
-          f"{100 * (fl['late'] + fl['overruns']) / max(fl['ticks'], 1):.2f} %, p50 {fl['p50_us']:.0f} us, "
+          f"{fl['policy']}: miss {100 * (fl['late'] + fl['overruns']) / max(fl['ticks'] + fl['overruns'], 1):.2f} %, "
+          f"p50 {fl['p50_us']:.0f} us, "
           f"p99 {fl['p99_us']:.0f} us, max {fl['max_us']:.0f} us, spin margin {fl['spin_us']:.0f} us "
           f"(busy-wait {fl['spun_us']:.0f} us/tick), CPU {100 * fl['cpu_fraction']:.1f} % of a core")
     runs = {}
@@ -127,13 +189,17 @@ def main() -> int:
         hogs = start_hogs(HOGS, DURATION + 60) if label == "contention" else []
         try:
             with tempfile.TemporaryDirectory() as d:
+                cs = CpuSampler(DURATION)
                 res = run_pair(Path(d) / "run", root / "master" / "table_default.json", DURATION, delay_ms=20,
-                               step_to_ms=None, jitter_frac=0.1)
+                               step_to_ms=None, jitter_frac=0.1, during=cs.during)
+                cs.join()
                 if res.returncodes != {"master": 0, "slave": 0} or res.t_up_ns is None:
                     print(f"{label}: daemon pair failed: {res.returncodes}")
                     rc = 1
                     continue
                 runs[label] = analyse(res)
+                for role, c in cs.out.items():
+                    runs[label][role].update(cpu=c["loop"], helpers=c["helpers"], n_helpers=c["n_helpers"])
         finally:
             stop_hogs(hogs)
         print(f"{label}: load average {load:.1f} before, mode {res.mode}, {DURATION:g} s of teleoperation, "
@@ -144,7 +210,8 @@ def main() -> int:
         for role, m in runs[label].items():
             line = (f"  {label} {role}: {m['ticks']} ticks in {m['span']:.2f} s ({m['ticks'] / m['span']:.1f} Hz), "
                     f"miss {100 * m['miss']:.2f} %, p50 {m['p50']:.0f} us, p99 {m['p99']:.0f} us, "
-                    f"max {m['max']:.0f} us, busy-wait {m['spun']:.0f} us/tick, CPU {100 * m['cpu']:.0f} % of a core, "
+                    f"max {m['max']:.0f} us, busy-wait {m['spun']:.0f} us/tick, CPU {100 * m['cpu']:.0f} % of a core "
+                    f"(+ {100 * m.get('helpers', float('nan')):.0f} % in {m.get('n_helpers', '?')} helper processes), "
                     f"packets used {100 * m['used']:.1f} %; ")
             if label == "quiet":
                 line += (f"p99 vs floor {ratio(m['p99'], fl['p99_us'])}, "
