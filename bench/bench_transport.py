@@ -14,13 +14,16 @@ the sibling, whose declarations are unprotected -- measured for the record, not 
 express off and tx batching off. ``BENCH_TRANSPORT_ALL=1`` runs them all, otherwise the default, tcp/ and
 the two low-latency ones. ``BENCH_TRANSPORT_ROUNDS`` (default 2) rounds interleave the variants; each
 line gives the median over rounds of the per-round median / p99 and their range, and the ratio to the
-raw UDP socket of the same round (target: median <= 1.5x, p99 <= 2x).
+raw UDP socket of the same round (target: median <= 1.5x, p99 <= 2x); each round runs the variants
+(the raw socket among them) in a new random order. On a loaded machine run it under ``chrt -f 50``
+(both processes and Zenoh's threads inherit SCHED_FIFO, as in the daemons with ``--realtime``).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import random
 import socket
 import sys
 import time
@@ -169,11 +172,19 @@ def main() -> int:
     variants = [v for v in VARIANTS if run_all or v[3]]
     names = ["raw UDP socket"] + [v[0] for v in variants]
     rounds: list[dict] = []
+    rng = random.Random(10)
     for _ in range(max(1, ROUNDS)):
-        res = {"raw UDP socket": measure("udp", f"127.0.0.1:{_free_port(socket.SOCK_DGRAM)}")}
-        for label, proto, opts, _short in variants:
+        # a new order each round (the raw socket included), so that drifts of the shared machine's load
+        # do not always favour the same variant
+        order = [("raw UDP socket", "raw", {}, True), *variants]
+        rng.shuffle(order)
+        res = {}
+        for label, proto, opts, _short in order:
             try:
-                res[label] = measure("zenoh", _ep(proto), opts)
+                if proto == "raw":
+                    res[label] = measure("udp", f"127.0.0.1:{_free_port(socket.SOCK_DGRAM)}")
+                else:
+                    res[label] = measure("zenoh", _ep(proto), opts)
             except Exception as e:  # noqa: BLE001 -- one variant failing must not hide the others
                 res[label] = {"error": repr(e)}
         rounds.append(res)
@@ -184,7 +195,7 @@ def main() -> int:
 
     def ratio(name: str, key: str) -> tuple[float, float, float]:
         v = [r[name][key] / r["raw UDP socket"][key] for r in rounds
-             if key in r[name] and r["raw UDP socket"][key] > 0]
+             if key in r[name] and r["raw UDP socket"].get(key, 0) > 0]
         return (float(np.median(v)), min(v), max(v)) if v else (float("nan"),) * 3
 
     for name in names:
