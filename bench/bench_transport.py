@@ -14,7 +14,10 @@ the sibling, whose declarations are unprotected -- measured for the record, not 
 express off and tx batching off. ``BENCH_TRANSPORT_ALL=1`` runs them all, otherwise the default, tcp/ and
 the two low-latency ones. ``BENCH_TRANSPORT_ROUNDS`` (default 2) rounds interleave the variants; each
 line gives the median over rounds of the per-round median / p99 and their range, and the ratio to the
-raw UDP socket of the same round (target: median <= 1.5x, p99 <= 2x); each round runs the variants
+raw UDP socket of the same round (target: median <= 1.5x, p99 <= 2x). As root, two more lines: the
+daemon pair in network namespaces over ``udp/`` and over ``tcp/`` with 20 ms one-way delay and
+``BENCH_TRANSPORT_LOSS`` (2 %) loss each way -- TCP's retransmission holds every later packet behind a
+lost one, which loopback never shows. Each round runs the variants
 (the raw socket among them) in a new random order. On a loaded machine run it under ``chrt -f 50``
 (both processes and Zenoh's threads inherit SCHED_FIFO, as in the daemons with ``--realtime``).
 """
@@ -29,6 +32,8 @@ import sys
 import time
 
 import numpy as np
+
+from bench import ratio as bench_ratio
 
 N = int(os.environ.get("BENCH_TRANSPORT_N", "3000"))
 ROUNDS = int(os.environ.get("BENCH_TRANSPORT_ROUNDS", "2"))
@@ -167,6 +172,42 @@ VARIANTS = [
 ]
 
 
+LOSS = float(os.environ.get("BENCH_TRANSPORT_LOSS", "0.02"))
+LOSS_S = float(os.environ.get("BENCH_TRANSPORT_LOSS_S", "8"))
+
+
+def lossy_pair(proto: str, loss: float, seconds: float) -> dict:
+    """The daemon pair over the netns link (20 ms one-way, ``loss`` each way) with ``proto`` endpoints:
+    the master's in-band RTT quantiles after link-up and the share of the peer's packets each side used."""
+    import tempfile
+    from pathlib import Path
+
+    from app.pair import run_pair
+    from common.io.mcaplog import read_log
+
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as d:
+        res = run_pair(Path(d) / "r", root / "master" / "table_default.json", seconds, delay_ms=20, step_to_ms=None,
+                       jitter_frac=0.0, loss=loss, proto=proto, mode="netns")
+        if res.t_up_ns is None:
+            return {"error": f"no link-up ({res.returncodes})"}
+        logs = {"master": read_log(res.master_log), "slave": read_log(res.slave_log)}
+        dl = logs["master"].channels["/master/delay"]
+        rtt = dl["inband_rtt_ms"][dl["t_ns"].astype(np.int64) >= res.t_up_ns]
+        rtt = rtt[np.isfinite(rtt)]
+        used = []
+        for me, peer in (("master", "slave"), ("slave", "master")):
+            c, pc = logs[me].channels["/net/counters"], logs[peer].channels["/net/counters"]
+            t = c["t_ns"].astype(np.int64)
+            k = t >= res.t_up_ns
+            tx = np.interp(t[k][[0, -1]].astype(float), pc["t_ns"].astype(np.int64).astype(float),
+                           pc["tx"].astype(float))
+            rx = c["rx_ok"][k].astype(float)
+            used.append((rx[-1] - rx[0]) / max(tx[1] - tx[0], 1.0))
+    q = np.percentile(rtt, [50, 90, 99]) if rtt.size else [float("nan")] * 3
+    return {"p50": float(q[0]), "p90": float(q[1]), "p99": float(q[2]), "used": min(used), "n": int(rtt.size)}
+
+
 def main() -> int:
     run_all = os.environ.get("BENCH_TRANSPORT_ALL") == "1"
     variants = [v for v in VARIANTS if run_all or v[3]]
@@ -209,6 +250,25 @@ def main() -> int:
         print(f"  {name:<24} n>={n:5d}/{N} median {md[0]:6.1f} us ({md[1]:.0f}-{md[2]:.0f}) {rm[0]:4.2f}x raw UDP "
               f"({rm[1]:.2f}-{rm[2]:.2f})  p99 {p9[0]:7.1f} us ({p9[1]:.0f}-{p9[2]:.0f}) {rp[0]:4.2f}x "
               f"({rp[1]:.2f}-{rp[2]:.2f})  rejected {rej}")
+    lossy = {}
+    if os.geteuid() == 0 and LOSS > 0:  # the decision's other half: a lossy, delayed path (netns, daemons)
+        for proto in ("udp", "tcp"):
+            try:
+                lossy[proto] = lossy_pair(proto, LOSS, LOSS_S)
+            except Exception as e:  # noqa: BLE001
+                lossy[proto] = {"error": repr(e)}
+        for proto, r in lossy.items():
+            if "error" in r:
+                print(f"  daemon pair over {proto}/, 20 ms one-way, {100 * LOSS:g} % loss: FAILED {r['error']}")
+                continue
+            u = lossy.get("udp", {})
+            vs = ""
+            if proto != "udp" and "p90" in u:
+                vs = (f"; p90 vs udp/ {bench_ratio(r['p90'], u['p90'], 2)}, "
+                      f"p99 vs udp/ {bench_ratio(r['p99'], u['p99'], 2)}")
+            print(f"  daemon pair over {proto + '/':<5} 20 ms one-way, {100 * LOSS:g} % loss each way: in-band RTT "
+                  f"p50 {r['p50']:.1f} p90 {r['p90']:.1f} p99 {r['p99']:.1f} ms ({r['n']} samples), packets used "
+                  f">= {100 * r['used']:.1f} %{vs}")
     d = "Zenoh udp/ (default)"
     rm, rp = ratio(d, "median"), ratio(d, "p99")
     print(f"bench_transport: {len(rounds)} rounds, load average {os.getloadavg()[0]:.1f}; "
