@@ -6,7 +6,9 @@ exposes ``add_arguments(parser)`` and ``run(args) -> int``.
 
 Errors: every user error is one line on stderr, ``teleop CMD: error: ...``, and exit 2 (usage errors
 too: argparse's usage block is replaced by a pointer to ``--help``); a probe that got no answer exits
-1 like ``ping``. A file the OS refuses (permissions, missing directory, disk full) is a user error too.
+1 like ``ping``. A file the OS refuses (permissions, missing directory, disk full) is a user error too;
+a daemon whose log's filesystem is full at start exits 73 (``common.errors.EXIT_NO_SPACE``; the systemd
+units do not restart on it).
 A missing optional package names the extra that provides it. Anything else is a bug: one line saying
 so (exit 70), and ``TELEOP_DEBUG=1`` shows the traceback. Values may start with a minus
 (``--delay -5ms``) so that the unit grammar (``common.units``), not argparse, says what is wrong.
@@ -119,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except UserError as e:
         print(f"{prefix}: error: {_one_line(str(e))}", file=sys.stderr)
-        return 2
+        return getattr(e, "exit_code", 2)
     except OSError as e:
         print(f"{prefix}: error: {_os_error(e)}", file=sys.stderr)
         return 2

@@ -6,6 +6,7 @@ status lines they print."""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -16,7 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Protocol
 
-from common.errors import UserError
+from common.errors import NoSpaceError, UserError
 from common.io import logschema
 from common.io.config import load_config, to_dict
 from common.io.mcaplog import McapLog
@@ -169,6 +170,7 @@ class Loop:
         # the one its packet-age gate uses
         self.clock: ClockSync = self.link.clock
         self.state_ch = self.ch[f"/{role}/state"]
+        self.notices = getattr(log, "notices", None)  # the MCAP writer's disk-full / rotation notices
         self.announced = False
         self.reason = "running"
 
@@ -250,6 +252,8 @@ class Loop:
                         self.say.say("safe", "safe state: no valid packet younger than "
                                      f"{core.port.timeout_ns / 1e6:g} ms", level=4, t_ns=now)
                         self.say.status(f"{self.role}: safe state (no valid packet)")
+                if self.notices:
+                    self._log_notices(now)
                 if k % every == every - 1:
                     self._stats(now)
             if self.reason == "running":
@@ -278,6 +282,18 @@ class Loop:
         return {"reason": self.reason, "loop": self.ticker.stats().as_dict(), "counters": self.link.counters.as_dict(),
                 "realtime": rt, "cpu": self.cpu}
 
+    def _log_notices(self, now: int) -> None:
+        """One stderr line per happening of the log writer (disk full, resumed, piece rotated); the writer
+        itself puts the matching events into the log once it can write."""
+        while self.notices:
+            kind, fields = self.notices.popleft()
+            text, level = log_notice_line(kind, fields)
+            self.say.say(kind, text, level=level, t_ns=now, **fields)
+            if kind == "log_full":
+                self.say.status(f"{self.role}: LOG NOT WRITTEN (disk full?); control continues")
+            elif kind == "log_resumed":
+                self.say.status(f"{self.role}: log resumed")
+
     def _stats(self, now: int) -> None:
         self.log.write(self.ch[logschema.NET_CLOCK], now,
                        logschema.clock_row(now, now + self.log.wall_offset_ns, self.clock))
@@ -301,6 +317,10 @@ def add_common_arguments(p, role: str) -> None:
     p.add_argument("--timeout-ms", "--timeout", dest="timeout_ms", type=duration_arg("ms", unit="ms", allow_zero=False),
                    help="watchdog: safe state after this long without a valid packet, e.g. 100ms")
     p.add_argument("--log", help="MCAP log path")
+    p.add_argument("--log-max-s", type=duration_arg(allow_zero=False),
+                   help="start a new log piece after this long, e.g. 10min (run.log_max_s; default 600 s)")
+    p.add_argument("--log-max-mb", type=float, help="start a new log piece at this size, MB (run.log_max_mb)")
+    p.add_argument("--log-keep", type=int, help="keep only the newest N finished pieces (run.log_keep; 0: all)")
     p.add_argument("--duration", type=duration_arg(allow_zero=False), help="stop after this long, e.g. 60s or 10min")
     p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
     p.add_argument("--spin-us", type=lambda t: int(round(duration_arg("us", unit="us")(t))),
@@ -315,6 +335,7 @@ def load_daemon_config(cls, args, overrides: dict):
     numbers and gives the transport the session name."""
     ov = {"session": args.session, "link.key_file": args.key_file, "link.insecure": args.insecure,
           "link.emulate_delay": args.emulate_delay, "control.timeout_ms": args.timeout_ms, "run.log": args.log,
+          "run.log_max_s": args.log_max_s, "run.log_max_mb": args.log_max_mb, "run.log_keep": args.log_keep,
           "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
           "transport.listen": args.listen, "transport.connect": args.connect, **overrides}
     cfg = load_config(cls, args.config, ov)
@@ -341,6 +362,31 @@ class Role(Protocol):
     def table(self, cfg) -> Path | None: ...
 
 
+def open_log(path: Path, role: str, run: RunConfig) -> McapLog:
+    """The daemon's MCAP log with the run's piece, retention and free-space settings (``RunConfig``)."""
+    mb = 1_000_000
+    return McapLog(path, profile=f"waveteleop-{role}",
+                   max_bytes=int(run.log_max_mb * mb) if run.log_max_mb else None, max_s=run.log_max_s,
+                   keep=run.log_keep, min_free_bytes=int(run.log_min_free_mb * mb))
+
+
+def log_notice_line(kind: str, f: dict) -> tuple[str, int]:
+    """The stderr line (and syslog level) for a notice of the MCAP writer (``McapLog.notices``)."""
+    if kind == "log_full":
+        free = f.get("free_bytes")
+        return (f"log write failed ({f.get('error')}; {free if free is not None else '?'} bytes free) on "
+                f"{f.get('path')}: control continues, log records are dropped and counted until it can be written "
+                f"again (retrying every {f.get('retry_s', 1):g} s)", 3)
+    if kind == "log_resumed":
+        return (f"log resumed on {f.get('path')} after {f.get('full_s', 0):.1f} s: {f.get('dropped', 0)} records "
+                "dropped meanwhile", 5)
+    if kind == "log_rotated":
+        gone = f.get("deleted") or []
+        return (f"log piece {f.get('previous')} finished, continuing in {f.get('path')}"
+                + (f"; deleted {', '.join(gone)} (run.log_keep)" if gone else ""), 6)
+    return f"log: {f.get('error', kind)}", 3
+
+
 def run_daemon(role: Role, cfg, as_json: bool = False) -> int:
     """The one daemon skeleton: key -> core -> emulator -> side (prober/echo; refused before any log
     exists) -> log with its run files -> Zenoh session -> loop -> close (the side, then the log), and with
@@ -351,10 +397,15 @@ def run_daemon(role: Role, cfg, as_json: bool = False) -> int:
     core = role.build_core(cfg, key)
     emu = emulator(cfg.link)
     log_path = Path(cfg.run.log) if cfg.run.log else default_log_path(role.name)
-    log_path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise NoSpaceError(f"log {log_path}: cannot create {log_path.parent}: {e.strerror}") from None
+        raise
     side = role.open_side(cfg, core)
     try:
-        log = McapLog(log_path, profile=f"waveteleop-{role.name}")
+        log = open_log(log_path, role.name, cfg.run)
     except BaseException:
         side.close()
         raise
@@ -368,7 +419,13 @@ def run_daemon(role: Role, cfg, as_json: bool = False) -> int:
     finally:
         side.close()
         log.close()
+        say = Reporter(role.name, as_json)
+        while log.notices:  # what the writer said while finishing (a disk still full at close)
+            kind, fields = log.notices.popleft()
+            say.say(kind, log_notice_line(kind, fields)[0], level=3, **fields)
     res.update(side.summary())
+    res["log_pieces"] = [str(p) for p in log.pieces]
+    res["log_dropped"] = log.dropped
     if as_json:
         print(json.dumps({"role": role.name, "log": str(log_path), **res}, default=str), file=sys.stderr)
     return 0

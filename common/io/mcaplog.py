@@ -27,6 +27,7 @@ first broken one, reporting ``truncated``; ``recover`` rewrites such a file into
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import socket
@@ -107,6 +108,106 @@ class Channel:
 
 
 _STOP = object()
+_WRITE_ERRNOS_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class _Sink:
+    """The file the mcap ``Writer`` writes to. ``write`` only appends to ``pending`` (it never fails, so a
+    full disk cannot leave the Writer half-way through a record); ``drain`` hands ``pending`` to the file
+    descriptor and keeps whatever the kernel refused (ENOSPC, EIO, ...) for the next try. ``tell`` is the
+    logical offset (what is on disk plus what is pending), so the Writer's chunk offsets stay right and the
+    file becomes whole again once the rest is written."""
+
+    def __init__(self, fd: int, os_write=os.write):
+        self.fd, self._os_write = fd, os_write
+        self.committed = 0
+        self.pending = bytearray()
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        self.pending += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self.committed + len(self.pending)
+
+    def flush(self) -> None:  # the Writer's flush() calls this: never raise inside the Writer
+        self.drain()
+
+    def drain(self) -> bool:
+        while self.pending:
+            try:
+                with memoryview(self.pending) as mv:
+                    n = self._os_write(self.fd, mv)
+            except InterruptedError:
+                continue
+            except OSError as e:
+                self.error = e
+                return False
+            del self.pending[:n]
+            self.committed += n
+        self.error = None
+        return True
+
+
+class _PackedChunkIndexes:
+    """Stand-in for the mcap Writer's list of ChunkIndex records (one per flush, kept until ``finish``):
+    each record is serialised when the Writer appends it and kept as bytes in one bytearray. Measured with
+    tracemalloc (8 channels): 955 B of Python objects per flush as a list, ~150 B packed; at 10 flushes/s
+    that is 34 MB/h against 5.4 MB/h, and a rotated piece (``max_s``) holds only its own."""
+
+    def __init__(self):
+        self._buf = bytearray()
+        self._n = 0
+
+    def append(self, index) -> None:
+        from mcap.data_stream import RecordBuilder
+
+        b = RecordBuilder()
+        index.write(b)
+        self._buf += b.end()
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        yield _RawRecords(bytes(self._buf))
+
+    @property
+    def nbytes(self) -> int:
+        return len(self._buf)
+
+
+class _RawRecords:
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def write(self, builder) -> None:
+        builder.write(self.data)
+
+
+def _pack_chunk_indexes(w) -> bool:
+    """Give a fresh mcap Writer the packed chunk-index store (see :class:`_PackedChunkIndexes`). It relies on
+    the Writer's private list (mcap 1.x: ``_Writer__chunk_indices``, appended to and iterated by ``finish``
+    only); if a future mcap has no such empty list, the Writer keeps its own and only the memory differs."""
+    if getattr(w, "_Writer__chunk_indices", None) == []:
+        w._Writer__chunk_indices = _PackedChunkIndexes()
+        return True
+    return False
+
+
+def free_bytes(directory: str | Path) -> int | None:
+    """Bytes an unprivileged writer may still use on the filesystem holding ``directory`` (None: unknown)."""
+    try:
+        st = os.statvfs(directory)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+def _mb(n: int | None) -> str:
+    return "?" if n is None else (f"{n / 1e6:.1f} MB" if n >= 100_000 else f"{n / 1e3:.0f} kB")
 
 
 class McapLog:
@@ -115,34 +216,89 @@ class McapLog:
     ``profile`` goes into the MCAP header; ``flush_s`` bounds what a SIGKILL loses; ``queue_max`` bounds
     memory (records beyond it are dropped and counted); ``compression`` is ``"zstd"``, ``"lz4"`` or
     ``"none"``.
+
+    Pieces: with ``max_bytes`` (file size, bytes) or ``max_s`` (seconds), the writer finishes the file
+    once it reaches either, renames it to the next ``STEM.N.SUFFIX`` and goes on in a new ``path``; every
+    piece is a complete MCAP file with the header, schemas, channels, metadata and attachments of the
+    first (plus a ``piece`` metadata record and a ``log_rotated`` event naming the previous piece).
+    ``keep`` > 0 deletes all but the newest ``keep`` finished pieces of ``path`` (those of earlier runs,
+    which ``keep_existing`` numbered the same way, included). Rotation also bounds the writer's memory:
+    the mcap Writer keeps one chunk index per flush until the file is finished.
+
+    Disk full (or any write error): the thread keeps what the kernel refused, drops and counts every
+    record (``dropped``) while it retries every ``retry_s``, and resumes once the rest is written and
+    ``min_free_bytes`` are free; the file then is whole again, with a ``log_full`` and a ``log_resumed``
+    event. ``notices`` receives ``(kind, fields)`` for each such happening (``log_full``,
+    ``log_resumed``, ``log_rotated``, ``log_failed``) for the daemon to print. At start, less than
+    ``min_free_bytes`` free (at least 1 byte) or a header that cannot be written raises
+    :class:`common.errors.NoSpaceError` (nothing left behind: the previous log keeps its name).
     """
 
     def __init__(self, path: str | Path, profile: str = "", *, flush_s: float = 0.1, queue_max: int = 100_000,
-                 compression: str = "zstd", chunk_size: int = 1 << 20, library: str = "waveteleop"):
-        from mcap.writer import CompressionType, Writer
+                 compression: str = "zstd", chunk_size: int = 1 << 20, library: str = "waveteleop",
+                 max_bytes: int | None = None, max_s: float | None = None, keep: int = 0,
+                 min_free_bytes: int = 0, retry_s: float = 1.0, _os_write=os.write):
+        from mcap.writer import CompressionType
+
+        from common.errors import NoSpaceError
 
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
             raise ValueError(f"compression must be one of {sorted(comp)}")
         self.path = Path(path)
-        self.kept = keep_existing(self.path)  # never overwrite a log: the old one moves to NAME.N.mcap
-        self._fh = open(self.path, "wb")  # noqa: SIM115 -- owned until close()
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp[compression])
-        self._w.start(profile=profile, library=library)
+        self._comp, self._chunk_size, self._profile, self._library = comp[compression], chunk_size, profile, library
+        self.max_bytes = int(max_bytes) if max_bytes else None
+        self.max_s = float(max_s) if max_s else None
+        self.keep = int(keep)
+        self.min_free_bytes = int(min_free_bytes)
+        self.retry_s = float(retry_s)
+        self._os_write = _os_write
+        free = free_bytes(self.path.parent)
+        need = max(self.min_free_bytes, 1)
+        if free is not None and free < need:
+            raise NoSpaceError(f"log {self.path}: {_mb(free)} free on its filesystem, {_mb(need)} needed "
+                               "(run.log_min_free_mb): free space or set run.log elsewhere")
         # log_time = t_ns (monotonic) + this: the wall clock, measured once so log_time keeps t_ns's order
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
-        self._w.add_metadata("clock", {"log_time": "wall clock, UTC ns since the epoch",
-                                       "t_ns": "monotonic clock of this host, ns",
-                                       "wall_minus_monotonic_ns": str(self.wall_offset_ns),
-                                       "host": socket.gethostname(), "pid": str(os.getpid())})
-        self._w.flush()  # the header is on disk even if we die before the first tick
+        self._replay: list = [("meta", "clock", {
+            "log_time": "wall clock, UTC ns since the epoch", "t_ns": "monotonic clock of this host, ns",
+            "wall_minus_monotonic_ns": str(self.wall_offset_ns), "host": socket.gethostname(),
+            "pid": str(os.getpid())})]
+        self.pieces: list[Path] = []  # finished pieces of this run, oldest first
+        self.deleted: list[Path] = []  # pieces removed by the retention rule (keep)
+        self.kept = keep_existing(self.path)  # never overwrite a log: the old one moves to NAME.N.mcap
+        self._w = None
+        self._sink: _Sink | None = None
+        self._ids: dict[int, int] = {}
+        try:
+            self._open_piece()
+            if not self._sink.drain():  # the header is on disk even if we die before the first tick
+                raise self._sink.error
+        except OSError as e:
+            self._abandon_start()
+            if e.errno in _WRITE_ERRNOS_FULL:
+                raise NoSpaceError(f"log {self.path}: {e.strerror} ({_mb(free_bytes(self.path.parent))} free): "
+                                   "free space or set run.log elsewhere") from None
+            from common.errors import UserError
+
+            raise UserError(f"log {self.path}: {e.strerror or e}") from None
         self._q: deque = deque()
         self._qmax = int(queue_max)
         self.flush_s = float(flush_s)
-        self.dropped = 0  # records refused because the queue was full
+        self._dropped_q = 0  # refused by write()/event(): queue full, closed, or the disk full
+        self._dropped_w = 0  # taken off the queue and dropped by the thread while the disk was full
         self.errors = 0  # records the logger thread could not encode (wrong arity, bad type)
         self.written = 0
         self.last_error: str | None = None
+        self.notices: deque = deque(maxlen=64)
+        self.full = False  # the disk refused our writes; records are dropped until it takes them again
+        self.full_since_ns: int | None = None
+        self.full_count = 0
+        self._full_error = ""
+        self._dropped_at_full = 0
+        self._need_open = False  # the next piece could not even be created
+        self._finishing = False  # the finished piece's tail is pending: rename and open the next after it
+        self._stopping = False
         self._channels: dict[str, Channel] = {}
         self._next_id = 0
         self._events: Channel | None = None
@@ -150,6 +306,12 @@ class McapLog:
         self._thread = threading.Thread(target=self._run, name="mcaplog", daemon=True)
         self._thread.start()
         self._events = self._register(EVENTS_TOPIC, "waveteleop.Event", (), json_channel=True)
+
+    @property
+    def dropped(self) -> int:
+        """Records lost: refused by write()/event() (queue full, closed, disk full) or dropped by the
+        logger thread while the disk was full."""
+        return self._dropped_q + self._dropped_w
 
     # -- producer side (control loop) -------------------------------------------------------------------
     def channel(self, topic: str, schema_name: str, fields: list[tuple[str, str]] | tuple,
@@ -179,26 +341,28 @@ class McapLog:
 
     def write(self, ch: Channel, t_ns: int, values: tuple) -> bool:
         """Queue one message (``values`` in field order; the log time is ``t_ns``). False if dropped."""
-        if len(self._q) >= self._qmax or self._closed:
-            self.dropped += 1
+        if self.full or len(self._q) >= self._qmax or self._closed:
+            self._dropped_q += 1
             return False
         self._q.append((ch, t_ns, values))
         return True
 
     def event(self, t_ns: int, kind: str, **fields: Any) -> bool:
         """Queue a JSON event on ``/events`` (fields must be JSON-serialisable). False if dropped."""
-        if len(self._q) >= self._qmax or self._closed:
-            self.dropped += 1
+        if self.full or len(self._q) >= self._qmax or self._closed:
+            self._dropped_q += 1
             return False
         self._q.append((self._events, t_ns, (kind, fields)))
         return True
 
     def metadata(self, name: str, data: dict[str, Any]) -> None:
-        """Queue an MCAP metadata record (values stringified; e.g. the run's config)."""
+        """Queue an MCAP metadata record (values stringified; e.g. the run's config). Never dropped; every
+        later piece repeats it."""
         self._q.append(("meta", name, {str(k): str(v) for k, v in data.items()}))
 
     def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
-        """Queue an MCAP attachment (e.g. the σ table JSON the run used, the effective config)."""
+        """Queue an MCAP attachment (e.g. the σ table JSON the run used, the effective config). Never
+        dropped; every later piece repeats it."""
         self._q.append(("att", name, media_type, bytes(data), time.time_ns()))
 
     @property
@@ -206,7 +370,8 @@ class McapLog:
         return len(self._q)
 
     def close(self, timeout: float = 10.0) -> None:
-        """Drain the queue, finish the file (summary, indexes) and close it. Idempotent."""
+        """Drain the queue, finish the file (summary, indexes) and close it. Idempotent. With the disk
+        still full the file stays as it is (readable up to what was written; ``recover`` finishes it)."""
         if self._closed:
             return
         self._closed = True
@@ -219,42 +384,220 @@ class McapLog:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    # -- pieces -------------------------------------------------------------------------------------------
+    def _open_piece(self) -> None:
+        """Create ``path`` and start a complete MCAP file in it: header, then every schema, channel, metadata
+        record and attachment so far (``_replay``), then the ``piece`` record. Raises OSError."""
+        from mcap.writer import Writer
+
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
+        self._sink = _Sink(fd, self._os_write)
+        self._w = w = Writer(self._sink, chunk_size=self._chunk_size, compression=self._comp)
+        self.packed_indexes = _pack_chunk_indexes(w)
+        w.start(profile=self._profile, library=self._library)
+        self._ids = {}
+        for item in self._replay:
+            self._apply(item)
+        w.add_metadata("piece", {"index": str(len(self.pieces)), "log": self.path.name,
+                                 "previous": self.pieces[-1].name if self.pieces else "",
+                                 "started_wall_ns": str(time.time_ns())})
+        w.flush()
+        self._piece_t0 = time.monotonic()
+        self._piece_msgs = 0
+
+    def _apply(self, item) -> None:
+        w, head = self._w, item[0]
+        if head == "reg":
+            _, ch, is_json = item
+            if is_json:
+                sid = w.register_schema(ch.schema_name, "jsonschema", EVENT_SCHEMA)
+                self._ids[ch.id] = w.register_channel(ch.topic, "json", sid)
+            else:
+                text = (ch.text or ros2msg_text(list(ch.fields))).encode()
+                sid = w.register_schema(ch.schema_name, "ros2msg", text)
+                self._ids[ch.id] = w.register_channel(ch.topic, "cdr", sid)
+        elif head == "meta":
+            w.add_metadata(item[1], item[2])
+        elif head == "att":
+            _, name, media, blob, t_wall = item
+            w.add_attachment(create_time=t_wall, log_time=t_wall, name=name, media_type=media, data=blob)
+
+    def _control(self, item) -> None:
+        """A registration, metadata record or attachment: into every piece from now on."""
+        self._replay.append(item)
+        if self._w is not None:
+            self._apply(item)
+
+    def _add_event(self, t_ns: int, kind: str, fields: dict) -> None:
+        if self._w is None or self._events is None or self._events.id not in self._ids:
+            return
+        data = json.dumps({"t_ns": t_ns, "kind": kind, **fields}, default=str).encode()
+        lt = int(t_ns) + self.wall_offset_ns
+        self._w.add_message(self._ids[self._events.id], log_time=lt, publish_time=lt, data=data)
+        self.written += 1
+
+    def _close_fd(self) -> None:
+        if self._sink is not None:
+            try:
+                os.close(self._sink.fd)
+            except OSError:
+                pass
+
+    def _abandon_start(self) -> None:
+        """Undo a start that could not write its header: remove the new file, give the old log its name back."""
+        self._close_fd()
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+        if self.kept is not None:
+            try:
+                self.kept.rename(self.path)
+                self.kept = None
+            except OSError:
+                pass
+
+    def _rotate(self) -> None:
+        self._w.finish()
+        self._finishing = True
+        if not self._sink.drain():
+            self._enter_full(self._sink.error)
+            return
+        self._next_piece()
+
+    def _next_piece(self) -> None:
+        """The finished piece is on disk: rename it, apply the retention rule, open the next one."""
+        self._finishing = False
+        self._close_fd()
+        prev = next_piece_path(self.path)
+        self.path.rename(prev)
+        self.pieces.append(prev)
+        deleted = self._retention()
+        self._w, self._sink = None, None
+        try:
+            self._open_piece()
+        except OSError as e:  # could not even create the file: retried like a full disk
+            self._need_open = True
+            self._enter_full(e)
+            return
+        if not self._sink.drain():
+            self._enter_full(self._sink.error)
+        fields = {"previous": prev.name, "piece": len(self.pieces), "deleted": [p.name for p in deleted]}
+        self._add_event(time.monotonic_ns(), "log_rotated", fields)
+        self.notices.append(("log_rotated", {"path": str(self.path), **fields}))
+
+    def _retention(self) -> list[Path]:
+        if self.keep <= 0:
+            return []
+        old = list_pieces(self.path)
+        gone = []
+        for p in old[: max(0, len(old) - self.keep)]:
+            try:
+                p.unlink()
+                gone.append(p)
+            except OSError:
+                pass
+        self.deleted += gone
+        return gone
+
+    # -- disk full ----------------------------------------------------------------------------------------
+    def _enter_full(self, err: OSError | None) -> None:
+        if self.full:
+            return
+        self.full = True
+        self.full_count += 1
+        self.full_since_ns = time.monotonic_ns()
+        self._dropped_at_full = self.dropped
+        self._full_error = (err.strerror or str(err)) if err is not None else "write failed"
+        self._next_retry = time.monotonic() + self.retry_s
+        self.last_error = f"{self.path}: {self._full_error}"
+        self.notices.append(("log_full", {"path": str(self.path), "error": self._full_error,
+                                          "errno": getattr(err, "errno", None),
+                                          "free_bytes": free_bytes(self.path.parent), "retry_s": self.retry_s}))
+
+    def _retry(self) -> None:
+        if self._need_open:
+            try:
+                self._open_piece()
+                self._need_open = False
+            except OSError:
+                return
+        if not self._sink.drain():
+            return
+        free = free_bytes(self.path.parent)
+        if free is not None and free < self.min_free_bytes:
+            return
+        if self._finishing:
+            self._next_piece()
+            if self.full and (self._need_open or self._sink.pending):
+                return
+        now = time.monotonic_ns()
+        lost = self.dropped - self._dropped_at_full
+        fields = {"full_s": (now - self.full_since_ns) / 1e9, "dropped": lost, "free_bytes": free}
+        self._add_event(self.full_since_ns, "log_full", {"error": self._full_error})
+        self._add_event(now, "log_resumed", fields)
+        self.full = False
+        self.notices.append(("log_resumed", {"path": str(self.path), **fields}))
+
+    def _discard_queued(self) -> None:
+        """While full: data records are dropped (counted), registrations, metadata and attachments kept."""
+        q = self._q
+        while True:
+            try:
+                item = q.popleft()
+            except IndexError:
+                return
+            if item is _STOP:
+                self._stopping = True
+            elif isinstance(item[0], str):
+                self._control(item)
+            else:
+                self._dropped_w += 1
+
     # -- logger thread ------------------------------------------------------------------------------------
+    def _flush(self) -> None:
+        self._w.flush()
+        if self._sink.pending or self._sink.error is not None:
+            self._enter_full(self._sink.error)
+            return
+        if self._piece_msgs and ((self.max_bytes and self._sink.tell() >= self.max_bytes)
+                                 or (self.max_s and time.monotonic() - self._piece_t0 >= self.max_s)):
+            self._rotate()
+
     def _run(self) -> None:
-        w, q = self._w, self._q
-        ids: dict[int, int] = {}
+        q = self._q
         last_flush = time.monotonic()
         burst = 0
         try:
             while True:
+                if self.full:
+                    self._discard_queued()
+                    if self._stopping or time.monotonic() >= self._next_retry:
+                        self._retry()
+                        self._next_retry = time.monotonic() + self.retry_s
+                        if self.full and self._stopping:
+                            self.last_error = (f"{self.path}: closed while the disk was full ({self._full_error}); "
+                                               "the file ends at the last write that succeeded")
+                            self.notices.append(("log_failed", {"path": str(self.path), "error": self.last_error}))
+                            return
+                    else:
+                        time.sleep(0.01)
+                    continue
                 try:
                     item = q.popleft()
                 except IndexError:
+                    if self._stopping:
+                        break
                     now = time.monotonic()
                     if now - last_flush >= self.flush_s:
-                        w.flush()
+                        self._flush()
                         last_flush = now
                     time.sleep(0.002)
                     continue
                 if item is _STOP:
                     break
-                head = item[0]
-                if head == "reg":
-                    _, ch, is_json = item
-                    if is_json:
-                        sid = w.register_schema(ch.schema_name, "jsonschema", EVENT_SCHEMA)
-                        ids[ch.id] = w.register_channel(ch.topic, "json", sid)
-                    else:
-                        text = (ch.text or ros2msg_text(list(ch.fields))).encode()
-                        sid = w.register_schema(ch.schema_name, "ros2msg", text)
-                        ids[ch.id] = w.register_channel(ch.topic, "cdr", sid)
-                    continue
-                if head == "meta":
-                    w.add_metadata(item[1], item[2])
-                    continue
-                if head == "att":
-                    _, name, media, blob, t_wall = item
-                    w.add_attachment(create_time=t_wall, log_time=t_wall, name=name, media_type=media, data=blob)
+                if isinstance(item[0], str):
+                    self._control(item)
                     continue
                 ch, t_ns, values = item
                 try:
@@ -264,8 +607,9 @@ class McapLog:
                     else:
                         data = CDR_HEADER + ch.struct.pack(*values)
                     lt = int(t_ns) + self.wall_offset_ns
-                    w.add_message(ids[ch.id], log_time=lt, publish_time=lt, data=data)
+                    self._w.add_message(self._ids[ch.id], log_time=lt, publish_time=lt, data=data)
                     self.written += 1
+                    self._piece_msgs += 1
                 except Exception as e:  # noqa: BLE001 -- a bad record must not kill the logger
                     self.errors += 1
                     self.last_error = f"{ch.topic}: {type(e).__name__}: {e}"
@@ -277,17 +621,22 @@ class McapLog:
                     time.sleep(0)
                 now = time.monotonic()
                 if now - last_flush >= self.flush_s:
-                    w.flush()
+                    self._flush()
                     last_flush = now
-            w.finish()
-        except Exception as e:  # noqa: BLE001 -- disk full etc.: stop logging, keep the loop alive
+            self._w.finish()
+            deadline = time.monotonic() + min(2.0, 2 * self.retry_s)
+            while not self._sink.drain() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            if self._sink.pending:
+                self.last_error = (f"{self.path}: could not finish the file ({self._sink.error}); it ends at the "
+                                   "last write that succeeded")
+                self.notices.append(("log_failed", {"path": str(self.path), "error": self.last_error}))
+        except Exception as e:  # noqa: BLE001 -- a bug or an unexpected error: stop logging, keep the loop alive
             self.last_error = f"logger thread: {type(e).__name__}: {e}"
             self._closed = True
+            self.notices.append(("log_failed", {"path": str(self.path), "error": self.last_error}))
         finally:
-            try:
-                self._fh.close()
-            except OSError:
-                pass
+            self._close_fd()
 
 
 # -- reading -----------------------------------------------------------------------------------------------
@@ -346,18 +695,44 @@ def iter_records(path: str | Path):
             yield ("error", f"{type(e).__name__}: {e}")
 
 
+def piece_number(path: Path, candidate: Path) -> int | None:
+    """N if ``candidate`` is the piece ``STEM.N.SUFFIX`` of the log ``path`` (same directory), else None."""
+    stem, suf = path.stem, path.suffix
+    name = candidate.name
+    if candidate.parent != path.parent or not name.startswith(stem + ".") or not name.endswith(suf):
+        return None
+    mid = name[len(stem) + 1: len(name) - len(suf)]
+    return int(mid) if mid.isdigit() and not mid.startswith("0") else None
+
+
+def list_pieces(path: Path) -> list[Path]:
+    """The finished pieces of the log ``path`` (``STEM.N.SUFFIX``: rotated, or an earlier run's moved by
+    ``keep_existing``), oldest (smallest N) first; ``path`` itself, the active one, is not among them."""
+    path = Path(path)
+    try:
+        found = [(piece_number(path, p), p) for p in path.parent.iterdir()]
+    except OSError:
+        return []
+    return [p for n, p in sorted((n, p) for n, p in found if n is not None) if p.is_file()]
+
+
+def next_piece_path(path: Path) -> Path:
+    """``STEM.N.SUFFIX`` with N one above the largest existing one, so numbers follow the order of writing
+    even after the retention rule deleted the oldest."""
+    path = Path(path)
+    pieces = list_pieces(path)
+    n = (piece_number(path, pieces[-1]) + 1) if pieces else 1
+    return path.with_name(f"{path.stem}.{n}{path.suffix}")
+
+
 def keep_existing(path: Path) -> Path | None:
-    """If ``path`` exists, rename it to the first free ``STEM.N.SUFFIX`` (N = 1, 2, ...) and return that
-    name, so a restarted daemon writing to the same configured path never overwrites the last run's log."""
+    """If ``path`` exists, rename it to the next ``STEM.N.SUFFIX`` (N above every existing one) and return
+    that name, so a restarted daemon writing to the same configured path never overwrites the last run's log."""
     if not path.exists() or path.is_dir():
         return None
-    n = 1
-    while True:
-        cand = path.with_name(f"{path.stem}.{n}{path.suffix}")
-        if not cand.exists():
-            path.rename(cand)
-            return cand
-        n += 1
+    cand = next_piece_path(path)
+    path.rename(cand)
+    return cand
 
 
 def recover(src: str | Path, out: str | Path) -> dict:

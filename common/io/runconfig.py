@@ -33,7 +33,15 @@ class RunConfig:
     """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
     realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick;
     switch_interval_us: the interpreter's GIL switch interval while the loop runs; max_catch_up: missed
-    deadlines run back to back (up to this many) so the simulated plants keep wall-clock time."""
+    deadlines run back to back (up to this many) so the simulated plants keep wall-clock time.
+
+    Log pieces (common.io.mcaplog): the log is finished and renamed to ``STEM.N.mcap`` (N counting up) once it
+    is log_max_mb megabytes or log_max_s seconds old, and goes on in a new file under ``log``; each piece is a
+    complete MCAP file with the run's schemas, channels, metadata and attachments. The time limit also bounds
+    the writer's memory (it keeps one chunk index per 0.1 s flush until a file is finished). log_keep > 0:
+    keep only the newest log_keep finished pieces of ``log`` (earlier runs' included), deleting older ones;
+    0 keeps all. log_min_free_mb: a start with less free space on the log's filesystem is refused (exit 73),
+    and after a full disk the log resumes only once this much is free again."""
 
     log: Path | None = None
     duration_s: float | None = field(default=None, metadata={"min": 0.001})
@@ -44,6 +52,10 @@ class RunConfig:
     stats_every: int = field(default=100, metadata={"min": 1})
     switch_interval_us: float = field(default=100.0, metadata={"min": 10.0})
     max_catch_up: int = field(default=50, metadata={"min": 0})
+    log_max_mb: float | None = field(default=256.0, metadata={"min": 1.0})
+    log_max_s: float | None = field(default=600.0, metadata={"min": 1.0})
+    log_keep: int = field(default=0, metadata={"min": 0})
+    log_min_free_mb: float = field(default=8.0, metadata={"min": 0.0})
 
 
 def check_finite(cfg, prefix: str = "") -> None:
