@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from common.errors import EXIT_NO_SPACE
 from common.io import logschema
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,6 +62,8 @@ def test_systemd_units_are_hardened_and_notify(unit):
     caps = keys["AmbientCapabilities"]
     assert "CAP_SYS_NICE" in caps and keys["CapabilityBoundingSet"] == caps
     assert "RestrictRealtime" not in keys  # it would forbid SCHED_FIFO
+    # a full disk at start exits with its own code, and systemd must not restart into it every RestartSec
+    assert keys["Restart"] == "on-failure" and str(EXIT_NO_SPACE) in keys["RestartPreventExitStatus"].split()
     if shutil.which("systemd-analyze") is None:
         pytest.skip("systemd-analyze not installed")
     r = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True)
