@@ -14,7 +14,7 @@ from pathlib import Path
 
 from common.errors import UserError
 from common.io.logschema import ProbeRttRow
-from common.io.runconfig import LinkConfig, RunConfig, session_id
+from common.io.runconfig import LinkConfig, RunConfig, packet_key, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
 from master.core import MasterCore, MasterParams
@@ -25,7 +25,9 @@ from master.policy import GainPolicy, PolicyParams
 class ProbeConfig:
     """kind: "udp" (our echo, embedded in the slave), "icmp", "inband" (the RTT the packets measure
     themselves) or "none"; target: slave host for udp/icmp; rate_hz: probes per second; predictor:
-    name from probe.predictors ("jump-ar" default, "ar24" the seed's, "adaptive" the old default, ...)."""
+    name from probe.predictors ("jump-ar" default, "ar24" the seed's, "adaptive" the old default, ...);
+    key_file: HMAC key (hex) of the UDP echo probes, default the link's key (``link.key_file``/$TELEOP_KEY; none
+    with ``link.insecure``), which is also the slave's echo default."""
 
     kind: str = field(default="inband", metadata={"choices": ("udp", "icmp", "inband", "none")})
     target: str = ""
@@ -55,11 +57,12 @@ class MasterConfig:
 class ProbeThread:
     """Runs a prober at ``rate_hz`` in a thread; results land in ``samples`` (t_ns, seq, rtt_ms)."""
 
-    def __init__(self, cfg: ProbeConfig):
+    def __init__(self, cfg: ProbeConfig, link_key: bytes | None = None):
+        """``link_key``: the key to use when ``cfg.key_file`` is not given (the daemon passes the link's)."""
         self.cfg = cfg
         self.samples: collections.deque = collections.deque(maxlen=10_000)
         self.stop_event = threading.Event()
-        key = None
+        key = link_key
         if cfg.key_file is not None:
             from common.wire.packet import load_key
 
@@ -140,7 +143,9 @@ class MasterSide:
 
     def __init__(self, cfg: MasterConfig, core: MasterCore):
         self.core = core
-        self.prober = ProbeThread(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
+        self.prober = None
+        if cfg.probe.kind in ("udp", "icmp"):
+            self.prober = ProbeThread(cfg.probe, packet_key(cfg.link) if cfg.probe.kind == "udp" else None)
 
     def start(self) -> None:
         if self.prober is not None:

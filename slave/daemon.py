@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.errors import UserError
-from common.io.runconfig import LinkConfig, RunConfig, session_id
+from common.io.runconfig import LinkConfig, RunConfig, packet_key, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
 from common.wire.packet import load_key
@@ -21,12 +21,51 @@ from slave.core import SlaveCore, SlaveParams
 
 @dataclass(frozen=True)
 class EchoConfig:
-    """The embedded UDP echo responder the master's prober talks to. bind: host:port ("" = off);
-    rate_limit: requests/s per source address (0 = unlimited)."""
+    """The embedded UDP echo responder the master's prober talks to. bind: host:port ("" = off; "auto", the
+    default: the host of the first ``transport.listen`` endpoint, port 7450, so the responder answers only
+    on the link's address, not on every interface; off when the slave listens nowhere); key_file: HMAC key
+    (hex) of the echo packets, default the link's key (``link.key_file``/$TELEOP_KEY; none with
+    ``link.insecure``), so a keyed link has an authenticated echo; rate_limit: requests/s per source
+    address (0 = unlimited)."""
 
-    bind: str = "0.0.0.0:7450"
+    bind: str = "auto"
     key_file: Path | None = None
     rate_limit: float = field(default=2000.0, metadata={"min": 0.0})
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host of a Zenoh endpoint (``udp/10.0.0.2:7447``, ``tls/[::1]:7447?rel=1``, ``tcp/robot:7447#iface=x``);
+    None if it has none."""
+    from probe.udpecho import parse_hostport
+
+    addr = endpoint.split("/", 1)[1] if "/" in endpoint else endpoint
+    for sep in ("?", "#"):
+        addr = addr.split(sep, 1)[0]
+    try:
+        host, _ = parse_hostport(addr, 0)
+    except ValueError:
+        return None
+    return host or None
+
+
+def echo_bind(cfg: SlaveConfig) -> str:
+    """The echo responder's ``host:port`` (``""``: off) for ``cfg.echo.bind`` (see :class:`EchoConfig`)."""
+    from probe.udpecho import DEFAULT_PORT
+
+    if cfg.echo.bind != "auto":
+        return cfg.echo.bind
+    for ep in cfg.transport.listen:
+        host = endpoint_host(ep)
+        if host:
+            return f"[{host}]:{DEFAULT_PORT}" if ":" in host else f"{host}:{DEFAULT_PORT}"
+    return ""
+
+
+def echo_key(cfg: SlaveConfig) -> bytes | None:
+    """The echo responder's key: ``echo.key_file``, else the link's (None when the link is insecure)."""
+    if cfg.echo.key_file is not None:
+        return load_key(cfg.echo.key_file)
+    return packet_key(cfg.link)
 
 
 @dataclass(frozen=True)
@@ -48,12 +87,15 @@ class SlaveSide:
     def __init__(self, cfg: SlaveConfig):
         self.stop = threading.Event()
         self.echo = None
-        if cfg.echo.bind:
+        self.bind = echo_bind(cfg)
+        self.keyed = False
+        if self.bind:
             from probe.udpecho import EchoServer
 
-            ekey = load_key(cfg.echo.key_file) if cfg.echo.key_file is not None else None
+            ekey = echo_key(cfg)
+            self.keyed = ekey is not None
             try:
-                self.echo = EchoServer(cfg.echo.bind, ekey, cfg.echo.rate_limit)
+                self.echo = EchoServer(self.bind, ekey, cfg.echo.rate_limit)
             except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
                 raise UserError(f"echo: {e}") from None
             self.echo.start_thread(self.stop)
@@ -73,7 +115,8 @@ class SlaveSide:
         if self.echo is None:
             return {}
         st = self.echo.stats
-        return {"echo": st.as_dict() if hasattr(st, "as_dict") else str(st)}
+        return {"echo": {**(st.as_dict() if hasattr(st, "as_dict") else {"stats": str(st)}),
+                         "bind": f"{self.echo.address[0]}:{self.echo.address[1]}", "keyed": self.keyed}}
 
 
 class SlaveRole:

@@ -31,7 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="when a probe counts as lost, e.g. 500ms (default 1s)")
     p.add_argument("--out", type=Path, default=None, metavar="trace.csv", help="write a trace CSV")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--key-file", type=Path, default=None, metavar="F", help="HMAC key file for --udp")
+    p.add_argument("--key-file", type=Path, default=None, metavar="F",
+                   help="HMAC key file for --udp (a slave with a link key answers only probes signed with it, "
+                   "unless its echo.key_file says otherwise)")
 
 
 def read_key(path: Path | None) -> bytes | None:
@@ -128,6 +130,7 @@ def no_answer_hint(args: argparse.Namespace, prober) -> str:
     where = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else args.target
     stats = prober.stats.as_dict()
     extra = f"; {stats['malformed']} malformed replies (a key mismatch?)" if stats.get("malformed") else ""
-    return (f"no UDP echo reply from {where}: check that the slave (echo.bind, default 0.0.0.0:7450) or "
+    return (f"no UDP echo reply from {where}: check that the slave (echo.bind, default its listen address, "
+            "port 7450) or "
             f"`teleop echo-server` runs there, that UDP port {where.rsplit(':', 1)[-1]} is open on its host, and "
             f"that --key-file matches the responder's key (a keyed responder drops untagged probes){extra}")

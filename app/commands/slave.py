@@ -18,7 +18,8 @@ from slave.daemon import SlaveConfig, SlaveRole
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p, "slave")
-    p.add_argument("--echo-bind", help="UDP echo responder host:port ('' = off)")
+    p.add_argument("--echo-bind", help="UDP echo responder host:port ('' = off; default auto: the "
+                   "--listen address, port 7450)")
     p.add_argument("--task", choices=("wall", "free", "cycle"),
                    help="the simulated environment of this task (common.science.tasks: the wall, or free space)")
 

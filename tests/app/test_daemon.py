@@ -21,7 +21,10 @@ def test_deploy_examples_load():
     m = load_config(MasterConfig, ROOT / "deploy/master.toml")
     s = load_config(SlaveConfig, ROOT / "deploy/slave.toml")
     assert m.session == s.session == "lab1" and m.control.b == s.control.b
-    assert m.probe.kind == "udp" and s.echo.bind.endswith(":7450")
+    from slave.daemon import echo_bind
+
+    # the echo answers on the address the slave listens on, the one the master probes
+    assert m.probe.kind == "udp" and echo_bind(s) == f"{m.probe.target}:7450" == "10.0.0.2:7450"
 
 
 @pytest.mark.parametrize("text,match", [

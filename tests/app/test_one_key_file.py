@@ -62,3 +62,56 @@ def test_masters_prober_is_answered_by_the_cli_echo_server(tmp_path):
         srv.terminate()
         srv.wait(timeout=10)
     assert len(answered) >= 10, f"{len(answered)} of {len(pt.samples)} probes answered: {line!r}"
+
+
+def test_the_echo_and_the_masters_prober_use_the_link_key_by_default(tmp_path):
+    """Issue 8: with a link key and no echo.key_file/probe.key_file, the echo responder is keyed with the
+    link key (an unkeyed probe is refused as ``untagged``) and the master's prober signs with it too."""
+    from common.io.runconfig import LinkConfig
+    from master.daemon import MasterConfig, MasterSide
+    from probe.udpecho import UdpEchoProber
+
+    k = _key_file(tmp_path)
+    link = LinkConfig(key_file=k)
+    side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0"), link=link))
+    try:
+        assert side.keyed and side.echo.responder.key == load_key(k)
+        port = side.echo.address[1]
+        with UdpEchoProber("127.0.0.1", port, 0.3, key=None) as bare:
+            assert not [s for s in bare.run(5, 50.0) if s.rtt_ms == s.rtt_ms]
+        assert side.echo.stats.dropped.get("untagged", 0) == 5
+        ms = MasterSide(MasterConfig(probe=ProbeConfig(kind="udp", target="127.0.0.1", port=port, rate_hz=100.0),
+                                     link=link), core=None)
+        assert ms.prober.prober.core.key == load_key(k)
+        ms.start()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and sum(1 for s in ms.prober.samples if s[2] == s[2]) < 5:
+            time.sleep(0.05)
+        ms.close()
+        assert sum(1 for s in ms.prober.samples if s[2] == s[2]) >= 5
+    finally:
+        side.close()
+    # an insecure link: nothing to key with
+    side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0"), link=LinkConfig(insecure=True)))
+    try:
+        assert not side.keyed and side.echo.responder.key is None
+    finally:
+        side.close()
+
+
+def test_the_echo_binds_to_the_listen_address_by_default():
+    from common.io.transport import TransportConfig
+    from slave.daemon import echo_bind, endpoint_host
+
+    assert endpoint_host("udp/10.1.2.3:7447") == "10.1.2.3"
+    assert endpoint_host("tls/[::1]:7447?rel=1") == "::1"
+    assert endpoint_host("tcp/robot.lan:7447#iface=eth0") == "robot.lan"
+
+    def cfg(listen, bind="auto"):
+        return SlaveConfig(echo=EchoConfig(bind=bind), transport=TransportConfig(listen=tuple(listen)))
+
+    assert echo_bind(cfg(["udp/10.1.2.3:7447"])) == "10.1.2.3:7450"
+    assert echo_bind(cfg(["tcp/[::1]:7447"])) == "[::1]:7450"
+    assert echo_bind(cfg(["udp/10.1.2.3:7447"], bind="0.0.0.0:7450")) == "0.0.0.0:7450"  # asked for
+    assert echo_bind(cfg([])) == ""  # listens nowhere (a client of a router): no echo
+    assert echo_bind(SlaveConfig()) == "127.0.0.1:7450"  # the default listen is loopback

@@ -5,14 +5,18 @@
         [--kinds replay]
     python -m tests.integration.attacker tls HOST --zenoh-port 7447 --ca CA --cert CERT --key KEY
     python -m tests.integration.attacker tcphold HOST --zenoh-port 7447 --n 150 --renew 7 --duration 20
+    python -m tests.integration.attacker flood HOST --port 7450 --kind echo --rate 50000 --duration 3
 
 ``raw``: plain UDP datagrams straight at the slave's Zenoh port and its echo port (truncated, oversized,
 random, replayed whole captured Zenoh frames; for the echo port also well-formed requests at a high
 rate). ``zenoh``: joins the slave's Zenoh session as a peer -- nothing stops that on a udp/ endpoint --
 and publishes on the master's key: packets forged with a wrong key and with no key, truncated,
 oversized and random payloads, and replays of captured genuine master packets. ``tls``: tries to join
-a tls/ endpoint with the given certificate and reports whether it got a peer. Every loop is bounded in
-count and in time. Prints one JSON line: what was sent, per kind.
+a tls/ endpoint with the given certificate and reports whether it got a peer. ``flood``: plain UDP at one port
+as fast as ``--rate`` (datagrams/s) for ``--duration`` s, in batches each millisecond: ``--kind echo``
+well-formed echo requests carrying a (wrong) tag, so a keyed responder must compute an HMAC for each;
+``--kind junk`` random 128-byte datagrams (for the Zenoh port). Every loop is bounded in count and in time.
+Prints one JSON line: what was sent, per kind.
 """
 
 from __future__ import annotations
@@ -205,6 +209,90 @@ def tcp_hold(host: str, port: int, n: int, renew_s: float, duration_s: float) ->
     return {"opened": opened, "failed": failed, "rounds": rounds, "elapsed_s": time.monotonic() - t0}
 
 
+def _batch_sender(sock: socket.socket, pool: list[bytes]):
+    """``send(n)``: the first ``n`` datagrams of ``pool`` on the connected ``sock`` in one sendmmsg(2) call
+    (libc through ctypes: one Python sendto per datagram tops out near 20 k/s on this VM); returns how
+    many the kernel took. Falls back to sendto where sendmmsg is missing."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if not hasattr(libc, "sendmmsg"):
+        def slow(n: int) -> int:
+            ok = 0
+            for d in pool[:n]:
+                try:
+                    sock.send(d)
+                    ok += 1
+                except OSError:
+                    pass
+            return ok
+        return slow
+
+    class IoVec(ctypes.Structure):
+        _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+    class MsgHdr(ctypes.Structure):
+        _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32), ("iov", ctypes.POINTER(IoVec)),
+                    ("iovlen", ctypes.c_size_t), ("control", ctypes.c_void_p), ("controllen", ctypes.c_size_t),
+                    ("flags", ctypes.c_int)]
+
+    class MMsgHdr(ctypes.Structure):
+        _fields_ = [("hdr", MsgHdr), ("len", ctypes.c_uint)]
+
+    bufs = [ctypes.create_string_buffer(d, len(d)) for d in pool]
+    iovs = (IoVec * len(pool))(*[IoVec(ctypes.cast(b, ctypes.c_void_p), len(d)) for b, d in zip(bufs, pool,
+                                                                                                  strict=True)])
+    msgs = (MMsgHdr * len(pool))()
+    for i in range(len(pool)):
+        msgs[i].hdr.iov = ctypes.pointer(iovs[i])
+        msgs[i].hdr.iovlen = 1
+    fd = sock.fileno()
+
+    def fast(n: int) -> int:
+        r = libc.sendmmsg(fd, msgs, n, 0)
+        return max(r, 0)
+
+    fast.keep = (bufs, iovs, msgs)  # the buffers must outlive the calls
+    return fast
+
+
+def flood(host: str, port: int, kind: str, rate: float, duration_s: float) -> dict:
+    """UDP datagrams at ``rate``/s for ``duration_s`` (at most MAX_S), sent in a batch each millisecond
+    (Python cannot pace single datagrams at 50 k/s; a batch of 50 every ms is what a link delivers anyway)."""
+    from probe.udpecho import BODY, FLAG_TAG, KIND_REQUEST, MAGIC, TAG_LEN, VERSION
+
+    rng = random.Random(5)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
+    pool = []
+    for i in range(256):
+        if kind == "echo":
+            body = BODY.pack(MAGIC, VERSION, KIND_REQUEST, FLAG_TAG, 0, i, time.monotonic_ns(), 0, 0)
+            pool.append(body + rng.randbytes(TAG_LEN))
+        else:
+            pool.append(rng.randbytes(SIZE))
+    s.connect((host, port))
+    send = _batch_sender(s, pool)
+    sent = errors = 0
+    t0 = time.monotonic()
+    end = t0 + min(duration_s, MAX_S)
+    while True:
+        now = time.monotonic()
+        if now >= end:
+            break
+        due = int((now - t0) * rate)
+        while sent + errors < due:
+            n = min(due - sent - errors, len(pool))
+            ok = send(n)
+            sent += ok
+            errors += n - ok
+        time.sleep(0.001)
+    elapsed = time.monotonic() - t0
+    s.close()
+    return {"sent": sent, "errors": errors, "elapsed_s": elapsed, "rate": sent / elapsed, "kind": kind,
+            "port": port}
+
+
 def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
     """(our packets, common.wire.packet.SIZE bytes each, and whole UDP payloads) from a pcap of the master's traffic."""
     if not path:
@@ -231,7 +319,7 @@ def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=("raw", "zenoh", "tls", "tcphold"))
+    ap.add_argument("mode", choices=("raw", "zenoh", "tls", "tcphold", "flood"))
     ap.add_argument("host")
     ap.add_argument("--zenoh-port", type=int, default=7447)
     ap.add_argument("--echo-port", type=int, default=7450)
@@ -240,7 +328,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=5000.0)
     ap.add_argument("--session", default="default")
     ap.add_argument("--renew", type=float, default=7.0, help="tcphold: seconds between renewals")
-    ap.add_argument("--duration", type=float, default=20.0, help="tcphold: seconds in all")
+    ap.add_argument("--duration", type=float, default=20.0, help="tcphold, flood: seconds in all")
+    ap.add_argument("--port", type=int, default=7450, help="flood: the UDP port")
+    ap.add_argument("--kind", choices=("echo", "junk"), default="echo", help="flood: what to send")
     ap.add_argument("--kinds", default=",".join(ZENOH_KINDS), help="zenoh mode: what to publish, in order")
     ap.add_argument("--ca")
     ap.add_argument("--cert")
@@ -251,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
         out = raw(a.host, a.zenoh_port, a.echo_port, pkts, frames, a.n, a.rate)
     elif a.mode == "zenoh":
         out = zenoh_attack(a.host, a.zenoh_port, pkts, a.n, a.rate, a.session, tuple(a.kinds.split(",")))
+    elif a.mode == "flood":
+        out = flood(a.host, a.port, a.kind, a.rate, a.duration)
     elif a.mode == "tcphold":
         out = tcp_hold(a.host, a.zenoh_port, a.n, a.renew, a.duration)
     else:

@@ -159,3 +159,13 @@ def capture_master_stream(lab, pcap: Path) -> None:
     time.sleep(0.8)
     a.run(["timeout", "5", "tcpdump", "-n", "-U", "-i", a.dev, "-c", "400", "-w", str(pcap),
            f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)
+
+
+def tick_lateness_us(st: np.ndarray, period_ns: int = 1_000_000) -> np.ndarray:
+    """Per logged tick, how late it ran (us), as the loop's Ticker counts it: tick ``seq`` is due at
+    ``t0 + seq * period`` (the state row's ``seq`` is one per tick run), so ``t_ns - seq * period`` is ``t0``
+    plus the lateness; its smallest value over the rows given stands for ``t0`` (the loop spins onto its
+    deadlines, so some ticks are on time within microseconds). A deadline the Ticker skipped (more than
+    ``max_catch_up`` periods behind) shifts the rest by whole periods: they then count as that late."""
+    r = st["t_ns"].astype(np.int64) - st["seq"].astype(np.int64) * int(period_ns)
+    return (r - r.min()) / 1e3
