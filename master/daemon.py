@@ -99,7 +99,8 @@ class ProbeThread:
 
     def close(self) -> None:
         self.stop_event.set()
-        self.thread.join(timeout=2)
+        if self.thread.is_alive():  # never started when the daemon failed before its loop (e.g. Zenoh)
+            self.thread.join(timeout=2)
         try:
             self.prober.close()
         except Exception:  # noqa: BLE001

@@ -5,6 +5,8 @@
   by reason, the clock estimate, attachments and metadata. A directory means every ``*.mcap`` under it.
   ``summary`` is the old name of ``info``.
 - ``export FILE --csv DIR``: one CSV per channel, events as JSON lines; attachments as files.
+- ``--pieces`` (export, plot, metrics): a log that rotated (``NAME.1.mcap``, ``NAME.2.mcap``, ..., then
+  ``NAME.mcap``) is read as one, joining the earlier pieces of the same run (not an earlier run's files).
 - ``plot FILE [SLAVE] --out PNG``: positions, forces, waves, sigma and delays over time (units on every axis,
   safe/resume marked); with a master and a slave log, both hosts on the master's time axis.
 - ``metrics MASTER.mcap SLAVE.mcap [--json]``: the force and velocity errors of eqs. (6)-(7) across the two
@@ -28,7 +30,7 @@ import numpy as np
 
 from common.errors import UserError
 from common.io import logschema
-from common.io.mcaplog import LogData, read_log
+from common.io.mcaplog import LogData, read_log, read_run
 from common.io.plotting import robust_ylim
 
 NON_DROP = ("t_ns", "rx_ok", "tx", "log_dropped")
@@ -46,13 +48,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            else "the old name of `info`")
         p.add_argument("paths", nargs="+", type=Path, metavar="FILE|DIR")
         p.add_argument("--json", action="store_true", help="machine-readable output")
+    pieces_help = ("also read the earlier pieces of the same run (NAME.N.mcap, written when the log rotated: "
+                   "run.log_max_s/log_max_mb) before each FILE, as one log")
     p = sub.add_parser("export", help="write every channel as CSV (events as JSON lines, attachments as files)")
     p.add_argument("file", type=Path)
     p.add_argument("--csv", type=Path, required=True, metavar="DIR", help="output directory")
+    p.add_argument("--pieces", action="store_true", help=pieces_help)
     p = sub.add_parser("plot", help="plot state, sigma and delays to a PNG (two logs: both hosts aligned)")
     p.add_argument("file", type=Path)
     p.add_argument("slave", type=Path, nargs="?", help="the slave's log of the same run (optional)")
     p.add_argument("--out", type=Path, required=True, metavar="PNG")
+    p.add_argument("--pieces", action="store_true", help=pieces_help)
     p = sub.add_parser("recover", help="write a valid, indexed copy of a log cut off by a crash (SIGKILL, power "
                        "loss): every intact record, readable by the standard mcap readers and Foxglove")
     p.add_argument("file", type=Path)
@@ -63,6 +69,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("master", type=Path)
     p.add_argument("slave", type=Path)
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--pieces", action="store_true", help=pieces_help)
+
+
+def _reader(args: argparse.Namespace):
+    return read_run if getattr(args, "pieces", False) else read_log
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,14 +91,14 @@ def run(args: argparse.Namespace) -> int:
                       + (f", {t['truncated']} truncated" if t["truncated"] else ""))
         return 0
     if args.log_cmd == "export":
-        files = export_csv(read_log(args.file), args.csv)
+        files = export_csv(_reader(args)(args.file), args.csv)
         print(f"wrote {len(files)} files to {args.csv}")
         return 0
     if args.log_cmd == "plot":
         _check_png(args.out)
-        d = read_log(args.file)
+        d = _reader(args)(args.file)
         if args.slave is not None:
-            plot_pair(d, read_log(args.slave), args.out)
+            plot_pair(d, _reader(args)(args.slave), args.out)
         else:
             plot(d, args.out)
         print(f"wrote {args.out}")
@@ -105,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
                   + (f"; the source ended in a broken record ({r['stopped_at']})" if r["stopped_at"] else ""))
         return 0
     if args.log_cmd == "metrics":
-        m = metrics(read_log(args.master), read_log(args.slave))
+        m = metrics(_reader(args)(args.master), _reader(args)(args.slave))
         print(json.dumps(m, indent=1) if args.json else format_metrics(m))
         return 0
     raise UserError(f"unknown action {args.log_cmd}")

@@ -887,3 +887,55 @@ def read_log(path: str | Path) -> LogData:
     if truncated and error is None:
         error = "file ends before the MCAP footer (writer did not finish)"
     return LogData(p, out, events, names, truncated, error, meta, ltimes, other, attachments, encs, texts, header)
+
+
+def _clock_identity(path: Path) -> tuple | None:
+    """(host, pid, wall_minus_monotonic_ns) from the ``clock`` metadata at the start of a log we wrote: the
+    same for every piece one writer made (it is measured once per McapLog), different for another run."""
+    from mcap.records import Message, Metadata
+
+    for rec in iter_records(path):
+        if isinstance(rec, tuple) or isinstance(rec, Message):
+            return None
+        if isinstance(rec, Metadata) and rec.name == "clock":
+            m = rec.metadata
+            return m.get("host"), m.get("pid"), m.get("wall_minus_monotonic_ns")
+    return None
+
+
+def run_pieces(path: str | Path) -> list[Path]:
+    """``path`` and the finished pieces the same run wrote before it (``STEM.N.SUFFIX`` with the same clock
+    identity; an earlier run's files, also numbered that way, are left out), oldest first."""
+    path = Path(path)
+    ident = _clock_identity(path) if path.is_file() else None
+    if ident is None:
+        return [path]
+    return [p for p in list_pieces(path) if _clock_identity(p) == ident] + [path]
+
+
+def read_run(path: str | Path) -> LogData:
+    """``read_log`` of ``path`` joined with the earlier pieces of its run (``run_pieces``): channels, events and
+    log times concatenated in order; metadata, attachments and schemas from the first piece; truncated if
+    any piece is."""
+    parts = [read_log(p) for p in run_pieces(path)]
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    chans: dict[str, list] = {}
+    times: dict[str, list] = {}
+    for d in parts:
+        for t, a in d.channels.items():
+            chans.setdefault(t, []).append(a)
+        for t, a in d.log_times.items():
+            times.setdefault(t, []).append(a)
+    ev = sorted((e for d in parts for e in d.events), key=lambda e: e.get("t_ns", 0))
+    other: dict[str, int] = {}
+    for d in parts:
+        for t, n in d.other.items():
+            other[t] = other.get(t, 0) + n
+    bad = [d for d in parts if d.truncated]
+    return LogData(Path(path), {t: np.concatenate(v) for t, v in chans.items()}, ev,
+                   {**first.schemas, **parts[-1].schemas}, bool(bad), bad[0].error if bad else None,
+                   first.metadata, {t: np.concatenate(v) for t, v in times.items()}, other, first.attachments,
+                   {**first.encodings, **parts[-1].encodings}, {**first.schema_texts, **parts[-1].schema_texts},
+                   first.header)

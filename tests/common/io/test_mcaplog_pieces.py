@@ -212,3 +212,18 @@ def test_chunk_indexes_are_packed_and_the_summary_still_indexes_every_chunk(tmp_
         assert len(summ.chunk_indexes) >= n
         seqs = [int.from_bytes(m.data[12:20], "little") for _, _, m in r.iter_messages(topics=["/slave/state"])]
     assert seqs == list(range(1500))
+
+
+def test_read_run_joins_the_pieces_of_one_run_and_not_an_earlier_run(tmp_path):
+    from common.io.mcaplog import read_run, run_pieces
+
+    p = tmp_path / "s.mcap"
+    with McapLog(p) as earlier:
+        _fill(earlier, 50, t0=10**6)
+    log = McapLog(p, max_bytes=20_000, flush_s=0.01)
+    _fill(log, 3000, t0=1, dt_s=2e-3, every=200)
+    log.close()
+    assert len(list_pieces(p)) == len(log.pieces) + 1  # the earlier run's file is a piece by name only
+    assert run_pieces(p) == [*log.pieces, p]
+    seq = read_run(p)["/slave/state"]["seq"].astype(int)
+    assert list(seq) == list(range(1, 3001))
