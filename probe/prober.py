@@ -102,11 +102,13 @@ class Tracker:
     """Outstanding-probe bookkeeping: match replies by seq, expire timeouts, classify late/duplicate.
 
     Pure: every method takes the time. ``timeout_ns`` is how long a probe waits before it counts as
-    lost. Completed seqs are remembered (bounded) so a second reply is a duplicate, a reply to an
-    expired probe is late, and anything else is stray.
+    lost. Completed seqs are remembered (the newest ``memory`` of them) so a second reply is a duplicate, a
+    reply to an expired probe is late, and anything else is stray. 4096 is 3.4 min of the master's 20 Hz
+    probes (a reply later than that is stray, not late); 65536 used to cost a daemon 6 MB of growth over
+    its first hour (93 B per remembered probe, found by tracemalloc in the issue 8 soak).
     """
 
-    def __init__(self, timeout_ns: int, memory: int = 65536):
+    def __init__(self, timeout_ns: int, memory: int = 4096):
         if timeout_ns <= 0:
             raise ValueError("timeout must be positive")
         self.timeout_ns = int(timeout_ns)

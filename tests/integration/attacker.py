@@ -13,7 +13,8 @@ rate). ``zenoh``: joins the slave's Zenoh session as a peer -- nothing stops tha
 and publishes on the master's key: packets forged with a wrong key and with no key, truncated,
 oversized and random payloads, and replays of captured genuine master packets. ``tls``: tries to join
 a tls/ endpoint with the given certificate and reports whether it got a peer. ``flood``: plain UDP at one port
-as fast as ``--rate`` (datagrams/s) for ``--duration`` s, in batches each millisecond: ``--kind echo``
+as fast as ``--rate`` (datagrams/s) for ``--duration`` s (``--cycles`` times, ``--off`` s apart), in batches
+each millisecond: ``--kind echo``
 well-formed echo requests carrying a (wrong) tag, so a keyed responder must compute an HMAC for each;
 ``--kind junk`` random 128-byte datagrams (for the Zenoh port). Every loop is bounded in count and in time.
 Prints one JSON line: what was sent, per kind.
@@ -256,9 +257,11 @@ def _batch_sender(sock: socket.socket, pool: list[bytes]):
     return fast
 
 
-def flood(host: str, port: int, kind: str, rate: float, duration_s: float) -> dict:
-    """UDP datagrams at ``rate``/s for ``duration_s`` (at most MAX_S), sent in a batch each millisecond
-    (Python cannot pace single datagrams at 50 k/s; a batch of 50 every ms is what a link delivers anyway)."""
+def flood(host: str, port: int, kind: str, rate: float, duration_s: float, cycles: int = 1,
+          off_s: float = 0.0) -> dict:
+    """UDP datagrams at ``rate``/s for ``duration_s`` (at most MAX_S), ``cycles`` times with ``off_s`` of silence
+    after each, sent in a batch each millisecond (Python cannot pace single datagrams at 50 k/s; a batch of
+    50 every ms is what a link delivers anyway). Returns the on-intervals on CLOCK_MONOTONIC (``on_ns``)."""
     from probe.udpecho import BODY, FLAG_TAG, KIND_REQUEST, MAGIC, TAG_LEN, VERSION
 
     rng = random.Random(5)
@@ -274,23 +277,30 @@ def flood(host: str, port: int, kind: str, rate: float, duration_s: float) -> di
     s.connect((host, port))
     send = _batch_sender(s, pool)
     sent = errors = 0
-    t0 = time.monotonic()
-    end = t0 + min(duration_s, MAX_S)
-    while True:
-        now = time.monotonic()
-        if now >= end:
-            break
-        due = int((now - t0) * rate)
-        while sent + errors < due:
-            n = min(due - sent - errors, len(pool))
-            ok = send(n)
-            sent += ok
-            errors += n - ok
-        time.sleep(0.001)
-    elapsed = time.monotonic() - t0
+    on_ns, on_s = [], 0.0
+    for c in range(cycles):
+        # the namespaces share CLOCK_MONOTONIC: the test compares these stamps with its logs
+        t0_ns, t0 = time.monotonic_ns(), time.monotonic()
+        end = t0 + min(duration_s, MAX_S)
+        n0 = sent + errors
+        while True:
+            now = time.monotonic()
+            if now >= end:
+                break
+            due = n0 + int((now - t0) * rate)
+            while sent + errors < due:
+                n = min(due - sent - errors, len(pool))
+                ok = send(n)
+                sent += ok
+                errors += n - ok
+            time.sleep(0.001)
+        on_s += time.monotonic() - t0
+        on_ns.append((t0_ns, time.monotonic_ns()))
+        if c < cycles - 1:
+            time.sleep(off_s)
     s.close()
-    return {"sent": sent, "errors": errors, "elapsed_s": elapsed, "rate": sent / elapsed, "kind": kind,
-            "port": port}
+    return {"sent": sent, "errors": errors, "on_s": on_s, "rate": sent / max(on_s, 1e-9), "kind": kind,
+            "port": port, "on_ns": on_ns}
 
 
 def read_replay(path: str | None) -> tuple[list[bytes], list[bytes]]:
@@ -331,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="tcphold, flood: seconds in all")
     ap.add_argument("--port", type=int, default=7450, help="flood: the UDP port")
     ap.add_argument("--kind", choices=("echo", "junk"), default="echo", help="flood: what to send")
+    ap.add_argument("--cycles", type=int, default=1, help="flood: this many floods of --duration s ...")
+    ap.add_argument("--off", type=float, default=0.0, help="flood: ... with this many s of silence between")
     ap.add_argument("--kinds", default=",".join(ZENOH_KINDS), help="zenoh mode: what to publish, in order")
     ap.add_argument("--ca")
     ap.add_argument("--cert")
@@ -342,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     elif a.mode == "zenoh":
         out = zenoh_attack(a.host, a.zenoh_port, pkts, a.n, a.rate, a.session, tuple(a.kinds.split(",")))
     elif a.mode == "flood":
-        out = flood(a.host, a.port, a.kind, a.rate, a.duration)
+        out = flood(a.host, a.port, a.kind, a.rate, a.duration, a.cycles, a.off)
     elif a.mode == "tcphold":
         out = tcp_hold(a.host, a.zenoh_port, a.n, a.renew, a.duration)
     else:

@@ -161,11 +161,27 @@ def capture_master_stream(lab, pcap: Path) -> None:
            f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)
 
 
-def tick_lateness_us(st: np.ndarray, period_ns: int = 1_000_000) -> np.ndarray:
-    """Per logged tick, how late it ran (us), as the loop's Ticker counts it: tick ``seq`` is due at
-    ``t0 + seq * period`` (the state row's ``seq`` is one per tick run), so ``t_ns - seq * period`` is ``t0``
-    plus the lateness; its smallest value over the rows given stands for ``t0`` (the loop spins onto its
-    deadlines, so some ticks are on time within microseconds). A deadline the Ticker skipped (more than
-    ``max_catch_up`` periods behind) shifts the rest by whole periods: they then count as that late."""
+def tick_lateness_us(st: np.ndarray, period_ns: int = 1_000_000, stall_periods: int = 40) -> np.ndarray:
+    """Per logged tick, how late it ran after its deadline (us), as the loop's Ticker counts it.
+
+    Tick ``seq`` (one per tick run) is due at ``t0 + (seq + c) * period``, where ``c`` counts the deadlines
+    the Ticker skipped so far, so ``r = t_ns - seq * period`` is ``t0 + c * period`` plus the lateness. Between
+    skips ``c`` is constant and the smallest ``r`` stands for the deadline grid (the loop spins onto its
+    deadlines: some ticks are on time within microseconds). A skip follows a tick more than ``max_catch_up``
+    (50) periods late, i.e. a stall; such a tick shows as a jump of ``r`` by more than ``stall_periods``. It
+    counts as late by that jump (against the grid before it); the ticks after it are measured against the
+    grid again, shifted by the whole periods skipped."""
     r = st["t_ns"].astype(np.int64) - st["seq"].astype(np.int64) * int(period_ns)
-    return (r - r.min()) / 1e3
+    if not len(r):
+        return np.zeros(0)
+    cuts = [0, *(np.nonzero(np.diff(r) > stall_periods * period_ns)[0] + 1), len(r)]
+    late = np.empty(len(r), dtype=np.float64)
+    prev_base = None
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        seg = r[a:b]
+        base = int(seg.min())
+        late[a:b] = seg - base
+        if prev_base is not None:  # the stalled tick itself, against the grid it was due on
+            late[a] = r[a] - prev_base
+        prev_base = base
+    return late / 1e3
