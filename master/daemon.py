@@ -13,7 +13,7 @@ from pathlib import Path
 
 from common.errors import UserError
 from common.io.logschema import ProbeRttRow
-from common.io.runconfig import LinkConfig, RunConfig, session_id
+from common.io.runconfig import LinkConfig, RunConfig, packet_key, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
 from master.core import MasterCore, MasterParams
@@ -24,7 +24,9 @@ from master.policy import GainPolicy, PolicyParams
 class ProbeConfig:
     """kind: "udp" (our echo, embedded in the slave), "icmp", "inband" (the RTT the packets measure
     themselves) or "none"; target: slave host for udp/icmp; rate_hz: probes per second; predictor:
-    name from probe.predictors ("jump-ar" default, "ar24" the seed's, "adaptive" the old default, ...)."""
+    name from probe.predictors ("jump-ar" default, "ar24" the seed's, "adaptive" the old default, ...);
+    key_file: HMAC key (hex) of the UDP echo probes, default the link's key (``link.key_file``/$TELEOP_KEY; none
+    with ``link.insecure``), which is also the slave's echo default."""
 
     kind: str = field(default="inband", metadata={"choices": ("udp", "icmp", "inband", "none")})
     target: str = ""
@@ -57,15 +59,21 @@ class ProbeProcess:
     cannot start (no route, no permission for ICMP, a bad key file) is a one-line UserError before the
     daemon opens its log."""
 
-    def __init__(self, cfg: ProbeConfig):
-        from common.io.sidecar import Sidecar, SidecarError
+    def __init__(self, cfg: ProbeConfig, link_key: bytes | None = None):
+        """``link_key``: the key to use when ``cfg.key_file`` is not given (the daemon passes the link's);
+        it reaches the prober process through its environment, never its argv (world-readable)."""
+        from common.io.sidecar import KEY_ENV, Sidecar, SidecarError
 
         self.samples: collections.deque = collections.deque(maxlen=10_000)
         args = {"role": "prober", "kind": cfg.kind, "target": cfg.target, "port": cfg.port,
                 "rate_hz": cfg.rate_hz, "timeout_s": cfg.timeout_s,
                 "key_file": str(cfg.key_file) if cfg.key_file is not None else None}
+        env = {}
+        if cfg.key_file is None and link_key is not None:
+            args["key_env"] = KEY_ENV
+            env[KEY_ENV] = link_key.hex()
         try:
-            self.proc = Sidecar("probe.sidecars", args)
+            self.proc = Sidecar("probe.sidecars", args, env=env)
         except SidecarError as e:
             raise UserError(str(e)) from None
         self.final: dict = {}
@@ -119,7 +127,9 @@ class MasterSide:
 
     def __init__(self, cfg: MasterConfig, core: MasterCore):
         self.core = core
-        self.prober = ProbeProcess(cfg.probe) if cfg.probe.kind in ("udp", "icmp") else None
+        self.prober = None
+        if cfg.probe.kind in ("udp", "icmp"):
+            self.prober = ProbeProcess(cfg.probe, packet_key(cfg.link) if cfg.probe.kind == "udp" else None)
 
     def start(self) -> None:
         if self.prober is not None:

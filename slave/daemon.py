@@ -11,20 +11,60 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.errors import UserError
-from common.io.runconfig import LinkConfig, RunConfig, session_id
+from common.io.runconfig import LinkConfig, RunConfig, packet_key, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
+from common.wire.packet import load_key
 from slave.core import SlaveCore, SlaveParams
 
 
 @dataclass(frozen=True)
 class EchoConfig:
-    """The embedded UDP echo responder the master's prober talks to. bind: host:port ("" = off);
-    rate_limit: requests/s per source address (0 = unlimited)."""
+    """The embedded UDP echo responder the master's prober talks to. bind: host:port ("" = off; "auto", the
+    default: the host of the first ``transport.listen`` endpoint, port 7450, so the responder answers only
+    on the link's address, not on every interface; off when the slave listens nowhere); key_file: HMAC key
+    (hex) of the echo packets, default the link's key (``link.key_file``/$TELEOP_KEY; none with
+    ``link.insecure``), so a keyed link has an authenticated echo; rate_limit: requests/s per source
+    address (0 = unlimited)."""
 
-    bind: str = "0.0.0.0:7450"
+    bind: str = "auto"
     key_file: Path | None = None
     rate_limit: float = field(default=2000.0, metadata={"min": 0.0})
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host of a Zenoh endpoint (``udp/10.0.0.2:7447``, ``tls/[::1]:7447?rel=1``, ``tcp/robot:7447#iface=x``);
+    None if it has none."""
+    from probe.udpecho import parse_hostport
+
+    addr = endpoint.split("/", 1)[1] if "/" in endpoint else endpoint
+    for sep in ("?", "#"):
+        addr = addr.split(sep, 1)[0]
+    try:
+        host, _ = parse_hostport(addr, 0)
+    except ValueError:
+        return None
+    return host or None
+
+
+def echo_bind(cfg: SlaveConfig) -> str:
+    """The echo responder's ``host:port`` (``""``: off) for ``cfg.echo.bind`` (see :class:`EchoConfig`)."""
+    from probe.udpecho import DEFAULT_PORT
+
+    if cfg.echo.bind != "auto":
+        return cfg.echo.bind
+    for ep in cfg.transport.listen:
+        host = endpoint_host(ep)
+        if host:
+            return f"[{host}]:{DEFAULT_PORT}" if ":" in host else f"{host}:{DEFAULT_PORT}"
+    return ""
+
+
+def echo_key(cfg: SlaveConfig) -> bytes | None:
+    """The echo responder's key: ``echo.key_file``, else the link's (None when the link is insecure)."""
+    if cfg.echo.key_file is not None:
+        return load_key(cfg.echo.key_file)
+    return packet_key(cfg.link)
 
 
 @dataclass(frozen=True)
@@ -49,13 +89,20 @@ class SlaveSide:
         self.echo = None
         self.address: tuple[str, int] | None = None
         self.final: dict = {}
-        if cfg.echo.bind:
-            from common.io.sidecar import Sidecar, SidecarError
+        self.bind = echo_bind(cfg)
+        self.keyed = False
+        if self.bind:
+            from common.io.sidecar import KEY_ENV, Sidecar, SidecarError
 
-            args = {"role": "echo", "bind": cfg.echo.bind, "rate_limit": cfg.echo.rate_limit,
-                    "key_file": str(cfg.echo.key_file) if cfg.echo.key_file is not None else None}
+            ekey = echo_key(cfg)  # refused here (a bad key file) before any process starts
+            self.keyed = ekey is not None
+            args = {"role": "echo", "bind": self.bind, "rate_limit": cfg.echo.rate_limit, "key_file": None}
+            env = {}
+            if ekey is not None:  # the key through the environment, never argv (world-readable)
+                args["key_env"] = KEY_ENV
+                env[KEY_ENV] = ekey.hex()
             try:
-                self.echo = Sidecar("probe.sidecars", args)
+                self.echo = Sidecar("probe.sidecars", args, env=env)
             except SidecarError as e:
                 raise UserError(str(e)) from None
             host, port = self.echo.ready["address"]
@@ -72,7 +119,11 @@ class SlaveSide:
             self.final = self.echo.close()
 
     def summary(self) -> dict:
-        return {"echo": self.final.get("stats", self.final)} if self.echo is not None else {}
+        if self.echo is None:
+            return {}
+        st = self.final.get("stats", self.final)
+        return {"echo": {**(st if isinstance(st, dict) else {"stats": str(st)}),
+                         "bind": f"{self.address[0]}:{self.address[1]}", "keyed": self.keyed}}
 
 
 class SlaveRole:

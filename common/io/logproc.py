@@ -28,14 +28,39 @@ import struct
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
-from common.io.mcaplog import Channel, cdr_layout, keep_existing, parse_ros2msg
+from common.errors import NoSpaceError, UserError
+from common.io.mcaplog import Channel, cdr_layout, parse_ros2msg
 from common.io.shmring import ShmRing
 
 _ID = struct.Struct("<H")
 _T = struct.Struct("<Q")
+
+
+class _Notices(deque):
+    """The writer's notices as a deque; asking whether there are any reads the writer's pipe (at most
+    every 50 ms: the loop asks every tick)."""
+
+    def __init__(self, poll):
+        super().__init__(maxlen=64)
+        self._poll_fn, self._next = poll, 0.0
+
+    def __bool__(self) -> bool:
+        now = time.monotonic()
+        if now >= self._next:
+            self._next = now + 0.05
+            try:
+                self._poll_fn()
+            except (OSError, ValueError, AttributeError):  # closed, or not yet started
+                pass
+        return deque.__len__(self) > 0
+
+    def __len__(self) -> int:
+        self.__bool__()
+        return deque.__len__(self)
 
 
 class LogProcess:
@@ -54,12 +79,16 @@ class LogProcess:
         The writer's flush interval (s): what a *power* loss can lose (a SIGKILL loses nothing).
     start_timeout_s : float
         How long to wait for the child to open the file.
+    **writer : dict
+        The writer's own options (``McapLog``'s ``max_bytes``, ``max_s``, ``keep``, ``min_free_bytes``):
+        pieces, retention and the disk-full rules run in the child. Its notices (``log_full``,
+        ``log_resumed``, ``log_rotated``, ...) arrive in :attr:`notices` as they do from a ``McapLog``.
     """
 
     def __init__(self, path: str | Path, profile: str = "", *, ring_mb: float = 16.0, flush_s: float = 0.1,
-                 start_timeout_s: float = 30.0):
+                 start_timeout_s: float = 30.0, **writer):
         self.path = Path(path)
-        self.kept = keep_existing(self.path)
+        self.notices = _Notices(self._poll)
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self._ring = ShmRing(int(ring_mb * (1 << 20)))
         self._dropped = 0
@@ -70,7 +99,8 @@ class LogProcess:
         # A plain subprocess, not multiprocessing: no fork of a parent that may hold Zenoh's threads and
         # locks, and no re-import of the parent's __main__ (the ``teleop`` script) in the child.
         args = json.dumps({"ring": self._ring.name, "path": str(self.path), "profile": profile,
-                           "flush_s": flush_s, "wall_offset_ns": self.wall_offset_ns, "parent": os.getpid()})
+                           "flush_s": flush_s, "wall_offset_ns": self.wall_offset_ns, "parent": os.getpid(),
+                           "writer": writer})
         self._proc = subprocess.Popen([sys.executable, "-m", "common.io.logproc", args], stdin=subprocess.DEVNULL,
                                       stdout=subprocess.PIPE, close_fds=True)
         msg = self._reply(start_timeout_s)
@@ -78,8 +108,16 @@ class LogProcess:
             self._abort()
             if msg is None:
                 raise OSError(f"{self.path}: the log writer process did not start within {start_timeout_s:g} s")
+            if msg.get("type") == "NoSpaceError":
+                raise NoSpaceError(msg["error"])
+            if msg.get("type") == "UserError":
+                raise UserError(msg["error"])
             raise OSError(msg.get("errno", 0), msg["error"], str(self.path))
         self.pid = self._proc.pid
+        self.kept = Path(msg["kept"]) if msg.get("kept") else None
+        os.set_blocking(self._proc.stdout.fileno(), False)
+        self._buf = b""
+        self._last_poll = 0.0
 
     def _reply(self, timeout: float) -> dict | None:
         """The writer's next JSON line on its stdout, or None (timeout, or it died)."""
@@ -91,6 +129,35 @@ class LogProcess:
             return json.loads(line) if line else None
         except ValueError:
             return None
+
+    def _poll(self, wait: float = 0.0) -> list[dict]:
+        """The writer's lines since the last call (non-blocking unless ``wait``): its notices go into
+        :attr:`notices`; the others (its final counters) are returned."""
+        out = []
+        fd = self._proc.stdout.fileno()
+        while True:
+            r, _, _ = select.select([fd], [], [], wait)
+            if not r:
+                break
+            try:
+                chunk = os.read(fd, 1 << 16)
+            except BlockingIOError:
+                break
+            if not chunk:
+                break
+            self._buf += chunk
+            wait = 0.0
+        *whole, self._buf = self._buf.split(b"\n")
+        for line in whole:
+            try:
+                d = json.loads(line)
+            except ValueError:
+                continue
+            if "notice" in d:
+                deque.append(self.notices, (d["notice"], d.get("fields", {})))
+            else:
+                out.append(d)
+        return out
 
     def _abort(self) -> None:
         self._closed = True
@@ -185,7 +252,15 @@ class LogProcess:
             self._send_control(b"S")
         except OSError:
             pass
-        self.final = self._reply(timeout)
+        deadline = time.monotonic() + timeout
+        while self.final is None and time.monotonic() < deadline:
+            lines = self._poll(0.05)
+            if lines:
+                self.final = lines[-1]
+            elif self._proc.poll() is not None:
+                lines = self._poll(0)
+                self.final = lines[-1] if lines else None
+                break
         try:
             self._proc.wait(5)
         except subprocess.TimeoutExpired:  # the writer hangs (a dead disk): do not hang the daemon's exit
@@ -210,21 +285,24 @@ def _say(msg: dict) -> None:
         pass
 
 
-def _child_main(ring_name: str, path: str, profile: str, flush_s: float, wall_offset_ns: int, parent: int) -> None:
+def _child_main(ring_name: str, path: str, profile: str, flush_s: float, wall_offset_ns: int, parent: int,
+                writer: dict | None = None) -> None:
     # the whole process group gets Ctrl-C and systemd's SIGTERM: only the parent decides when we stop
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, signal.SIG_IGN)
     from common.io.mcaplog import McapLog
 
     ring = ShmRing(name=ring_name)
+    from common.errors import UserError
+
     try:
-        # keep_existing ran in the parent; the file is free
-        log = McapLog(path, profile=profile, flush_s=flush_s, keep=False, wall_offset_ns=wall_offset_ns)
-    except OSError as e:
-        _say({"error": f"{path}: {e.strerror or e}", "errno": e.errno or 0})
-        ring.close()
+        log = McapLog(path, profile=profile, flush_s=flush_s, wall_offset_ns=wall_offset_ns, **(writer or {}))
+    except (UserError, OSError) as e:  # NoSpaceError is a UserError: the parent raises the same type
+        msg = str(e) if isinstance(e, UserError) else f"{path}: {e.strerror or e}"
+        _say({"error": msg, "errno": getattr(e, "errno", 0) or 0, "type": type(e).__name__})
+        ring.close(unlink=True)
         return
-    _say({"ok": True, "pid": os.getpid()})
+    _say({"ok": True, "pid": os.getpid(), "kept": str(log.kept) if log.kept else None})
     chans: dict[int, Channel] = {}
     orphan = False
     stop = False
@@ -265,7 +343,13 @@ def _child_main(ring_name: str, path: str, profile: str, flush_s: float, wall_of
                 stop = True
                 break
         ring.set_stats((log.written, log.dropped, log.errors, 0, 0))
+        while log.notices:  # disk full / resumed / rotated: the parent prints them
+            kind, fields = log.notices.popleft()
+            _say({"notice": kind, "fields": fields})
     log.close()
+    while log.notices:
+        kind, fields = log.notices.popleft()
+        _say({"notice": kind, "fields": fields})
     ring.set_stats((log.written, log.dropped, log.errors, 0, 1))
     _say({"written": log.written, "dropped": log.dropped, "errors": log.errors, "last_error": log.last_error,
           "orphan": orphan})
@@ -274,4 +358,5 @@ def _child_main(ring_name: str, path: str, profile: str, flush_s: float, wall_of
 
 if __name__ == "__main__":
     _a = json.loads(sys.argv[1])
-    _child_main(_a["ring"], _a["path"], _a["profile"], _a["flush_s"], _a["wall_offset_ns"], _a["parent"])
+    _child_main(_a["ring"], _a["path"], _a["profile"], _a["flush_s"], _a["wall_offset_ns"], _a["parent"],
+                _a.get("writer"))

@@ -71,6 +71,16 @@ class RunConfig:
         The shared-memory ring to it (MiB).
     gc_off : bool
         The cyclic garbage collector frozen and off while the loop runs.
+    log_max_mb, log_max_s : float, optional
+        Log pieces (common.io.mcaplog): the log is finished and renamed to ``STEM.N.mcap`` (N counting up)
+        once it is this many megabytes or seconds old, and goes on in a new file under ``log``; each piece
+        is a complete MCAP file with the run's schemas, channels, metadata and attachments. The time limit
+        also bounds the writer's memory (it keeps one chunk index per 0.1 s flush until a file is finished).
+    log_keep : int
+        > 0: keep only the newest log_keep finished pieces of ``log`` (earlier runs' included); 0 keeps all.
+    log_min_free_mb : float
+        A start with less free space on the log's filesystem is refused (exit 73), and after a full disk
+        the log resumes only once this much is free again.
     """
 
     log: Path | None = None
@@ -88,6 +98,10 @@ class RunConfig:
     log_ring_mb: float = field(default=16.0, metadata={"min": 1.0, "max": 4096.0})
     # the cyclic garbage collector off while the loop runs (objects made before it frozen)
     gc_off: bool = True
+    log_max_mb: float | None = field(default=256.0, metadata={"min": 1.0})
+    log_max_s: float | None = field(default=600.0, metadata={"min": 1.0})
+    log_keep: int = field(default=0, metadata={"min": 0})
+    log_min_free_mb: float = field(default=8.0, metadata={"min": 0.0})
 
 
 def check_finite(cfg, prefix: str = "") -> None:

@@ -25,6 +25,10 @@ import threading
 import time
 from collections.abc import Callable
 
+# The environment variable that hands a helper process a key (hex): the environment of a process is
+# readable only by its user, its argv by everyone.
+KEY_ENV = "WAVETELEOP_SIDECAR_KEY"
+
 
 class SidecarError(RuntimeError):
     """The helper process refused to start (its one-line reason) or died."""
@@ -41,12 +45,15 @@ class Sidecar:
         JSON-able arguments for the child.
     ready_timeout_s : float
         How long to wait for the child's first line (s).
+    env : dict, optional
+        Extra environment variables for the child (secrets go here, e.g. :data:`KEY_ENV`, not in ``args``).
     """
 
-    def __init__(self, module: str, args: dict, ready_timeout_s: float = 20.0):
+    def __init__(self, module: str, args: dict, ready_timeout_s: float = 20.0, env: dict | None = None):
         self.module = module
         self._proc = subprocess.Popen([sys.executable, "-m", module, json.dumps(args)], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, close_fds=True)
+                                      stdout=subprocess.PIPE, close_fds=True,
+                                      env={**os.environ, **env} if env else None)
         self.pid = self._proc.pid
         self._fd = self._proc.stdout.fileno()
         os.set_blocking(self._fd, False)

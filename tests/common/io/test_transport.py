@@ -118,7 +118,7 @@ def test_data_path_knobs_reach_the_zenoh_config():
     assert get(c, "transport/link/tx/queue/batching/enabled") is False
 
 
-def test_lowlatency_round_trip_over_tcp():
+def test_lowlatency_round_trip_over_tcp(free_port):
     # the low-latency transport (one link, no tx queue) carries data and liveliness; links() must not
     # raise (Zenoh panics listing a low-latency transport's links: a BaseException)
     port = free_port(socket.SOCK_STREAM)
