@@ -1,60 +1,13 @@
-"""Helper processes (common.io.sidecar): the ready line or a one-line refusal, non-blocking results, a
-clean stop when the parent closes stdin, SIGTERM ignored (the parent decides), and an orphan exits."""
+"""Helper processes (common.io.sidecar): the ready line or a one-line refusal and an orphan that exits;
+the prober and echo children themselves (streams, SIGTERM ignored, counters) in tests/probe/test_sidecars.py."""
 
 from __future__ import annotations
 
-import os
-import signal
 import time
 
 import pytest
 
 from common.io.sidecar import Sidecar, SidecarError
-
-
-def test_echo_sidecar_starts_answers_and_stops_with_its_counters():
-    from probe.udpecho import UdpEchoProber
-
-    sc = Sidecar("probe.sidecars", {"role": "echo", "bind": "127.0.0.1:0", "rate_limit": 0})
-    host, port = sc.ready["address"]
-    p = UdpEchoProber(host, port, 1.0, None)
-    got = []
-    try:
-        for _ in range(20):
-            p.send()
-            time.sleep(0.01)
-            got += p.poll()
-        deadline = time.monotonic() + 3
-        while len(got) < 20 and time.monotonic() < deadline:
-            time.sleep(0.02)
-            got += p.poll()
-    finally:
-        p.close()
-    os.kill(sc.pid, signal.SIGTERM)  # ignored: only closing its stdin stops it
-    time.sleep(0.2)
-    assert sc.alive()
-    final = sc.close()
-    assert sum(s.rtt_ms == s.rtt_ms for s in got) >= 18
-    assert final["stats"]["answered"] >= 18 and not sc.alive()
-
-
-def test_prober_sidecar_streams_results_without_blocking():
-    echo = Sidecar("probe.sidecars", {"role": "echo", "bind": "127.0.0.1:0", "rate_limit": 0})
-    port = echo.ready["address"][1]
-    pr = Sidecar("probe.sidecars", {"role": "prober", "kind": "udp", "target": "127.0.0.1", "port": port,
-                                    "rate_hz": 100.0, "timeout_s": 1.0, "key_file": None})
-    lines = []
-    t0 = time.perf_counter()
-    lines += pr.lines()  # returns at once with whatever is there
-    assert time.perf_counter() - t0 < 0.05
-    deadline = time.monotonic() + 5
-    while len(lines) < 10 and time.monotonic() < deadline:
-        time.sleep(0.05)
-        lines += pr.lines()
-    final = pr.close()
-    echo.close()
-    assert len(lines) >= 10 and all(set(d) == {"t", "seq", "rtt_ms"} for d in lines)
-    assert final["sent"] >= final["answered"] >= 10
 
 
 def test_a_refusal_is_one_line_before_anything_runs():
