@@ -269,6 +269,16 @@ class LogProcess:
         self._proc.stdout.close()
         self._ring.close()
 
+    @property
+    def pieces(self) -> list[Path]:
+        """The finished pieces of this run, oldest first (known once closed; see ``McapLog.pieces``)."""
+        return [Path(x) for x in (self.final or {}).get("pieces", [])]
+
+    @property
+    def deleted(self) -> list[Path]:
+        """Pieces removed by the retention rule (``keep``), known once closed."""
+        return [Path(x) for x in (self.final or {}).get("deleted", [])]
+
     def __enter__(self) -> LogProcess:
         return self
 
@@ -352,7 +362,8 @@ def _child_main(ring_name: str, path: str, profile: str, flush_s: float, wall_of
         _say({"notice": kind, "fields": fields})
     ring.set_stats((log.written, log.dropped, log.errors, 0, 1))
     _say({"written": log.written, "dropped": log.dropped, "errors": log.errors, "last_error": log.last_error,
-          "orphan": orphan})
+          "orphan": orphan, "pieces": [str(x) for x in getattr(log, "pieces", [])],
+          "deleted": [str(x) for x in getattr(log, "deleted", [])]})
     ring.close(unlink=orphan)  # a dead parent cannot remove the ring's file
 
 
