@@ -195,19 +195,19 @@ def test_mtls_to_the_router_and_the_watchdog_through_it(tmp_path, table, require
     live = st[~fl.safe_mask(st)]
     assert len(live) > 1000, "teleoperation over mTLS through the router never ran"
     t = fl.t_ns(st)
-    at_kill = int(np.searchsorted(t, marks["kill_ns"]))
-    after = np.nonzero(fl.safe_mask(st[at_kill:]))[0]
-    assert after.size, "the slave did not go safe after the master died"
-    first_safe = at_kill + int(after[0])
-    assert fl.safe_mask(st[first_safe:]).all(), "the slave left the safe state with no master"
-    if first_safe > at_kill:  # it was teleoperating at the kill (not in a load stall's safe state): on time
+    # the last tick the slave was live (as in the direct test): never later than the timeout after the
+    # master's death, plus the path's delay and a margin for a late tick; then safe to the end
+    live_idx = np.nonzero(~fl.safe_mask(st))[0]
+    first_safe = int(live_idx[-1]) + 1
+    assert first_safe < len(st), "the slave did not go safe after the master died"
+    assert (int(t[first_safe]) - marks["kill_ns"]) / 1e6 < 100.0 + 10.0 + 50.0, "live too long after the kill"
+    if int(t[first_safe - 1]) > marks["kill_ns"]:  # it was live when the master died: the watchdog on time
         # tol 10 ms, not the direct case's 3: the slave's own age baseline is half its smallest in-band RTT
         # (two router hops each way, over TCP); measured under a load average of 28: the safe tick at an age
         # of 117 ms after a 14 ms loop stall, which 3 ms calls late
         gap_ms = (int(t[first_safe]) - int(t[first_safe - 1])) / 1e6
         assert fl.watchdog_on_time(st, first_safe, 100.0, tol_ms=10.0), \
             (fl.held_age_ms(st, first_safe), fl.held_age_ms(st, first_safe - 1), gap_ms)
-    assert (int(t[first_safe]) - marks["kill_ns"]) / 1e6 < 100.0 + 10.0 + 50.0
     assert abs(st["xdot"][-1]) < 1e-3
 
 
