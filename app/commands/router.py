@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from common.errors import UserError
+from common.units import duration_arg
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mtls", action="store_true", default=None, help="require client certificates")
     p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 file as the base (e.g. with your own "
                    "access_control)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds (tests)")
+    p.add_argument("--duration", type=duration_arg(allow_zero=False), help="stop after this long, e.g. 60s (tests)")
     p.add_argument("--print-zenoh-config", action="store_true",
                    help="print the effective Zenoh config as JSON and exit (zenohd -c takes it)")
     p.add_argument("--json", action="store_true", help="status lines as JSON objects")
