@@ -346,7 +346,8 @@ def add_common_arguments(p, role: str) -> None:
     p.add_argument("--duration", type=duration_arg(allow_zero=False), help="stop after this long, e.g. 60s or 10min")
     p.add_argument("--realtime", action="store_true", default=None, help="SCHED_FIFO (root)")
     p.add_argument("--spin-us", type=lambda t: int(round(duration_arg("us", unit="us")(t))),
-                   help="busy-wait this long before each tick, e.g. 250us (default 250us)")
+                   help="busy-wait at most this long before each tick (the margin adapts to the wake-up "
+                        "lateness below it), e.g. 250us (default 250us)")
     p.add_argument("--print-config", action="store_true", help="print the effective config as JSON and exit")
     p.add_argument("--json", action="store_true",
                    help="status lines on stderr as JSON objects (link_up, safe, ..., the final summary)")

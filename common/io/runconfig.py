@@ -31,7 +31,8 @@ class LinkConfig:
 @dataclass(frozen=True)
 class RunConfig:
     """log: MCAP path (default runs/<role>-<time>.mcap); duration_s: stop after (None: until signalled);
-    realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: busy-wait before a tick;
+    realtime: SCHED_FIFO at rt_priority (root); cpu: pin to this CPU; spin_us: the most the loop busy-waits
+    before a tick (the margin adapts below it to the wake-up lateness: common.io.rtloop);
     switch_interval_us: the interpreter's GIL switch interval while the loop runs; max_catch_up: missed
     deadlines run back to back (up to this many) so the simulated plants keep wall-clock time; log_process:
     the MCAP writer runs in its own process (issue 10: its compression, disk I/O and GC off the loop)."""
