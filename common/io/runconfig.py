@@ -58,7 +58,8 @@ class RunConfig:
     cpu : int, optional
         Pin to this CPU.
     spin_us : int
-        Busy-wait this long before a tick (us; shorter than one tick).
+        The most the loop busy-waits before a tick (us; shorter than one tick); the margin adapts below it
+        to the measured wake-up lateness (common.io.rtloop).
     stats_every : int
         Ticks between the loop-timing, counter and clock rows.
     switch_interval_us : float
