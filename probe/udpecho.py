@@ -179,6 +179,20 @@ def parse_hostport(s: str, default_port: int = DEFAULT_PORT) -> tuple[str, int]:
     return host or "0.0.0.0", p
 
 
+def bind_udp(bind: str | tuple[str, int]) -> socket.socket:
+    """A UDP socket bound to ``bind`` (``host:port``) with a 1 MiB receive buffer; ProberError if it cannot."""
+    host, port = parse_hostport(bind) if isinstance(bind, str) else bind
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(fam, socket.SOCK_DGRAM)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise ProberError(f"cannot bind UDP {host}:{port}: {e.strerror}") from None
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    return sock
+
+
 class EchoServer:
     """UDP echo server adapter: binds at construction (``address`` is the bound (host, port), so
     port 0 works), ``serve(stop_event)`` blocks until the event is set (checked every 50 ms).
@@ -186,17 +200,11 @@ class EchoServer:
     network namespace."""
 
     def __init__(self, bind: str | tuple[str, int] = ("0.0.0.0", DEFAULT_PORT), key: bytes | None = None,
-                 rate_limit: float | None = 2000.0, clock: Callable[[], int] = time.monotonic_ns):
-        host, port = parse_hostport(bind) if isinstance(bind, str) else bind
-        fam = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self.sock = socket.socket(fam, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host, port))
-        except OSError as e:
-            self.sock.close()
-            raise ProberError(f"cannot bind UDP {host}:{port}: {e.strerror}") from None
+                 rate_limit: float | None = 2000.0, clock: Callable[[], int] = time.monotonic_ns,
+                 sock: socket.socket | None = None):
+        """``sock``: serve on this bound socket instead (``EchoProcess`` hands one to its child)."""
+        self.sock = bind_udp(bind) if sock is None else sock
         self.sock.setblocking(False)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.address = self.sock.getsockname()[:2]
         # t1 = kernel receive stamp: the server's wake-up latency then counts as dwell and is removed.
         enable_kernel_stamps(self.sock)
@@ -236,6 +244,106 @@ class EchoServer:
         t = threading.Thread(target=self.serve, args=(stop_event,), name="udp-echo", daemon=True)
         t.start()
         return t
+
+
+class EchoProcess:
+    """The echo responder in a child process of its own (issue 8, isolation), for a daemon whose control
+    loop must not share its interpreter with it: the child has its own GIL, so reading a flood (every
+    datagram the firewall lets through costs the responder an HMAC) cannot hold up the loop's thread.
+    Measured in network namespaces with 50 k/s at the echo port and the per-source firewall limits: tick
+    p99 7.0 ms with the responder as a thread of the slave, see docs/reliability.md for the process.
+
+    The parent binds the socket (so a bind error is its one-line error at start) and hands it over; the key
+    goes through a pipe, never on a command line. The child runs SCHED_OTHER at ``nice`` 10 (it is started
+    before the loop asks for SCHED_FIFO), dies with its parent (PR_SET_PDEATHSIG, and a check of its parent
+    pid), and prints its counters as JSON on stdout when stopped (SIGTERM): ``close()`` returns them."""
+
+    def __init__(self, bind: str | tuple[str, int], key: bytes | None = None, rate_limit: float | None = 2000.0,
+                 nice: int = 10):
+        import os
+        import subprocess
+        import sys
+
+        sock = bind_udp(bind)
+        self.address = sock.getsockname()[:2]
+        self.key = key or None
+        self._stats = EchoStats()
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", "from probe.udpecho import _child_main; _child_main()",
+                 str(sock.fileno()), repr(float(rate_limit or 0.0)), str(int(nice)), str(os.getpid())],
+                pass_fds=(sock.fileno(),), stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True)
+            self.proc.stdin.write((self.key.hex() if self.key else "") + "\n")
+            self.proc.stdin.close()
+            self.proc.stdin = None  # communicate() in close() must not touch it again
+        finally:
+            sock.close()  # the child holds its own copy
+
+    @property
+    def stats(self) -> EchoStats:
+        """The child's counters (known once it has stopped: ``close()``)."""
+        return self._stats
+
+    def close(self, timeout: float = 5.0) -> EchoStats:
+        import json
+        import subprocess
+
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            out, _ = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate()
+        for line in reversed((out or "").splitlines()):
+            try:
+                d = json.loads(line)
+            except ValueError:
+                continue
+            self._stats = EchoStats(int(d.get("answered", 0)), dict(d.get("dropped", {})))
+            break
+        return self._stats
+
+
+def _child_main() -> None:
+    """The ``EchoProcess`` child: argv = socket fd, rate limit (0 = none), nice, the parent's pid; the key
+    (hex, or an empty line) on stdin. Serves until SIGTERM/SIGINT or its parent is gone."""
+    import ctypes
+    import json
+    import os
+    import signal
+    import sys
+
+    fd, rate, nice, parent = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:  # Linux: SIGTERM when the parent dies, even by SIGKILL
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        return
+    try:
+        os.nice(nice)
+    except OSError:
+        pass
+    line = sys.stdin.readline().strip()
+    key = bytes.fromhex(line) if line else None
+
+    def watch() -> None:  # a fallback where PR_SET_PDEATHSIG is missing
+        while not stop.wait(0.5):
+            if os.getppid() != parent:
+                stop.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    srv = EchoServer(key=key, rate_limit=rate or None, sock=socket.socket(fileno=fd))
+    try:
+        stats = srv.serve(stop)
+    finally:
+        srv.close()
+    print(json.dumps(stats.as_dict()), flush=True)
 
 
 def serve(bind: str | tuple[str, int], key: bytes | None, stop_event: threading.Event,

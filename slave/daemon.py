@@ -26,11 +26,13 @@ class EchoConfig:
     on the link's address, not on every interface; off when the slave listens nowhere); key_file: HMAC key
     (hex) of the echo packets, default the link's key (``link.key_file``/$TELEOP_KEY; none with
     ``link.insecure``), so a keyed link has an authenticated echo; rate_limit: requests/s per source
-    address (0 = unlimited)."""
+    address (0 = unlimited); process: run the responder in a child process of its own (the default; a
+    flood it reads then cannot hold the loop's interpreter lock) rather than in a thread of the daemon."""
 
     bind: str = "auto"
     key_file: Path | None = None
     rate_limit: float = field(default=2000.0, metadata={"min": 0.0})
+    process: bool = True
 
 
 def endpoint_host(endpoint: str) -> str | None:
@@ -87,18 +89,22 @@ class SlaveSide:
     def __init__(self, cfg: SlaveConfig):
         self.stop = threading.Event()
         self.echo = None
+        self.thread: threading.Thread | None = None
         self.bind = echo_bind(cfg)
         self.keyed = False
         if self.bind:
-            from probe.udpecho import EchoServer
+            from probe.udpecho import EchoProcess, EchoServer
 
             ekey = echo_key(cfg)
             self.keyed = ekey is not None
             try:
-                self.echo = EchoServer(self.bind, ekey, cfg.echo.rate_limit)
+                if cfg.echo.process:
+                    self.echo = EchoProcess(self.bind, ekey, cfg.echo.rate_limit)
+                else:
+                    self.echo = EchoServer(self.bind, ekey, cfg.echo.rate_limit)
+                    self.thread = self.echo.start_thread(self.stop)
             except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
                 raise UserError(f"echo: {e}") from None
-            self.echo.start_thread(self.stop)
 
     def start(self) -> None:
         pass
@@ -108,6 +114,8 @@ class SlaveSide:
 
     def close(self) -> None:
         self.stop.set()
+        if self.thread is not None:  # it polls the stop event every 50 ms; closing its socket first raced
+            self.thread.join(timeout=2)
         if self.echo is not None:
             self.echo.close()
 
@@ -116,7 +124,8 @@ class SlaveSide:
             return {}
         st = self.echo.stats
         return {"echo": {**(st.as_dict() if hasattr(st, "as_dict") else {"stats": str(st)}),
-                         "bind": f"{self.echo.address[0]}:{self.echo.address[1]}", "keyed": self.keyed}}
+                         "bind": f"{self.echo.address[0]}:{self.echo.address[1]}", "keyed": self.keyed,
+                         "process": hasattr(self.echo, "proc")}}
 
 
 class SlaveRole:

@@ -75,11 +75,10 @@ def test_the_echo_and_the_masters_prober_use_the_link_key_by_default(tmp_path):
     link = LinkConfig(key_file=k)
     side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0"), link=link))
     try:
-        assert side.keyed and side.echo.responder.key == load_key(k)
+        assert side.keyed and side.echo.key == load_key(k)
         port = side.echo.address[1]
         with UdpEchoProber("127.0.0.1", port, 0.3, key=None) as bare:
             assert not [s for s in bare.run(5, 50.0) if s.rtt_ms == s.rtt_ms]
-        assert side.echo.stats.dropped.get("untagged", 0) == 5
         ms = MasterSide(MasterConfig(probe=ProbeConfig(kind="udp", target="127.0.0.1", port=port, rate_hz=100.0),
                                      link=link), core=None)
         assert ms.prober.prober.core.key == load_key(k)
@@ -91,8 +90,10 @@ def test_the_echo_and_the_masters_prober_use_the_link_key_by_default(tmp_path):
         assert sum(1 for s in ms.prober.samples if s[2] == s[2]) >= 5
     finally:
         side.close()
-    # an insecure link: nothing to key with
-    side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0"), link=LinkConfig(insecure=True)))
+    echo = side.summary()["echo"]  # the child process's counters, printed when it stopped
+    assert echo["process"] and echo["dropped"].get("untagged", 0) == 5 and echo["answered"] >= 5, echo
+    # an insecure link: nothing to key with (the responder in a thread of the daemon this time)
+    side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0", process=False), link=LinkConfig(insecure=True)))
     try:
         assert not side.keyed and side.echo.responder.key is None
     finally:
