@@ -94,7 +94,7 @@ def flood_run(tmp_path: Path, rules: str | None, ports: tuple = (("echo", 7450, 
         c0, c1 = fl.counters_at(s, a), fl.counters_at(s, b)
         m0, m1 = fl.counters_at(m, a), fl.counters_at(m, b)
         p = pr[(pr["t_ns"].astype(np.int64) >= a) & (pr["t_ns"].astype(np.int64) < b)]
-        return {"p99_us": float(np.percentile(late, 99)), "ticks": len(late),
+        return {"p99_us": float(np.percentile(late, 99)) if len(late) else float("nan"), "ticks": len(late),
                 "rx": c1["rx_ok"] - c0["rx_ok"], "tx": m1["tx"] - m0["tx"], "probes": len(p),
                 "answered": int(np.isfinite(p["rtt_ms"]).sum()),
                 "live": float((~fl.safe_mask(fl.window(ss, a, b))).mean())}
