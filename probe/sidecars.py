@@ -1,12 +1,11 @@
-"""The prober and the echo responder as helper processes beside a daemon's loop (common.io.sidecar).
+"""The master's RTT prober as a helper process beside its loop (common.io.sidecar). (The slave's echo
+responder has its own child process, probe.udpecho.EchoProcess, which binds in the parent.)
 
     python -m probe.sidecars '{"role": "prober", "kind": "udp", "target": "10.0.0.2", "port": 7450, ...}'
-    python -m probe.sidecars '{"role": "echo", "bind": "10.0.0.2:7450", "rate_limit": 2000, ...}'
 
 Keys travel as a key-file path (or the name of an environment variable holding the key), never in argv,
 which any user can read in ``/proc``. The prober emits one line per result, ``{"t": sent_ns, "seq": n,
-"rtt_ms": x}`` (NaN: lost; the monotonic clock is the machine's, shared with the loop); the echo
-responder emits its bound address when ready and its counters when it stops.
+"rtt_ms": x}`` (NaN: lost; the monotonic clock is the machine's, shared with the loop).
 """
 
 from __future__ import annotations
@@ -65,25 +64,8 @@ def prober(args: dict, stop: threading.Event) -> dict:
     return {"sent": sent, "answered": answered}
 
 
-def echo(args: dict, stop: threading.Event) -> dict:
-    """Answer echo requests on ``bind`` until ``stop``; the final line holds the responder's counters."""
-    from probe.udpecho import EchoServer
-
-    try:
-        srv = EchoServer(args["bind"], _key(args), args.get("rate_limit") or None)
-    except Exception as e:  # noqa: BLE001 -- ProberError (cannot bind), UserError (key)
-        emit({"error": f"echo: {e}"})
-        return None
-    emit({"ready": True, "address": list(srv.address)})
-    try:
-        st = srv.serve(stop)
-    finally:
-        srv.close()
-    return {"stats": st.as_dict() if hasattr(st, "as_dict") else str(st)}
-
-
 if __name__ == "__main__":
     import json
     import sys
 
-    run_child({"prober": prober, "echo": echo}[json.loads(sys.argv[1])["role"]])
+    run_child({"prober": prober}[json.loads(sys.argv[1])["role"]])

@@ -1,11 +1,12 @@
 """The slave role of the daemon: its config (``SlaveConfig``), how its core is built, and what runs
-beside its loop (the UDP echo responder for the master's prober, in its own process). ``teleop slave``
+beside its loop (the embedded UDP echo responder for the master's prober). ``teleop slave``
 (app.commands.slave) parses the flags; app.daemon.run_daemon wires the clock, Zenoh, the log and the
 loop to the sans-I/O :class:`slave.core.SlaveCore`.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +26,13 @@ class EchoConfig:
     on the link's address, not on every interface; off when the slave listens nowhere); key_file: HMAC key
     (hex) of the echo packets, default the link's key (``link.key_file``/$TELEOP_KEY; none with
     ``link.insecure``), so a keyed link has an authenticated echo; rate_limit: requests/s per source
-    address (0 = unlimited)."""
+    address (0 = unlimited); process: run the responder in a child process of its own (the default; a
+    flood it reads then cannot hold the loop's interpreter lock) rather than in a thread of the daemon."""
 
     bind: str = "auto"
     key_file: Path | None = None
     rate_limit: float = field(default=2000.0, metadata={"min": 0.0})
+    process: bool = True
 
 
 def endpoint_host(endpoint: str) -> str | None:
@@ -79,34 +82,29 @@ class SlaveConfig:
 
 
 class SlaveSide:
-    """What runs beside the slave's loop: the UDP echo responder the master's prober talks to, in its own
-    process (``probe.sidecars``, issue 10: a flood at the echo port must not stall the loop). A port that
-    cannot be bound or a bad key file is a one-line UserError before the daemon opens its log."""
+    """What runs beside the slave's loop: the embedded UDP echo responder the master's prober talks to."""
 
     topics = ()
 
     def __init__(self, cfg: SlaveConfig):
+        self.stop = threading.Event()
         self.echo = None
-        self.address: tuple[str, int] | None = None
-        self.final: dict = {}
+        self.thread: threading.Thread | None = None
         self.bind = echo_bind(cfg)
         self.keyed = False
         if self.bind:
-            from common.io.sidecar import KEY_ENV, Sidecar, SidecarError
+            from probe.udpecho import EchoProcess, EchoServer
 
-            ekey = echo_key(cfg)  # refused here (a bad key file) before any process starts
+            ekey = echo_key(cfg)
             self.keyed = ekey is not None
-            args = {"role": "echo", "bind": self.bind, "rate_limit": cfg.echo.rate_limit, "key_file": None}
-            env = {}
-            if ekey is not None:  # the key through the environment, never argv (world-readable)
-                args["key_env"] = KEY_ENV
-                env[KEY_ENV] = ekey.hex()
             try:
-                self.echo = Sidecar("probe.sidecars", args, env=env)
-            except SidecarError as e:
-                raise UserError(str(e)) from None
-            host, port = self.echo.ready["address"]
-            self.address = (host, int(port))
+                if cfg.echo.process:
+                    self.echo = EchoProcess(self.bind, ekey, cfg.echo.rate_limit)
+                else:
+                    self.echo = EchoServer(self.bind, ekey, cfg.echo.rate_limit)
+                    self.thread = self.echo.start_thread(self.stop)
+            except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
+                raise UserError(f"echo: {e}") from None
 
     def start(self) -> None:
         pass
@@ -115,15 +113,19 @@ class SlaveSide:
         return []
 
     def close(self) -> None:
-        if self.echo is not None and not self.final:
-            self.final = self.echo.close()
+        self.stop.set()
+        if self.thread is not None:  # it polls the stop event every 50 ms; closing its socket first raced
+            self.thread.join(timeout=2)
+        if self.echo is not None:
+            self.echo.close()
 
     def summary(self) -> dict:
         if self.echo is None:
             return {}
-        st = self.final.get("stats", self.final)
-        return {"echo": {**(st if isinstance(st, dict) else {"stats": str(st)}),
-                         "bind": f"{self.address[0]}:{self.address[1]}", "keyed": self.keyed}}
+        st = self.echo.stats
+        return {"echo": {**(st.as_dict() if hasattr(st, "as_dict") else {"stats": str(st)}),
+                         "bind": f"{self.echo.address[0]}:{self.echo.address[1]}", "keyed": self.keyed,
+                         "process": hasattr(self.echo, "proc")}}
 
 
 class SlaveRole:

@@ -1,5 +1,5 @@
 """Helper processes (common.io.sidecar): the ready line or a one-line refusal and an orphan that exits;
-the prober and echo children themselves (streams, SIGTERM ignored, counters) in tests/probe/test_sidecars.py."""
+the prober child itself (its stream, SIGTERM ignored, counters) in tests/probe/test_sidecars.py."""
 
 from __future__ import annotations
 
@@ -9,10 +9,13 @@ import pytest
 
 from common.io.sidecar import Sidecar, SidecarError
 
+PROBER = {"role": "prober", "kind": "udp", "target": "127.0.0.1", "port": 9, "rate_hz": 10.0, "timeout_s": 0.5,
+          "key_file": None}
+
 
 def test_a_refusal_is_one_line_before_anything_runs():
-    with pytest.raises(SidecarError, match=r"^echo: cannot bind UDP"):
-        Sidecar("probe.sidecars", {"role": "echo", "bind": "203.0.113.1:7450"})  # not our address
+    with pytest.raises(SidecarError, match=r"^probe: "):
+        Sidecar("probe.sidecars", {**PROBER, "target": "no such host.invalid"})
 
 
 def test_a_bad_key_file_is_refused_by_the_child(tmp_path):
@@ -20,7 +23,7 @@ def test_a_bad_key_file_is_refused_by_the_child(tmp_path):
     k.write_text("not hex\n")
     k.chmod(0o600)
     with pytest.raises(SidecarError, match="hex"):
-        Sidecar("probe.sidecars", {"role": "echo", "bind": "127.0.0.1:0", "key_file": str(k)})
+        Sidecar("probe.sidecars", {**PROBER, "key_file": str(k)})
 
 
 def test_an_orphaned_sidecar_exits(tmp_path):
@@ -29,7 +32,7 @@ def test_an_orphaned_sidecar_exits(tmp_path):
     import sys
 
     code = ("import os, signal; from common.io.sidecar import Sidecar; "
-            "s = Sidecar('probe.sidecars', {'role': 'echo', 'bind': '127.0.0.1:0'}); "
+            f"s = Sidecar('probe.sidecars', {PROBER!r}); "
             "print(s.pid, flush=True); os.kill(os.getpid(), signal.SIGKILL)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     child = int(r.stdout.split()[0])
