@@ -7,6 +7,8 @@ import subprocess
 import tomllib
 from pathlib import Path
 
+from common.io.config import load_config
+
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 
@@ -61,4 +63,10 @@ def test_roles_are_the_same_everywhere():
     assert all("127.0.0.1:" in ep for ep in MasterConfig().transport.listen)
     port = lambda ep: ep.rsplit(":", 1)[1]  # noqa: E731
     assert port(s["listen"][0]) == port(m["connect"][0]) == "7447"
-    assert tomllib.loads((ROOT / "deploy" / "slave.toml").read_text())["echo"]["bind"].endswith(":7450")
+    # the echo responder: on the listen address ("auto"), at the port the master's prober dials by default
+    from app.commands.slave import config_from_args  # noqa: F401  (the flags resolve the same config)
+    from slave.daemon import echo_bind
+
+    scfg = load_config(SlaveConfig, ROOT / "deploy" / "slave.toml", {})
+    assert tomllib.loads((ROOT / "deploy" / "slave.toml").read_text())["echo"]["bind"] == "auto"
+    assert echo_bind(scfg).endswith(f":{MasterConfig().probe.port}")

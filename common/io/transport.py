@@ -64,7 +64,10 @@ class TransportConfig:
     tls_cert: Path | None = None  # our certificate (used both when listening and connecting)
     tls_key: Path | None = None
     tls_ca: Path | None = None  # CA that signed the peer's certificate
-    mtls: bool = False  # require and present client certificates
+    # Mutual TLS (issue 8): each side presents its certificate and requires the peer's, so a client with
+    # only the CA, or with another CA's certificate, cannot join. None (the default): on whenever an
+    # endpoint is tls/ or quic/; false: plain TLS, any client that trusts our certificate may join.
+    mtls: bool | None = None
     # Pair every udp/ endpoint with a tcp/ one on the same host:port: Zenoh then keeps two links per
     # peer and routes by reliability -- declarations (subscriptions, liveliness) over TCP, our
     # best-effort samples over UDP. On a udp/-only link a lost or reordered declaration is never
@@ -118,10 +121,19 @@ class TransportConfig:
             for ep in self.connect:
                 if ep.split("/", 1)[0] in ("tls", "quic") and self.tls_ca is None:
                     raise ValueError(f"connect {ep}: needs tls_ca (the CA that signed the listener's cert)")
-            if self.mtls and (self.tls_ca is None or self.tls_cert is None):
-                raise ValueError("mtls needs tls_ca, tls_cert and tls_key")
+            if self.mtls_on and (self.tls_ca is None or self.tls_cert is None):
+                raise ValueError("mtls (on by default with tls/ and quic/ endpoints) needs tls_ca, tls_cert and "
+                                 "tls_key on both hosts (`teleop certs` makes them); mtls = false admits "
+                                 "clients without a certificate")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ValueError("tls_cert and tls_key go together")
+
+    @property
+    def mtls_on(self) -> bool:
+        """Mutual TLS in effect: ``mtls`` if set, else whether any endpoint is tls/ or quic/."""
+        if self.mtls is not None:
+            return self.mtls
+        return any(ep.split("/", 1)[0] in ("tls", "quic") for ep in (*self.listen, *self.connect))
 
 
 def key_exprs(session: str) -> dict[str, str]:
@@ -205,9 +217,9 @@ def build_zenoh_config(cfg: TransportConfig):
         tls["root_ca_certificate"] = str(cfg.tls_ca)
     if cfg.tls_cert is not None:
         tls.update(listen_certificate=str(cfg.tls_cert), listen_private_key=str(cfg.tls_key))
-        if cfg.mtls:
+        if cfg.mtls_on:
             tls.update(connect_certificate=str(cfg.tls_cert), connect_private_key=str(cfg.tls_key))
-    if cfg.mtls:
+    if cfg.mtls_on:
         tls["enable_mtls"] = True
     for k, v in tls.items():
         if k != "enable_mtls" and not Path(v).is_file():

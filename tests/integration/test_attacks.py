@@ -214,7 +214,7 @@ def test_zenoh_mutual_tls_between_namespaces(tmp_path, table, require):
             t = tmp_path / f"{role}-tls.toml"
             t.write_text("[transport]\n"
                          f'tls_cert = "{f[role + ".pem"]}"\ntls_key = "{f[role + ".key"]}"\n'
-                         f'tls_ca = "{f["ca.pem"]}"\nmtls = true\n')
+                         f'tls_ca = "{f["ca.pem"]}"\n')  # mutual TLS: the default with tls/ endpoints
             out.append(["--config", str(t)])
         return out[0], out[1]
 

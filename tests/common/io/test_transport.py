@@ -160,6 +160,15 @@ def test_user_config_precedence(tmp_path):
         TransportConfig(session="a", connect=("quic/127.0.0.1:1",))
     with pytest.raises(ValueError, match="mtls"):
         TransportConfig(session="a", mtls=True)
+    # mutual TLS is the default with TLS endpoints (issue 8): a CA-only client is refused at start ...
+    with pytest.raises(ValueError, match="mtls .on by default"):
+        TransportConfig(session="a", connect=("tls/127.0.0.1:1",), tls_ca=tmp_path / "ca.crt")
+    # ... unless plain TLS is asked for; without TLS endpoints it stays off
+    assert not TransportConfig(session="a", connect=("tls/127.0.0.1:1",), tls_ca=tmp_path / "ca.crt",
+                               mtls=False).mtls_on
+    assert not TransportConfig(session="a", connect=("udp/127.0.0.1:1",)).mtls_on
+    assert TransportConfig(session="a", listen=("tls/127.0.0.1:1",), tls_ca=tmp_path / "ca.crt",
+                           tls_cert=tmp_path / "s.crt", tls_key=tmp_path / "s.key").mtls_on
 
 
 KILLED_SLAVE = textwrap.dedent("""
