@@ -64,7 +64,6 @@ def test_roles_are_the_same_everywhere():
     port = lambda ep: ep.rsplit(":", 1)[1]  # noqa: E731
     assert port(s["listen"][0]) == port(m["connect"][0]) == "7447"
     # the echo responder: on the listen address ("auto"), at the port the master's prober dials by default
-    from app.commands.slave import config_from_args  # noqa: F401  (the flags resolve the same config)
     from slave.daemon import echo_bind
 
     scfg = load_config(SlaveConfig, ROOT / "deploy" / "slave.toml", {})
