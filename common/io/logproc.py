@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import NoSpaceError, UserError
-from common.io.mcaplog import Channel, cdr_layout, parse_ros2msg
+from common.io.mcaplog import Channel, cdr_layout, parse_ros2msg, registered
 from common.io.shmring import ShmRing
 
 _ID = struct.Struct("<H")
@@ -170,10 +170,8 @@ class LogProcess:
     def channel(self, topic: str, schema_name: str, fields, text: str | None = None) -> Channel:
         """Register a CDR channel of numeric ``fields`` [(name, ros2 type)] (see ``McapLog.channel``)."""
         fields = tuple((str(n), str(t)) for n, t in fields)
-        old = self._channels.get(topic)
+        old = registered(self._channels, topic, fields)
         if old is not None:
-            if old.fields != fields:
-                raise ValueError(f"{topic}: already registered with other fields")
             return old
         if self._closed:
             raise RuntimeError("log is closed")

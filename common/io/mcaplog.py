@@ -108,6 +108,15 @@ class Channel:
 
 
 _STOP = object()
+
+
+def registered(channels: dict, topic: str, fields: tuple) -> Channel | None:
+    """The channel already registered on ``topic`` (None: none yet); the same topic with other fields is
+    refused (``ValueError``). One rule for the writer thread's log and the writer process's proxy."""
+    old = channels.get(topic)
+    if old is not None and old.fields != fields:
+        raise ValueError(f"{topic}: already registered with other fields")
+    return old
 _WRITE_ERRNOS_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
@@ -323,10 +332,8 @@ class McapLog:
         """Register a CDR channel of numeric ``fields`` [(name, ros2 type)]; same topic -> same channel.
         ``text``: the ros2msg schema text to store (e.g. with unit comments); default built from ``fields``."""
         fields = tuple((str(n), str(t)) for n, t in fields)
-        old = self._channels.get(topic)
+        old = registered(self._channels, topic, fields)
         if old is not None:
-            if old.fields != fields:
-                raise ValueError(f"{topic}: already registered with other fields")
             return old
         return self._register(topic, schema_name, fields, text=text or "")
 

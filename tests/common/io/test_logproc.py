@@ -13,6 +13,7 @@ import time
 
 import pytest
 
+from common.errors import UserError
 from common.io import logschema
 from common.io.logproc import LogProcess
 from common.io.mcaplog import read_log
@@ -58,7 +59,9 @@ def test_a_full_ring_drops_and_counts_and_never_blocks(tmp_path):
         os.kill(log.pid, signal.SIGCONT)
     log.close()
     assert 0 < ok < 20_000 and log.dropped == 20_000 - ok
-    assert took < 5.0  # no waiting on the writer: 20k refused puts are quick
+    # no waiting on the writer: a put that waited would wait for it to run, and it is stopped (20k puts
+    # take ~0.1 s on a quiet machine; the bound leaves room for a loaded one)
+    assert took < 30.0
     assert len(read_log(tmp_path / "s.mcap").channels["/slave/state"]) == ok
 
 
@@ -101,5 +104,5 @@ def test_an_unwritable_path_is_an_oserror_at_start(tmp_path):
         (tmp_path / "afile").write_text("")
     else:
         bad = tmp_path / "ro" / "x.mcap"
-    with pytest.raises(OSError):
+    with pytest.raises((OSError, UserError), match="x.mcap"):  # one line naming the file, before any loop
         LogProcess(bad)
