@@ -13,7 +13,7 @@ import pytest
 
 from common.errors import UserError
 from common.io.logschema import ProbeRttRow
-from common.io.runconfig import session_id
+from common.io.runconfig import LinkConfig, session_id
 from master import DEFAULT_TABLE
 from master.daemon import MasterConfig, MasterRole, MasterSide, ProbeConfig, build_core
 from master.policy import PolicyParams
@@ -62,7 +62,7 @@ def test_the_probers_samples_feed_the_core_and_are_logged():
     srv = EchoServer(("127.0.0.1", 0), rate_limit=None)
     th = srv.start_thread(stop)
     cfg = MasterConfig(table=DEFAULT_TABLE, probe=ProbeConfig(kind="udp", target="127.0.0.1", port=srv.address[1],
-                                                              rate_hz=200.0))
+                                                              rate_hz=200.0), link=LinkConfig(insecure=True))
     core = build_core(cfg, None)
     side = MasterSide(cfg, core)
     rows = []
@@ -80,14 +80,15 @@ def test_the_probers_samples_feed_the_core_and_are_logged():
     assert len(rows) >= 5 and all(t == "/probe/rtt" and isinstance(r, ProbeRttRow) for t, r in rows)
     assert [r.seq for _, r in rows] == sorted(r.seq for _, r in rows)
     assert core.last_rtt_ms == rows[-1][1].rtt_ms and 0 < core.last_rtt_ms < 100
-    assert MasterSide.topics == ("/master/delay", "/probe/rtt") and side.summary() == {}
+    assert MasterSide.topics == ("/master/delay", "/probe/rtt") and side.summary()["prober"]["sent"] >= 5
 
 
 def test_a_prober_that_cannot_start_is_one_line_before_any_log(tmp_path, capsys):
     from app.cli import main
 
-    cfg = MasterConfig(table=DEFAULT_TABLE, probe=ProbeConfig(kind="udp", target="no.such.host.invalid"))
-    with pytest.raises(UserError, match="probe: cannot resolve 'no.such.host.invalid'"):
+    cfg = MasterConfig(table=DEFAULT_TABLE, probe=ProbeConfig(kind="udp", target="no.such.host.invalid"),
+                       link=LinkConfig(insecure=True))
+    with pytest.raises(UserError, match="probe: .*no.such.host.invalid"):
         MasterSide(cfg, build_core(cfg, None))
     assert MasterSide(MasterConfig(), None).prober is None  # in-band RTT: no thread beside the loop
     log = tmp_path / "m.mcap"

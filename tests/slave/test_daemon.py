@@ -9,13 +9,14 @@ import socket
 import pytest
 
 from common.errors import UserError
-from common.io.runconfig import session_id
+from common.io.runconfig import LinkConfig, session_id
 from slave.daemon import EchoConfig, SlaveConfig, SlaveRole, SlaveSide
 
 
 def test_config_defaults():
     c = SlaveConfig()
-    assert c.session == "default" and c.echo == EchoConfig(bind="0.0.0.0:7450", key_file=None, rate_limit=2000.0)
+    # the echo: on the listen address ("auto"), keyed with the link key, in a process of its own (issue 8)
+    assert c.session == "default" and c.echo == EchoConfig() and c.echo.bind == "auto" and c.echo.key_file is None
     # the slave (robot host) listens; the master connects to it
     assert c.transport.listen == ("udp/127.0.0.1:7447",) and not c.transport.connect
     assert c.control.rate_hz == 1000.0 and c.control.timeout_ms == 100.0 and not c.link.insecure
@@ -31,7 +32,7 @@ def test_role_builds_the_slaves_core_on_the_sessions_link():
 def test_the_echo_responder_answers_beside_the_loop():
     from probe.udpecho import UdpEchoProber
 
-    side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0")))
+    side = SlaveSide(SlaveConfig(echo=EchoConfig(bind="127.0.0.1:0"), link=LinkConfig(insecure=True)))
     try:
         side.start()
         assert side.before_tick(0) == [] and SlaveSide.topics == ()
@@ -52,7 +53,7 @@ def test_an_echo_that_cannot_bind_is_one_line_before_any_log(tmp_path, capsys):
     bind = f"127.0.0.1:{taken.getsockname()[1]}"
     try:
         with pytest.raises(UserError, match=f"echo: cannot bind UDP {bind}"):
-            SlaveSide(SlaveConfig(echo=EchoConfig(bind=bind)))
+            SlaveSide(SlaveConfig(echo=EchoConfig(bind=bind), link=LinkConfig(insecure=True)))
         log = tmp_path / "s.mcap"
         assert main(["slave", "--insecure", "--echo-bind", bind, "--duration", "1", "--log", str(log)]) == 2
     finally:
