@@ -266,6 +266,10 @@ class McapLog:
         self.min_free_bytes = int(min_free_bytes)
         self.retry_s = float(retry_s)
         self._os_write = _os_write
+        if self.path.is_dir():
+            from common.errors import UserError
+
+            raise UserError(f"log {self.path}: is a directory")
         free = free_bytes(self.path.parent)
         need = max(self.min_free_bytes, 1)
         if free is not None and free < need:
