@@ -230,8 +230,11 @@ class LogProcess:
     @property
     def dropped(self) -> int:
         """Records lost: refused here (the ring full) plus dropped or unencodable in the writer."""
-        st = self._ring.stats() if self._ring.buf is not None else (0, 0, 0, 0, 0)
-        return self._dropped + st[1] + st[2]
+        if self._ring.buf is not None:
+            st = self._ring.stats()
+            return self._dropped + st[1] + st[2]
+        f = self.final or {}  # closed: the writer's own final count (the ring and its stats are gone)
+        return self._dropped + int(f.get("dropped", 0)) + int(f.get("errors", 0))
 
     @property
     def written(self) -> int:

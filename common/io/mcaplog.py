@@ -234,8 +234,9 @@ class McapLog:
     which ``keep_existing`` numbered the same way, included). Rotation also bounds the writer's memory:
     the mcap Writer keeps one chunk index per flush until the file is finished.
 
-    Disk full (or any write error): the thread keeps what the kernel refused, drops and counts every
-    record (``dropped``) while it retries every ``retry_s``, and resumes once the rest is written and
+    Disk full (or any write error): the thread keeps what the kernel refused, ``write``/``event`` drop and
+    count every new record (``dropped``; those queued before stay queued, at most ``queue_max``) while it
+    retries every ``retry_s``, and resumes once the rest is written and
     ``min_free_bytes`` are free; the file then is whole again, with a ``log_full`` and a ``log_resumed``
     event. ``notices`` receives ``(kind, fields)`` for each such happening (``log_full``,
     ``log_resumed``, ``log_rotated``, ``log_failed``) for the daemon to print. At start, less than
@@ -296,14 +297,11 @@ class McapLog:
             if e.errno in _WRITE_ERRNOS_FULL:
                 raise NoSpaceError(f"log {self.path}: {e.strerror} ({_mb(free_bytes(self.path.parent))} free): "
                                    "free space or set run.log elsewhere") from None
-            from common.errors import UserError
-
-            raise UserError(f"log {self.path}: {e.strerror or e}") from None
+            raise  # another OSError (permissions, not a directory): the CLI prints it as one line
         self._q: deque = deque()
         self._qmax = int(queue_max)
         self.flush_s = float(flush_s)
         self._dropped_q = 0  # refused by write()/event(): queue full, closed, or the disk full
-        self._dropped_w = 0  # taken off the queue and dropped by the thread while the disk was full
         self.errors = 0  # records the logger thread could not encode (wrong arity, bad type)
         self.written = 0
         self.last_error: str | None = None
@@ -315,7 +313,6 @@ class McapLog:
         self._dropped_at_full = 0
         self._need_open = False  # the next piece could not even be created
         self._finishing = False  # the finished piece's tail is pending: rename and open the next after it
-        self._stopping = False
         self._channels: dict[str, Channel] = {}
         self._next_id = 0
         self._events: Channel | None = None
@@ -326,9 +323,8 @@ class McapLog:
 
     @property
     def dropped(self) -> int:
-        """Records lost: refused by write()/event() (queue full, closed, disk full) or dropped by the
-        logger thread while the disk was full."""
-        return self._dropped_q + self._dropped_w
+        """Records lost: refused by write()/event() (queue full, closed, or the disk full)."""
+        return self._dropped_q
 
     # -- producer side (control loop) -------------------------------------------------------------------
     def channel(self, topic: str, schema_name: str, fields: list[tuple[str, str]] | tuple,
@@ -547,27 +543,12 @@ class McapLog:
             if self.full and (self._need_open or self._sink.pending):
                 return
         now = time.monotonic_ns()
+        self.full = False  # first: a producer that still saw it set has counted its drop by the time we read
         lost = self.dropped - self._dropped_at_full
         fields = {"full_s": (now - self.full_since_ns) / 1e9, "dropped": lost, "free_bytes": free}
         self._add_event(self.full_since_ns, "log_full", {"error": self._full_error})
         self._add_event(now, "log_resumed", fields)
-        self.full = False
         self.notices.append(("log_resumed", {"path": str(self.path), **fields}))
-
-    def _discard_queued(self) -> None:
-        """While full: data records are dropped (counted), registrations, metadata and attachments kept."""
-        q = self._q
-        while True:
-            try:
-                item = q.popleft()
-            except IndexError:
-                return
-            if item is _STOP:
-                self._stopping = True
-            elif isinstance(item[0], str):
-                self._control(item)
-            else:
-                self._dropped_w += 1
 
     # -- logger thread ------------------------------------------------------------------------------------
     def _flush(self) -> None:
@@ -586,11 +567,12 @@ class McapLog:
         try:
             while True:
                 if self.full:
-                    self._discard_queued()
-                    if self._stopping or time.monotonic() >= self._next_retry:
+                    # write() refuses new records meanwhile (counted); the ones queued before stay queued
+                    # (at most queue_max) and are written once the disk takes them again
+                    if self._closed or time.monotonic() >= self._next_retry:
                         self._retry()
                         self._next_retry = time.monotonic() + self.retry_s
-                        if self.full and self._stopping:
+                        if self.full and self._closed:
                             self.last_error = (f"{self.path}: closed while the disk was full ({self._full_error}); "
                                                "the file ends at the last write that succeeded")
                             self.notices.append(("log_failed", {"path": str(self.path), "error": self.last_error}))
@@ -601,8 +583,6 @@ class McapLog:
                 try:
                     item = q.popleft()
                 except IndexError:
-                    if self._stopping:
-                        break
                     now = time.monotonic()
                     if now - last_flush >= self.flush_s:
                         self._flush()

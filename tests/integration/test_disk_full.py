@@ -144,7 +144,11 @@ def test_disk_full_mid_run_control_continues_and_the_log_resumes(tmp_path, tmpfs
 
     live, rx = master_rx(t_filled + 200_000_000, t_free)
     live0, rx0 = master_rx(res.t_up_ns + 200_000_000, t_full)
-    assert int(nc["log_dropped"][-1]) == dropped == final["log_dropped"] > 1000  # dropped and counted
+    # dropped and counted: the counters' total and the final summary agree; the resume event's count is
+    # what was dropped while full (with the writer in its own process, a record or so racing the resume
+    # may count in the total only)
+    assert int(nc["log_dropped"][-1]) == final["log_dropped"]
+    assert 1000 < dropped <= final["log_dropped"] <= dropped + 100
     _report("disk_full", reported_ms=said_ms, log_end_after_fill_ms=last_ms, resumed_after_free_ms=resumed_ms,
             dropped=dropped, slave_ticks_per_ms_in_hole=ticks_per_ms, slave_ticks_per_ms_run=base,
             slave_tx_per_ms_in_hole=tx_per_ms,
