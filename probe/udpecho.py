@@ -427,7 +427,8 @@ class EchoProcess:
     loop must not share its interpreter with it: the child has its own GIL, so reading a flood (every
     datagram the firewall lets through costs the responder an HMAC) cannot hold up the loop's thread.
     Measured in network namespaces with 50 k/s at the echo port and the per-source firewall limits: tick
-    p99 7.0 ms with the responder as a thread of the slave, see docs/reliability.md for the process.
+    p99 7.0 ms (92 us quiet) with the responder as a thread of the slave (docs/reliability.md; the same
+    flood against this process is still to be measured).
 
     The parent binds the socket (so a bind error is its one-line error at start) and hands it over; the key
     goes through a pipe, never on a command line. The child runs SCHED_OTHER at ``nice`` 10 (it is started
