@@ -41,7 +41,8 @@ def test_the_echo_responder_answers_beside_the_loop():
     finally:
         side.close()
     assert sum(not s.lost for s in got) == 10
-    assert side.summary() == {"echo": {"answered": 10, "dropped": {}}}
+    echo = side.summary()["echo"]
+    assert echo["answered"] == 10 and echo["dropped"] == {} and echo["process"] and not echo["keyed"]
     assert SlaveSide(SlaveConfig(echo=EchoConfig(bind=""))).summary() == {}  # echo off
 
 

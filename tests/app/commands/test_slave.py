@@ -55,6 +55,6 @@ def test_a_slave_alone_runs_logs_stays_safe_and_echoes(tmp_path, teleop, free_po
                         "--listen", f"udp/127.0.0.1:{free_port()}", "--echo-bind", "127.0.0.1:0")
     assert rc == 0, err
     summary = json.loads(err.strip().splitlines()[-1])
-    assert summary["role"] == "slave" and summary["echo"] == {"answered": 0, "dropped": {}}
+    assert summary["role"] == "slave" and summary["echo"]["answered"] == 0 and summary["echo"]["dropped"] == {}
     st = read_log(log).channels["/slave/state"]
     assert len(st) > 200 and st["safe"].all() and not st["has_peer"].any() and not st["x"].any()
