@@ -163,7 +163,9 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     flood_rate = raw["sent"].get("echo/request_flood", 0) / max(raw["spans_s"].get("echo/request_flood", 1.0), 1e-3)
     flood_excess = raw["sent"].get("echo/request_flood", 0) - 2000 - 2000 * raw["spans_s"].get("echo/request_flood", 0)
     if flood_excess > 1000:
-        assert dropped.get("rate_limited", 0) > 0, (dropped, flood_rate)
+        # the echo is keyed with the link key by default (issue 8): the flood's untagged requests are
+        # refused before the bucket; an unkeyed echo would rate-limit them
+        assert dropped.get("rate_limited", 0) + dropped.get("untagged", 0) > 0, (dropped, flood_rate)
     probe = m.channels["/probe/rtt"]
     pw = probe[(probe["t_ns"].astype(np.int64) >= marks["raw0"]) & (probe["t_ns"].astype(np.int64) <= marks["raw1"])]
     assert len(pw) and np.isfinite(pw["rtt_ms"]).mean() > 0.9, "the master's probes were starved by the flood"
