@@ -79,9 +79,9 @@ def test_through_router_no_route_inband_rtt_and_router_restart(tmp_path, table, 
     m2s = _oneway_ms(ss, up + 500_000_000, kill)
     s2m = _oneway_ms(ms, up + 500_000_000, kill)
     # lower bounds tight (nothing arrives before its injected delay), upper ones loose: the injector and
-    # the daemons share 2 busy cores (measured quiet: medians 31.0 and 11.0 ms; loaded: up to 39 ms)
-    assert M2S_MS - 1 < np.median(m2s) < M2S_MS + 12, np.median(m2s)
-    assert S2M_MS - 1 < np.median(s2m) < S2M_MS + 12, np.median(s2m)
+    # the daemons share 2 busy cores (measured quiet: medians 31.0 and 11.0 ms; loaded: up to 44.5 ms)
+    assert M2S_MS - 1 < np.median(m2s) < M2S_MS + 20, np.median(m2s)
+    assert S2M_MS - 1 < np.median(s2m) < S2M_MS + 20, np.median(s2m)
     # the in-band RTT crosses the router twice: RTT/2 is the mean of the two directions, not either one
     dl = m.channels["/master/delay"]
     td = dl["t_ns"].astype(np.int64)
