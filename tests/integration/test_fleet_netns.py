@@ -107,8 +107,8 @@ def test_ten_pairs_on_one_router_each_isolated(tmp_path, require):
 
     t0 = time.monotonic()
     res = run_fleet(tmp_path / "fleet", N, table, dur, rate_hz=RATE, during=during, extra_cns=("outsider",),
-                    extra_pairs=(VICTIM,), startup_timeout=240.0)  # 40 processes start (daemons + log
-    # writers): measured ~20 s quiet; with the load average at 16 not one daemon had printed a line in 120 s
+                    extra_pairs=(VICTIM,), startup_timeout=240.0)  # 20+ daemons start (twice the processes
+    # with run.log_process): ~20 s quiet; with the load average at 16 not one had printed a line in 120 s
     wall = time.monotonic() - t0
     if res.t_up_ns is None:  # name the daemons that never came up, with their last words
         down = {k: (res.returncodes.get(k), v[-300:]) for k, v in res.stderr.items() if '"link_up"' not in v}
