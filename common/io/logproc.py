@@ -163,7 +163,10 @@ class LogProcess:
         self._closed = True
         if self._proc.poll() is None:
             self._proc.kill()
-        self._proc.wait(5)
+        try:
+            self._proc.wait(5)
+        except subprocess.TimeoutExpired:  # a writer stuck in the kernel: do not hang the daemon with it
+            pass
         self._ring.close()
 
     # -- producer side (control loop) -------------------------------------------------------------------
@@ -266,7 +269,10 @@ class LogProcess:
             self._proc.wait(5)
         except subprocess.TimeoutExpired:  # the writer hangs (a dead disk): do not hang the daemon's exit
             self._proc.kill()
-            self._proc.wait(5)
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
         self._proc.stdout.close()
         self._ring.close()
 
