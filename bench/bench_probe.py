@@ -71,10 +71,14 @@ def main() -> int:
 
     teleop = str(Path(sys.executable).parent / "teleop")
     with NetnsLab() as lab:
-        srv = lab.b.popen([teleop, "echo-server", "--bind", f"{lab.b.addr}:8447", "--rate-limit", "0"],
+        # the rate limit far above any rate probed (the CLI refuses 0, although its help calls 0 unlimited)
+        srv = lab.b.popen([teleop, "echo-server", "--bind", f"{lab.b.addr}:8447", "--rate-limit", "10000000"],
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            srv.stderr.readline()  # "listening on ..."
+            first = srv.stderr.readline()  # "echo-server listening on ..."
+            if "listening" not in first:
+                print(f"bench_probe: the echo server did not start: {first.strip()}")
+                return 1
 
             def icmp():
                 with lab.a.entered():
@@ -92,6 +96,9 @@ def main() -> int:
 
             p = udp()
             own = [s.rtt_ms for s in p.run(400, 200) if not s.lost]
+            if not own:
+                print("bench_probe: no echo answered at 200 Hz: injector accuracy not measured")
+                return 1
             base = statistics.median(own)
             spread = float(np.median(np.abs(np.array(own) - base)))
             want = 20.0
