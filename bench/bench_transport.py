@@ -18,8 +18,8 @@ raw UDP socket of the same round (target: median <= 1.5x, p99 <= 2x). As root, t
 daemon pair in network namespaces over ``udp/`` and over ``tcp/`` with 20 ms one-way delay and
 ``BENCH_TRANSPORT_LOSS`` (2 %) loss each way -- TCP's retransmission holds every later packet behind a
 lost one, which loopback never shows. Each round runs the variants
-(the raw socket among them) in a new random order. On a loaded machine run it under ``chrt -f 50``
-(both processes and Zenoh's threads inherit SCHED_FIFO, as in the daemons with ``--realtime``).
+(the raw socket among them) in a new random order. As root both ends run SCHED_FIFO 50 (Zenoh's threads
+inherit it), as the daemons do with ``--realtime``; ``BENCH_TRANSPORT_RT=0`` measures SCHED_OTHER.
 """
 
 from __future__ import annotations
@@ -47,8 +47,20 @@ def _free_port(kind: int) -> int:
         return s.getsockname()[1]
 
 
+# As root both ends run SCHED_FIFO 50, as the daemons do with --realtime (Zenoh's threads, created after it,
+# inherit it): on a shared machine the SCHED_OTHER numbers measure the other jobs. BENCH_TRANSPORT_RT=0: not.
+REALTIME = os.geteuid() == 0 and os.environ.get("BENCH_TRANSPORT_RT", "1") != "0"
+
+
+def _fifo(on: bool) -> None:
+    if REALTIME:
+        os.sched_setscheduler(0, os.SCHED_FIFO if on else os.SCHED_OTHER, os.sched_param(50 if on else 0))
+
+
 def _receiver(kind: str, ep: str, total: int, ready, done, out, opts: dict) -> None:
     from common.proto.link import Link
+
+    _fifo(True)
 
     # prove=False: the one-way bench has no echo path, so the epoch handshake cannot complete; the rest of
     # the receive path (HMAC, replay window, staleness) runs as in the daemons
@@ -97,6 +109,14 @@ def _receiver(kind: str, ep: str, total: int, ready, done, out, opts: dict) -> N
 
 
 def _sender(kind: str, ep: str, total: int, opts: dict) -> None:
+    _fifo(True)
+    try:
+        _send(kind, ep, total, opts)
+    finally:
+        _fifo(False)  # the sender runs in the benchmark's own process
+
+
+def _send(kind: str, ep: str, total: int, opts: dict) -> None:
     from common.proto.link import Link
 
     link = Link(1, KEY, "master")
@@ -271,7 +291,8 @@ def main() -> int:
                   f">= {100 * r['used']:.1f} %{vs}")
     d = "Zenoh udp/ (default)"
     rm, rp = ratio(d, "median"), ratio(d, "p99")
-    print(f"bench_transport: {len(rounds)} rounds, load average {os.getloadavg()[0]:.1f}; "
+    print(f"bench_transport: {len(rounds)} rounds, {'SCHED_FIFO' if REALTIME else 'SCHED_OTHER'}, "
+          f"load average {os.getloadavg()[0]:.1f}; "
           f"default path (encode + Zenoh udp/ + decode) median "
           f"{agg(d, 'median')[0]:.1f} us vs raw UDP {agg('raw UDP socket', 'median')[0]:.1f} us: ratio {rm[0]:.2f}x "
           f"(target 1.5x {'met' if rm[0] <= 1.5 else 'MISSED'}), p99 ratio {rp[0]:.2f}x "
