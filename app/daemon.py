@@ -117,7 +117,7 @@ class Reporter:
         notify(("READY=1\n" if ready else "") + f"STATUS={text}")
 
 
-SECURITY_EVENTS = ("peer_epoch", "second_peer", "foreign_session", "auth_fail", "replay", "stall")
+SECURITY_EVENTS = ("peer_epoch", "second_peer", "foreign_session", "auth_fail", "replay", "stall", "dof_mismatch")
 
 
 def security_line(kind: str, f: dict) -> str:
@@ -138,6 +138,9 @@ def security_line(kind: str, f: dict) -> str:
                 "foreign publisher on the session's key")
     if kind == "replay":
         return f"{f.get('total', 0)} replayed packets refused{since} ({counts})"
+    if kind == "dof_mismatch":
+        return (f"{f.get('total', 0)} packets refused{since}: the peer's number of axes differs from our "
+                f"control.dof = {f.get('ours')} (both daemons must have the same)")
     if kind == "stall":
         return (f"own loop stalled {f.get('gap_ms', 0):.0f} ms (> timeout {f.get('timeout_ms', 0):g} ms): safe, "
                 "then only packets sent after the peer heard us again")

@@ -22,6 +22,7 @@ import re
 from typing import NamedTuple
 
 from common.io.mcaplog import LEGACY_NAMES, Channel, McapLog
+from common.wire.packet import REASONS
 
 ROS2_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
@@ -130,11 +131,7 @@ TOPICS: dict[str, Topic] = {
         F("t_ns", "uint64", "ns", "monotonic time"),
         F("rx_ok", "uint64", "", "packets accepted"),
         F("tx", "uint64", "", "packets sent"),
-        *(F(r, "uint64", "", f"packets refused: {r}") for r in (
-            "length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-            "bad_gain", "duplicate", "too_old", "stale",
-            # common.proto.link (issue 8): authentic but not fresh
-            "epoch", "old_epoch", "unproven", "second_peer", "late")),
+        *(F(r, "uint64", "", f"packets refused: {r}") for r in REASONS),
         F("log_dropped", "uint64", "", "log records dropped (writer queue full)"),
     ), "every stats_every ticks; counters are totals since start"),
     "/net/clock": Topic("waveteleop/msg/ClockOffset", (

@@ -57,7 +57,7 @@ from collections import OrderedDict, deque
 
 from common.proto.clocksync import ClockSync
 from common.proto.events import Event, PeerEpoch, Refused
-from common.wire.packet import FLAG_ECHO, FLAG_S2M, ROLES, Codec, Counters, Packet, ReplayWindow, classify
+from common.wire.packet import FLAG_ECHO, FLAG_S2M, MAX_DOF, ROLES, Codec, Counters, Packet, ReplayWindow, classify
 
 SECOND = 1_000_000_000
 FOREIGN_AFTER_NS = 2 * SECOND  # longer than any handshake (one RTT): then the peer is bound to another
@@ -66,6 +66,7 @@ FOREIGN_AFTER_NS = 2 * SECOND  # longer than any handshake (one RTT): then the p
 _EVENT_OF = {r: "auth_fail" for r in ("length", "magic", "version", "reserved", "bad_tag")}
 _EVENT_OF.update({r: "replay" for r in ("old_epoch", "duplicate", "too_old")})
 _EVENT_OF["second_peer"] = "second_peer"
+_EVENT_OF["dof"] = "dof_mismatch"  # an authentic peer with another number of axes: a configuration error
 
 
 def new_epoch() -> int:
@@ -131,17 +132,23 @@ class Link:
         How many retired and refused epochs are remembered.
     event_every_ns : int
         Rate limit of the refusal events, per group (ns).
+    dof : int
+        Number of axes of the waves (1..MAX_DOF); a peer with another number is refused (``dof``) and
+        reported (``dof_mismatch``).
     """
 
     def __init__(self, session_id: int, key: bytes | None, role: str, *, insecure: bool = False,
                  window: int = 1024, rtt_keep: int = 4096, first_seq: int = 0, epoch: int | None = None,
                  hold_ns: int = 100_000_000, max_age_ns: int | None = None, prove: bool | None = None,
-                 clock_window: int = 64, retired_keep: int = 4096, event_every_ns: int = SECOND):
+                 clock_window: int = 64, retired_keep: int = 4096, event_every_ns: int = SECOND, dof: int = 1):
         if role not in ROLES:
             raise ValueError(f"role must be one of {ROLES}, not {role!r}")
         if epoch is not None and not 0 < epoch < 1 << 64:
             raise ValueError("epoch must be a non-zero u64")
+        if not 1 <= dof <= MAX_DOF:
+            raise ValueError(f"dof must be in 1..{MAX_DOF}, not {dof}")
         self.role = role
+        self.dof = dof
         self._tx_flag = FLAG_S2M if role == "slave" else 0
         # The codec checks that what we receive came from the other role (no reflected packets).
         self._codec = Codec(session_id, key, insecure=insecure, window=window, s2m=(role == "master"))
@@ -188,20 +195,20 @@ class Link:
         ----------
         now_ns : int
             Send time (ns, our monotonic clock).
-        wave : float
-            The wave (sqrt(W)).
-        integral : float
-            Its running integral (sqrt(W) s).
+        wave : float or ndarray
+            The wave (sqrt(W)); one per axis when ``dof > 1``.
+        integral : float or ndarray
+            Its running integral (sqrt(W) s), per axis.
         sigma : float
             Energy-balance gain in force (1/s).
         flags : int
             The caller's flags (``FLAG_SAFE``, ``FLAG_BYE``); the link adds ``FLAG_ECHO``/``FLAG_S2M``.
         seq : int, optional
             Sequence number (default the next; the slave may pass its tick); never below the next.
-        b : float
-            The wave impedance ``wave`` was encoded with (N s/m).
-        energy : float
-            Running wave energy sent (J).
+        b : float or ndarray
+            The wave impedance ``wave`` was encoded with (N s/m), scalar or per axis.
+        energy : float or ndarray
+            Running wave energy sent (J), per axis.
 
         Returns
         -------
@@ -222,7 +229,7 @@ class Link:
             echo = (0, 0, 0)
         echo_epoch = self.peer_epoch if self.peer_epoch is not None else self.candidate_epoch
         pkt = Packet(self.session_id, seq, now_ns, wave, integral, sigma, flags, *echo, b, energy,
-                     self.epoch, echo_epoch)
+                     self.epoch, echo_epoch, self.dof)
         self.last_tx_ns = now_ns
         self._now = now_ns
         return self._codec.encode(pkt)
@@ -232,7 +239,7 @@ class Link:
         self.counters.inc(reason)
         group = _EVENT_OF.get(reason)
         if group is not None:
-            self._note(group, reason, now_ns)
+            self._note(group, reason, now_ns, **({"ours": self.dof} if reason == "dof" else {}))
 
     def receive(self, datagram: object, now_ns: int) -> Packet | None:
         """The packet if it is valid, fresh and the newest so far, else None (reason counted). Never raises.
@@ -249,7 +256,7 @@ class Link:
         Packet or None
         """
         self._now = now_ns
-        res = classify(datagram, self._codec.key, self.session_id, None, self._codec.s2m)
+        res = classify(datagram, self._codec.key, self.session_id, None, self._codec.s2m, self.dof)
         if isinstance(res, str):
             self._refuse(res, now_ns)
             return None

@@ -1,6 +1,10 @@
-"""The one wire packet between master and slave: fixed 128 bytes, little-endian, versioned, HMAC-tagged.
+"""The one wire packet between master and slave: 128 bytes for one axis (+32 per further axis), little-endian,
+versioned, HMAC-tagged.
 
-Layout (version 2; every field naturally aligned; ``struct`` format ``<4sBBHQQQdddQQQddQQ16s``):
+Layout (version 3; every field naturally aligned; ``struct`` format ``<4sBBHQQQdddQQQddQQ``, then the further
+axes, then the tag). The fields marked *axis 0* hold the first axis; a packet of ``dof = n > 1`` axes carries
+the other ``n - 1`` axes after byte 112 as four f64 arrays (waves, integrals, b, energies), so a 1-DOF packet
+is the 128 bytes it always was, apart from the version and the dof field:
 
 | off | size | type    | field         | meaning                                                           |
 |-----|------|---------|---------------|-------------------------------------------------------------------|
@@ -9,7 +13,7 @@ Layout (version 2; every field naturally aligned; ``struct`` format ``<4sBBHQQQd
 | 5   | 1    | u8      | flags         | bit 0 SAFE (sender in safe state), 1 BYE (sender shutting down),  |
 |     |      |         |               | 2 ECHO (echo fields valid), 3 S2M (sent by the slave; a packet    |
 |     |      |         |               | reflected back to its sender is refused), bits 4-7 must be 0      |
-| 6   | 2    | u16     | reserved      | must be 0                                                         |
+| 6   | 2    | u16     | dof           | number of axes n (1..MAX_DOF); both ends must have the same       |
 | 8   | 8    | u64     | session       | session id; both daemons are configured with the same one         |
 | 16  | 8    | u64     | seq           | sender's sequence number (the slave sends one per tick: its tick) |
 | 24  | 8    | u64     | send_ns       | send time, sender's monotonic clock (ns)                          |
@@ -23,7 +27,11 @@ Layout (version 2; every field naturally aligned; ``struct`` format ``<4sBBHQQQd
 | 88  | 8    | f64     | energy        | sender's running wave energy, 1/2 integral wave^2 dt (J)          |
 | 96  | 8    | u64     | epoch         | the sender's incarnation (random, non-zero; common.proto.link)    |
 | 104 | 8    | u64     | echo_epoch    | the peer incarnation the sender has accepted (or its candidate)   |
-| 112 | 16   | bytes   | tag           | HMAC-SHA256(key, bytes 0..111)[:16]; zeros when insecure          |
+| 112 | 32(n-1) | f64[] | axes 1..n-1   | waves, integrals, b, energies of the further axes (n-1 each)      |
+| end-16 | 16 | bytes   | tag           | HMAC-SHA256(key, all bytes before it)[:16]; zeros when insecure   |
+
+A packet whose dof differs from the receiver's is refused (``dof``) after it authenticated, and reported: a
+3-DOF master cannot drive a 1-DOF slave by accident.
 
 The peer measures the RTT in-band as ``now - echo_send_ns - echo_dwell_ns`` (both stamps on its own clock,
 the dwell on ours; no clock sync needed).
@@ -41,8 +49,11 @@ import struct
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 MAGIC = b"WTLP"
-VERSION = 2
+VERSION = 3
+MAX_DOF = 16  # axes a packet may carry (a 7-joint arm and a gripper fit)
 _BODY = struct.Struct("<4sBBHQQQdddQQQddQQ")
 TAG_LEN = 16
 SIZE = _BODY.size + TAG_LEN
@@ -60,7 +71,7 @@ MIN_KEY_LEN = 16
 MIN_KEY_DISTINCT = 8
 
 REASONS = ("length", "magic", "version", "reserved", "bad_tag", "session", "direction", "non_finite",
-           "bad_gain", "duplicate", "too_old", "stale",
+           "bad_gain", "duplicate", "too_old", "stale", "dof",
            # refused by common.proto.link (authentic packets that are not fresh; see common/proto/link.py)
            "epoch", "old_epoch", "unproven", "second_peer", "late")
 _ZERO_TAG = bytes(TAG_LEN)
@@ -83,10 +94,10 @@ class Packet(NamedTuple):
         Sender's sequence number (u64).
     send_ns : int
         Send time, the sender's monotonic clock (ns).
-    wave : float
-        The wave, u or v of eq. (1) (sqrt(W)).
-    integral : float
-        Its running integral up to ``send_ns`` (sqrt(W) s).
+    wave : float or ndarray
+        The wave, u or v of eq. (1) (sqrt(W)); with ``dof > 1`` one per axis, shape ``(dof,)``.
+    integral : float or ndarray
+        Its running integral up to ``send_ns`` (sqrt(W) s), per axis like ``wave``.
     sigma : float
         The sender's energy-balance gain in force (1/s).
     flags : int
@@ -95,12 +106,14 @@ class Packet(NamedTuple):
         The newest peer packet the sender had accepted: its seq and send stamp (ns, the peer's clock).
     echo_dwell_ns : int
         How long that packet had been held when this one was sent (ns).
-    b : float
-        Wave impedance the wave was encoded with (N s/m).
-    energy : float
-        The sender's running wave energy (J).
+    b : float or ndarray
+        Wave impedance the wave was encoded with (N s/m), per axis like ``wave`` (eq. 1 allows a diagonal b).
+    energy : float or ndarray
+        The sender's running wave energy (J), per axis like ``wave``.
     epoch, echo_epoch : int
         The sender's incarnation and the peer incarnation it has accepted (u64).
+    dof : int
+        Number of axes (1..MAX_DOF).
     """
 
     session: int
@@ -117,6 +130,7 @@ class Packet(NamedTuple):
     energy: float = 0.0
     epoch: int = 0
     echo_epoch: int = 0
+    dof: int = 1
 
     @property
     def safe(self) -> bool:
@@ -234,67 +248,113 @@ def _u64(name: str, v: int) -> int:
     return v
 
 
+def size(dof: int = 1) -> int:
+    """The datagram length of a packet of ``dof`` axes (bytes): 128 + 32 per axis beyond the first.
+
+    Parameters
+    ----------
+    dof : int
+        Number of axes (1..MAX_DOF).
+
+    Returns
+    -------
+    int
+    """
+    return SIZE + 32 * (dof - 1)
+
+
+def _axes(name: str, v, n: int) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    if a.shape not in ((), (n,)):
+        raise ValueError(f"packet {name} has shape {a.shape}, the packet has {n} axes")
+    return np.broadcast_to(a, (n,))
+
+
 def encode(pkt: Packet, key: bytes | None) -> bytes:
     """Serialise a packet and append its tag.
 
     Parameters
     ----------
     pkt : Packet
-        What to send.
+        What to send; with ``dof > 1`` its wave, integral, b and energy are arrays of ``dof`` values (a
+        scalar b is taken for every axis).
     key : bytes or None
         HMAC key; None: a zero tag (insecure loopback only).
 
     Returns
     -------
     bytes
-        The 128-byte datagram.
+        The datagram (:func:`size` bytes).
 
     Raises
     ------
     ValueError
-        Unknown flag bits or a field out of its type's range.
+        Unknown flag bits, a dof out of 1..MAX_DOF, an array of the wrong length, or a field out of its type's
+        range.
     """
     if pkt.flags & ~_KNOWN_FLAGS & 0xFF or not 0 <= pkt.flags <= 0xFF:
         raise ValueError(f"unknown flag bits in {pkt.flags:#x}")
+    n = pkt.dof
+    if not 1 <= n <= MAX_DOF:
+        raise ValueError(f"dof {n} is not in 1..{MAX_DOF}")
+    if n == 1:
+        wave, integral, b, energy, extra = pkt.wave, pkt.integral, pkt.b, pkt.energy, b""
+    else:
+        w, i, bb, e = (_axes(k, getattr(pkt, k), n) for k in ("wave", "integral", "b", "energy"))
+        wave, integral, b, energy = float(w[0]), float(i[0]), float(bb[0]), float(e[0])
+        extra = np.concatenate((w[1:], i[1:], bb[1:], e[1:])).astype("<f8").tobytes()
     try:  # struct range-checks every u64 (negative or >= 2**64 raises)
-        body = _BODY.pack(MAGIC, VERSION, pkt.flags, 0, pkt.session, pkt.seq, pkt.send_ns, pkt.wave,
-                          pkt.integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
-                          pkt.b, pkt.energy, pkt.epoch, pkt.echo_epoch)
+        body = _BODY.pack(MAGIC, VERSION, pkt.flags, n, pkt.session, pkt.seq, pkt.send_ns, wave,
+                          integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
+                          b, energy, pkt.epoch, pkt.echo_epoch) + extra
     except struct.error as e:
         raise ValueError(f"packet field out of range: {e} ({pkt})") from None
     return body + _tag(key, body)
 
 
-def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | None) -> Packet | str:
+def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | None,
+           dof: int | None = None) -> Packet | str:
     """Packet, or the reason it was refused. Stateless (no replay check)."""
-    if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) != SIZE:
+    if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < SIZE:
         return "length"
     data = bytes(data)
     if data[:4] != MAGIC:
         return "magic"
-    _, ver, flags, reserved, sess, seq, send_ns, wave, integ, sigma, eseq, esend, edwell, b, energy, \
+    _, ver, flags, n, sess, seq, send_ns, wave, integ, sigma, eseq, esend, edwell, b, energy, \
         epoch, eepoch = _BODY.unpack_from(data)
     if ver != VERSION:
         return "version"
-    if reserved != 0 or flags & ~_KNOWN_FLAGS:
+    if flags & ~_KNOWN_FLAGS or not 1 <= n <= MAX_DOF:
         return "reserved"
+    end = len(data) - TAG_LEN
+    if end != _BODY.size + 32 * (n - 1):
+        return "length"
     # Authenticate before trusting any field for anything but framing.
-    if not hmac.compare_digest(_tag(key, data[:_BODY.size]), data[_BODY.size:]):
+    if not hmac.compare_digest(_tag(key, data[:end]), data[end:]):
         return "bad_tag"
     if session is not None and sess != session:
         return "session"
     if s2m is not None and bool(flags & FLAG_S2M) != s2m:
         return "direction"
+    if dof is not None and n != dof:
+        return "dof"  # authentic, but a peer with another number of axes: refused and reported
     if not (math.isfinite(wave) and math.isfinite(integ) and math.isfinite(sigma) and math.isfinite(energy)
             and math.isfinite(b)):
         return "non_finite"
     if not (b > 0 and sigma >= 0):
         return "bad_gain"  # a b <= 0 would make every decoded force 0/0; a negative sigma is not a gain
-    return Packet(sess, seq, send_ns, wave, integ, sigma, flags, eseq, esend, edwell, b, energy, epoch, eepoch)
+    if n > 1:
+        rest = np.frombuffer(data, dtype="<f8", count=4 * (n - 1), offset=_BODY.size).reshape(4, n - 1)
+        if not np.isfinite(rest).all():
+            return "non_finite"
+        if not (rest[2] > 0).all():
+            return "bad_gain"
+        wave, integ, b, energy = (np.concatenate(([x], r)) for x, r in zip((wave, integ, b, energy), rest))
+    return Packet(sess, seq, send_ns, wave, integ, sigma, flags, eseq, esend, edwell, b, energy, epoch, eepoch, n)
 
 
 def classify(data: object, key: bytes | None, session: int | None = None,
-             window: ReplayWindow | None = None, s2m: bool | None = None) -> Packet | str:
+             window: ReplayWindow | None = None, s2m: bool | None = None, dof: int | None = None) -> Packet | str:
     """The decoded packet, or the name of the reason it is refused. Never raises.
 
     Parameters
@@ -310,6 +370,8 @@ def classify(data: object, key: bytes | None, session: int | None = None,
         With it, duplicates and too-old seqs are refused and accepted seqs are marked.
     s2m : bool, optional
         The direction bit the receiver expects (None: do not check).
+    dof : int, optional
+        The number of axes the receiver has (None: any); another is refused as ``dof``.
 
     Returns
     -------
@@ -317,7 +379,7 @@ def classify(data: object, key: bytes | None, session: int | None = None,
         The packet, or one of :data:`REASONS`.
     """
     try:
-        res = _parse(data, key, session, s2m)
+        res = _parse(data, key, session, s2m, dof)
         if not isinstance(res, str) and window is not None:
             why = window.check(res.seq)
             if why is not None:

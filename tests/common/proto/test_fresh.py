@@ -288,7 +288,8 @@ def test_each_link_event_has_its_one_stderr_line():
     samples.update({"second_peer": {"total": 3, "counts": {"second_peer": 3}, "since_ms": 1000.0},
                     "foreign_session": {"peer_epoch": "ab", "echoes": "cd"},
                     "replay": {"total": 2, "counts": {"old_epoch": 2}, "since_ms": None},
-                    "stall": {"gap_ms": 3000.0, "timeout_ms": 100.0}})
+                    "stall": {"gap_ms": 3000.0, "timeout_ms": 100.0},
+                    "dof_mismatch": {"total": 5, "counts": {"dof": 5}, "since_ms": None, "ours": 3}})
     assert set(samples) == set(SECURITY_EVENTS)
     for kind, fields in samples.items():
         line = security_line(kind, fields)

@@ -147,3 +147,27 @@ def test_insecure_needs_flag():
         Link(1, KEY, "operator")
     a, b = Link(1, None, "master", insecure=True), Link(1, None, "slave", insecure=True)
     assert b.receive(a.encode(0, 1.0, 2.0, 3.0), 1).integral == 2.0
+
+
+def test_multi_axis_link_and_dof_mismatch_refused_and_reported():
+    import numpy as np
+
+    m, s = Link(7, KEY, "master", dof=3), Link(7, KEY, "slave", dof=3)
+    m.candidate_epoch = s.epoch
+    d = m.encode(10 * MS, np.array([1.0, -2.0, 0.5]), np.array([0.1, 0.2, 0.3]), 1.0, b=np.array([10.0, 10.0, 4.0]),
+                 energy=np.array([0.0, 0.1, 0.2]))
+    assert len(d) == SIZE + 64
+    p = s.receive(d, 11 * MS)
+    assert p is not None and p.dof == 3 and p.wave.tolist() == [1.0, -2.0, 0.5] and p.b.tolist() == [10.0, 10.0, 4.0]
+    assert s.peer is p
+    # a 1-DOF slave refuses the 3-DOF master: counted as "dof" and reported once as dof_mismatch
+    one = Link(7, KEY, "slave")
+    m2 = Link(7, KEY, "master", dof=3)
+    m2.candidate_epoch = one.epoch
+    for k in range(5):
+        assert one.receive(m2.encode((20 + k) * MS, np.zeros(3), np.zeros(3), 0.0), (20 + k) * MS) is None
+    assert one.counters["dof"] == 5 and one.peer is None
+    ev = [e for e in one.take_events(10**12) if e.kind == "dof_mismatch"]  # the first at once, then rate-limited
+    assert sum(e.total for e in ev) == 5 and ev[0].total == 1 and ev[0].fields()["ours"] == 1
+    with pytest.raises(ValueError):
+        Link(7, KEY, "master", dof=0)

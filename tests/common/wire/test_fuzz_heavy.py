@@ -14,7 +14,7 @@ import threading
 import time
 
 from common.proto.link import Link
-from common.wire.packet import REASONS, SIZE
+from common.wire.packet import REASONS, SIZE, VERSION
 from probe.udpecho import KIND_REPLY, KIND_REQUEST, EchoResponder, EchoServer
 from probe.udpecho import decode as echo_decode
 from probe.udpecho import encode as echo_encode
@@ -58,7 +58,8 @@ def _mutants(rng: random.Random, valid: list[bytes], signed: set):
                     for _ in range(3)]
             gains = [rng.choice([float("nan"), -1.0, 0.0, 10.0, rng.uniform(-1e3, 1e3)]) for _ in range(2)]
             flags = rng.choice([0x08, 0x0C, 0x00, rng.randrange(256)])
-            body = struct.pack("<4sBBHQQQdddQQQddQQ", b"WTLP", 2, flags, rng.choice([0, 0, 1]),
+            # the dof field: mostly the receiver's 1, sometimes 0 (refused) or 2 (then the length is wrong)
+            body = struct.pack("<4sBBHQQQdddQQQddQQ", b"WTLP", VERSION, flags, rng.choice([1, 1, 1, 0, 2]),
                                rng.choice([7, 8]), rng.randrange(1 << 64), rng.randrange(1 << 64), *vals,
                                rng.randrange(1 << 64), rng.randrange(1 << 64), rng.randrange(1 << 64), *gains,
                                rng.randrange(1 << 64), rng.randrange(1 << 64))

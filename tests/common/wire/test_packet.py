@@ -38,7 +38,7 @@ def pkt(**kw) -> P.Packet:
 def test_size_and_layout_offsets():
     b = P.encode(pkt(seq=0x0102030405060708, send_ns=77, wave=-3.0, echo_dwell_ns=5, flags=P.FLAG_ECHO), KEY)
     assert len(b) == P.SIZE == 128
-    assert b[:4] == b"WTLP" and b[4] == 2 and b[5] == P.FLAG_ECHO and b[6:8] == b"\0\0"
+    assert b[:4] == b"WTLP" and b[4] == 3 and b[5] == P.FLAG_ECHO and b[6:8] == b"\1\0"  # version 3, dof 1
     assert struct.unpack_from("<Q", b, 8)[0] == 99
     assert struct.unpack_from("<Q", b, 16)[0] == 0x0102030405060708
     assert struct.unpack_from("<Q", b, 24)[0] == 77
@@ -65,6 +65,10 @@ def test_golden_files_decode_and_reencode_bytewise():
         assert got is not None, name
         for f, v in fields.items():
             g = getattr(got, f)
+            if isinstance(v, list):  # a multi-axis field
+                assert list(g) == v, (name, f)
+                assert [math.copysign(1, x) for x in g] == [math.copysign(1, x) for x in v], (name, f)
+                continue
             assert g == v, (name, f)
             if isinstance(v, float):
                 assert math.copysign(1, g) == math.copysign(1, v), (name, f)  # -0.0 survives
@@ -90,7 +94,9 @@ def test_each_rejection_reason():
     assert reason("a string") == "length"
     assert reason(b"XTLP" + good[4:]) == "magic"
     assert reason(good[:4] + b"\x01" + good[5:]) == "version"  # v1 (96 B) is refused by length first; v1 header here
-    assert reason(good[:6] + b"\x01\x00" + good[8:]) == "reserved"
+    assert reason(good[:6] + b"\x00\x00" + good[8:]) == "reserved"  # dof 0
+    assert reason(good[:6] + bytes([P.MAX_DOF + 1, 0]) + good[8:]) == "reserved"
+    assert reason(good[:6] + b"\x02\x00" + good[8:]) == "length"  # says 2 axes, carries 1
     assert reason(good[:5] + b"\x80" + good[6:]) == "reserved"
     assert reason(good[:-1] + bytes([good[-1] ^ 1])) == "bad_tag"
     assert reason(good[:40] + bytes([good[40] ^ 1]) + good[41:]) == "bad_tag"
@@ -105,6 +111,43 @@ def test_each_rejection_reason():
             assert reason(P.encode(pkt(**{f: bad}), KEY)) == "non_finite"
     for f, bad in (("b", 0.0), ("b", -1.0), ("sigma", -0.5)):
         assert reason(P.encode(pkt(**{f: bad}), KEY)) == "bad_gain"
+    # an authentic packet with another number of axes than ours
+    three = P.encode(pkt(dof=3, wave=[1.0, 2.0, 3.0], integral=[0.0] * 3, energy=[0.0] * 3), KEY)
+    c = P.Counters()
+    res = P.classify(three, KEY, dof=1)
+    assert res == "dof"
+    c.inc(res)
+    assert P.classify(good, KEY, dof=3) == "dof"
+    assert not isinstance(P.classify(three, KEY, dof=3), str)
+    # a non-finite or non-positive value on a further axis is refused like one on axis 0
+    for f, bad, why in (("wave", math.nan, "non_finite"), ("energy", math.inf, "non_finite"), ("b", 0.0, "bad_gain")):
+        arr = {"wave": [1.0, 2.0, 3.0], "integral": [0.0] * 3, "energy": [0.0] * 3, "b": [10.0] * 3}
+        arr[f] = [arr[f][0], arr[f][1], bad]
+        assert reason(P.encode(pkt(dof=3, **arr), KEY)) == why, f
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, P.MAX_DOF])
+def test_multi_axis_round_trip_and_size(n):
+    import numpy as np
+
+    rng = np.random.default_rng(n)
+    w, i, e = rng.normal(size=n), rng.normal(size=n), rng.uniform(0, 1, n)
+    b = rng.uniform(1, 50, n)
+    p = pkt(dof=n, wave=w if n > 1 else float(w[0]), integral=i if n > 1 else float(i[0]),
+            energy=e if n > 1 else float(e[0]), b=b if n > 1 else float(b[0]))
+    d = P.encode(p, KEY)
+    assert len(d) == P.size(n) == 128 + 32 * (n - 1)
+    got = _decode(d, KEY)
+    assert got.dof == n
+    for f, v in (("wave", w), ("integral", i), ("energy", e), ("b", b)):
+        np.testing.assert_array_equal(np.atleast_1d(getattr(got, f)), v)  # bit-exact: f64 on the wire
+    assert P.encode(got, KEY) == d
+    if n > 1:  # a scalar b is taken for every axis
+        assert _decode(P.encode(p._replace(b=7.0), KEY), KEY).b.tolist() == [7.0] * n
+        with pytest.raises(ValueError):
+            P.encode(p._replace(wave=w[:-1]), KEY)
+    with pytest.raises(ValueError):
+        P.encode(p._replace(dof=0), KEY)
 
 
 def test_replay_window_duplicates_too_old_and_out_of_order():
