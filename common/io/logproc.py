@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import NoSpaceError, UserError
-from common.io.mcaplog import Channel, cdr_layout, parse_ros2msg, registered
+from common.io.mcaplog import Channel, cdr_layout, flatten_row, has_arrays, parse_ros2msg, registered
 from common.io.shmring import ShmRing
 
 _ID = struct.Struct("<H")
@@ -181,7 +181,7 @@ class LogProcess:
         if text and parse_ros2msg(text) != list(fields):
             raise ValueError(f"{topic}: schema text does not match the fields")
         fmt, _, _ = cdr_layout(list(fields))
-        ch = Channel(self._next_id, topic, schema_name, fields, struct.Struct(fmt), text or "")
+        ch = Channel(self._next_id, topic, schema_name, fields, struct.Struct(fmt), text or "", has_arrays(fields))
         self._next_id += 1
         self._channels[topic] = ch
         self._send_control(b"R" + json.dumps({"id": ch.id, "topic": topic, "schema": schema_name,
@@ -202,7 +202,8 @@ class LogProcess:
             self._dropped += 1
             return False
         try:
-            rec = b"W" + _ID.pack(ch.id) + _T.pack(int(t_ns)) + ch.struct.pack(*values)
+            rec = b"W" + _ID.pack(ch.id) + _T.pack(int(t_ns)) + ch.struct.pack(
+                *(flatten_row(values) if ch.flat else values))
         except (struct.error, TypeError):
             self._dropped += 1
             return False

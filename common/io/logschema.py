@@ -40,12 +40,16 @@ class F(NamedTuple):
         Its unit ("" = dimensionless or a count).
     doc : str
         One line of meaning.
+    axis : bool
+        One value per axis: a multi-DOF daemon (``control.dof = n > 1``) logs it as the fixed array
+        ``type[n]`` (Foxglove plots ``x[0]``, ``x[1]``...); a 1-DOF one as the scalar ``type``.
     """
 
     name: str
     type: str
     unit: str = ""
     doc: str = ""
+    axis: bool = False
 
 
 class Topic(NamedTuple):
@@ -70,36 +74,36 @@ _STATE = (
     F("seq", "uint64", "", "sequence number of the packet sent this tick"),
     F("peer_seq", "uint64", "", "newest peer packet held this tick (0 before the first)"),
     F("peer_send_ns", "uint64", "ns", "its send stamp, the peer's monotonic clock (0 before the first)"),
-    F("x", "float64", "m", "position of this side's plant"),
-    F("xdot", "float64", "m/s", "velocity of this side's plant"),
-    F("f", "float64", "N", "force the plant sees from the channel (master: reflected; slave: PD force)"),
-    F("wave_out", "float64", "sqrt(W)", "wave sent this tick (master u, slave v), eq. (1)"),
-    F("wave_in", "float64", "sqrt(W)", "wave in the held packet"),
-    F("wave_used", "float64", "sqrt(W)", "wave applied after eq. (5) (0 in the safe state)"),
-    F("int_out", "float64", "sqrt(W) s", "running integral of the wave sent"),
-    F("int_in", "float64", "sqrt(W) s", "running integral in the held packet"),
-    F("int_used", "float64", "sqrt(W) s", "running integral of the wave used"),
-    F("delta", "float64", "sqrt(W) s", "integral mismatch Delta, eq. (5)"),
+    F("x", "float64", "m", "position of this side's plant", True),
+    F("xdot", "float64", "m/s", "velocity of this side's plant", True),
+    F("f", "float64", "N", "force the plant sees from the channel (master: reflected; slave: PD force)", True),
+    F("wave_out", "float64", "sqrt(W)", "wave sent this tick (master u, slave v), eq. (1)", True),
+    F("wave_in", "float64", "sqrt(W)", "wave in the held packet", True),
+    F("wave_used", "float64", "sqrt(W)", "wave applied after eq. (5) (0 in the safe state)", True),
+    F("int_out", "float64", "sqrt(W) s", "running integral of the wave sent", True),
+    F("int_in", "float64", "sqrt(W) s", "running integral in the held packet", True),
+    F("int_used", "float64", "sqrt(W) s", "running integral of the wave used", True),
+    F("delta", "float64", "sqrt(W) s", "integral mismatch Delta, eq. (5)", True),
     F("sigma", "float64", "1/s", "energy-balance gain in force"),
 )
 
 TOPICS: dict[str, Topic] = {
     "/master/state": Topic("waveteleop/msg/MasterState", (
         *_STATE,
-        F("f_h", "float64", "N", "operator force"),
+        F("f_h", "float64", "N", "operator force", True),
         F("flags", "uint32", "", "packet flags sent (bit 0 SAFE)"),
         F("has_peer", "uint8", "", "1: a live peer packet was used this tick"),
-        F("b", "float64", "N s/m", "wave impedance in force (the gain schedule's, ramped)"),
-        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used"),
+        F("b", "float64", "N s/m", "wave impedance in force (the gain schedule's, ramped; x the axis' b scale)", True),
+        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used", True),
     ), "one row per master tick"),
     "/slave/state": Topic("waveteleop/msg/SlaveState", (
         *_STATE,
-        F("f_env", "float64", "N", "environment (wall) force on the slave"),
+        F("f_env", "float64", "N", "environment (wall) force on the slave", True),
         F("flags", "uint32", "", "packet flags sent (bit 0 SAFE)"),
         F("has_peer", "uint8", "", "1: a live peer packet was used this tick"),
         F("safe", "uint8", "", "1: watchdog safe state"),
-        F("b", "float64", "N s/m", "wave impedance of the held packet (the slave decodes with it)"),
-        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used"),
+        F("b", "float64", "N s/m", "wave impedance of the held packet (the slave decodes with it)", True),
+        F("balance", "float64", "J", "passivity observer of the incoming direction: energy sent - used", True),
     ), "one row per slave tick"),
     "/master/delay": Topic("waveteleop/msg/Delay", (
         F("t_ns", "uint64", "ns", "monotonic time of the sample"),
@@ -158,20 +162,24 @@ SCHEMAS: dict[str, tuple[str, list[tuple[str, str]]]] = {
 UNITS: dict[str, dict[str, str]] = {t: {f.name: f.unit for f in tp.fields} for t, tp in TOPICS.items()}
 
 
-def fields(topic: str) -> list[tuple[str, str]]:
+def fields(topic: str, dof: int = 1) -> list[tuple[str, str]]:
     """A topic's fields.
 
     Parameters
     ----------
     topic : str
         One of :data:`TOPICS`.
+    dof : int
+        The daemon's number of axes: with ``dof > 1`` the per-axis fields are ``type[dof]`` arrays.
 
     Returns
     -------
     list of (str, str)
         ``(name, ros2 type)`` in row order.
     """
-    return SCHEMAS[topic][1]
+    if dof == 1:
+        return SCHEMAS[topic][1]
+    return [(f.name, f"{f.type}[{dof}]" if f.axis else f.type) for f in TOPICS[topic].fields]
 
 
 def unit(topic: str, name: str) -> str:
@@ -192,26 +200,28 @@ def unit(topic: str, name: str) -> str:
     return UNITS.get(topic, {}).get(LEGACY.get(name, name), "")
 
 
-def ros2msg(topic: str) -> str:
+def ros2msg(topic: str, dof: int = 1) -> str:
     """A topic's schema text: one ``type name  # [unit] meaning`` line per field.
 
     Parameters
     ----------
     topic : str
         One of :data:`TOPICS`.
+    dof : int
+        The number of axes (per-axis fields become ``type[dof]`` when > 1).
 
     Returns
     -------
     str
     """
     lines = []
-    for f in TOPICS[topic].fields:
+    for f, (_, typ) in zip(TOPICS[topic].fields, fields(topic, dof)):
         note = " ".join(x for x in (f"[{f.unit}]" if f.unit else "", f.doc) if x)
-        lines.append(f"{f.type} {f.name}" + (f"  # {note}" if note else ""))
+        lines.append(f"{typ} {f.name}" + (f"  # {note}" if note else ""))
     return "\n".join(lines) + "\n"
 
 
-def open_channels(log: McapLog, topics: list[str] | None = None) -> dict[str, Channel]:
+def open_channels(log: McapLog, topics: list[str] | None = None, dof: int = 1) -> dict[str, Channel]:
     """Register topics on a log with their schema texts.
 
     Parameters
@@ -220,13 +230,16 @@ def open_channels(log: McapLog, topics: list[str] | None = None) -> dict[str, Ch
         The log.
     topics : list of str, optional
         The topics (default: all).
+    dof : int
+        The daemon's number of axes (the state topics' per-axis fields are arrays when > 1).
 
     Returns
     -------
     dict of str to Channel
         Topic -> channel.
     """
-    return {t: log.channel(t, SCHEMAS[t][0], SCHEMAS[t][1], text=ros2msg(t)) for t in (topics or list(SCHEMAS))}
+    return {t: log.channel(t, SCHEMAS[t][0], fields(t, dof), text=ros2msg(t, dof))
+            for t in (topics or list(SCHEMAS))}
 
 
 def row(topic: str, **values: float) -> tuple:

@@ -62,19 +62,49 @@ TYPES: dict[str, tuple[str, int, str]] = {
 }
 
 
+def _base(typ: str) -> tuple[str, int]:
+    """``"float64[3]"`` -> ``("float64", 3)``; a plain primitive -> ``(typ, 0)`` (0: not an array)."""
+    if typ.endswith("]") and "[" in typ:
+        base, n = typ[:-1].split("[", 1)
+        if not n.isdigit() or int(n) < 1:
+            raise ValueError(f"unsupported array type {typ!r} (fixed-size arrays T[n] only)")
+        return base, int(n)
+    return typ, 0
+
+
 def cdr_layout(fields: list[tuple[str, str]]) -> tuple[str, list[int], int]:
-    """(struct format after the 4-byte header, field offsets, payload size) for CDR v1 alignment."""
+    """(struct format after the 4-byte header, field offsets, payload size) for CDR v1 alignment.
+
+    Fixed-size arrays ``T[n]`` (the per-axis fields of a multi-DOF state) are laid out as CDR does: ``n``
+    elements aligned to the element size, no length prefix."""
     fmt, offs, off = "<", [], 0
     for name, typ in fields:
-        if typ not in TYPES:
-            raise ValueError(f"field {name}: unsupported type {typ!r} (one of {', '.join(TYPES)})")
-        code, size, _ = TYPES[typ]
+        base, n = _base(typ)
+        if base not in TYPES:
+            raise ValueError(f"field {name}: unsupported type {typ!r} (one of {', '.join(TYPES)}, or T[n])")
+        code, size, _ = TYPES[base]
         pad = (-off) % size
-        fmt += "x" * pad + code
+        fmt += "x" * pad + (f"{n}{code}" if n else code)
         off += pad
         offs.append(off)
-        off += size
+        off += size * max(n, 1)
     return fmt, offs, off
+
+
+def has_arrays(fields) -> bool:
+    """Whether a channel's rows need :func:`flatten_row` before ``struct.pack``."""
+    return any(_base(t)[1] for _, t in fields)
+
+
+def flatten_row(values) -> list:
+    """A row whose per-axis fields are arrays (or sequences) as the flat list ``struct.pack`` takes."""
+    out: list = []
+    for v in values:
+        if isinstance(v, (np.ndarray, list, tuple)):
+            out.extend(np.asarray(v).ravel().tolist())
+        else:
+            out.append(v)
+    return out
 
 
 def ros2msg_text(fields: list[tuple[str, str]]) -> str:
@@ -101,6 +131,7 @@ class Channel:
     fields: tuple[tuple[str, str], ...]
     struct: struct.Struct = field(repr=False, compare=False)
     text: str = field(default="", repr=False, compare=False)  # ros2msg schema text (default: from fields)
+    flat: bool = field(default=False, repr=False, compare=False)  # rows carry arrays: flatten before packing
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -344,7 +375,7 @@ class McapLog:
         fmt, _, _ = cdr_layout(list(fields)) if fields else ("<", [], 0)
         if text and parse_ros2msg(text) != list(fields):
             raise ValueError(f"{topic}: schema text does not match the fields")
-        ch = Channel(self._next_id, topic, schema_name, fields, struct.Struct(fmt), text)
+        ch = Channel(self._next_id, topic, schema_name, fields, struct.Struct(fmt), text, has_arrays(fields))
         self._next_id += 1
         self._channels[topic] = ch
         self._q.append(("reg", ch, json_channel))  # never dropped
@@ -600,7 +631,7 @@ class McapLog:
                         kind, extra = values
                         data = json.dumps({"t_ns": t_ns, "kind": kind, **extra}, default=str).encode()
                     else:
-                        data = CDR_HEADER + ch.struct.pack(*values)
+                        data = CDR_HEADER + ch.struct.pack(*(flatten_row(values) if ch.flat else values))
                     lt = int(t_ns) + self.wall_offset_ns
                     self._w.add_message(self._ids[ch.id], log_time=lt, publish_time=lt, data=data)
                     self.written += 1
@@ -675,7 +706,11 @@ def _dtype(fields: list[tuple[str, str]], size: int) -> np.dtype:
     titles = [_ALIAS_OF.get(n) for n in names]
     if any(t in names for t in titles if t):
         titles = [None] * len(names)
-    return np.dtype({"names": names, "formats": [TYPES[t][2] for _, t in fields],
+    formats = []
+    for _, t in fields:
+        base, n = _base(t)
+        formats.append((TYPES[base][2], (n,)) if n else TYPES[base][2])
+    return np.dtype({"names": names, "formats": formats,
                      "offsets": offs, "itemsize": size, "titles": titles})
 
 

@@ -349,10 +349,35 @@ def master_step(x, xdot, F_h, v_m, mc: MasterCoeffs):
     u_m : float or ndarray
         Wave to send (sqrt(W)).
     """
-    sv = mc.s * v_m
-    xdot_new = (xdot + mc.h * (F_h + sv - mc.k * x)) * mc.g
+    x_new, xdot_new = master_plant_step(x, xdot, F_h, mc.s * v_m, mc)
     F_m, u_m = master_port(xdot_new, v_m, mc.b, mc.s)
-    return x + mc.dt * xdot_new, xdot_new, F_m, u_m
+    return x_new, xdot_new, F_m, u_m
+
+
+def master_plant_step(x, xdot, F_h, f, mc: MasterCoeffs):
+    """The master mass alone: ``M xddot = F_h + f - b*xdot - c*xdot - k*x`` with the damping ``b`` (the
+    commanded damping, ``mc.b``) and ``c`` taken implicitly in xdot (``mc.g``). :func:`master_step` is this
+    with ``f = sqrt(2b) v_m`` followed by the wave port; a device (common.science.device.SimMaster) runs it
+    on the force and damping a core commands.
+
+    Parameters
+    ----------
+    x, xdot : float or ndarray
+        Position (m) and velocity (m/s).
+    F_h : float or ndarray
+        Operator force (N).
+    f : float or ndarray
+        Commanded force besides the damping (N).
+    mc : MasterCoeffs
+        Constants made with the commanded damping as ``b``.
+
+    Returns
+    -------
+    x_new, xdot_new : float or ndarray
+        m, m/s.
+    """
+    xdot_new = (xdot + mc.h * (F_h + f - mc.k * x)) * mc.g
+    return x + mc.dt * xdot_new, xdot_new
 
 
 class SlaveCoeffs(NamedTuple):
@@ -470,6 +495,29 @@ def slave_step(x_s, xdot_s, x_sd, F_s, xdot_sd, F_env, sc: SlaveCoeffs):
     x_s_new, xdot_s_new, x_sd_new : float or ndarray
         m, m/s, m.
     """
-    xdot_new = xdot_s + sc.h * (F_s - F_env - sc.c * xdot_s)
-    return x_s + sc.dt * xdot_new, xdot_new, x_sd + sc.dt * xdot_sd
+    x_new, xdot_new = slave_plant_step(x_s, xdot_s, F_s, F_env, sc)
+    return x_new, xdot_new, x_sd + sc.dt * xdot_sd
+
+
+def slave_plant_step(x_s, xdot_s, F, F_env, sc: SlaveCoeffs):
+    """The slave mass alone, semi-implicit: velocity first under ``F - F_env - c*xdot``, then position.
+
+    Parameters
+    ----------
+    x_s, xdot_s : float or ndarray
+        Position (m) and velocity (m/s).
+    F : float or ndarray
+        Commanded force (N).
+    F_env : float or ndarray
+        Environment force (N).
+    sc : SlaveCoeffs
+        The slave's constants (``h``, ``c``, ``dt``).
+
+    Returns
+    -------
+    x_new, xdot_new : float or ndarray
+        m, m/s.
+    """
+    xdot_new = xdot_s + sc.h * (F - F_env - sc.c * xdot_s)
+    return x_s + sc.dt * xdot_new, xdot_new
 
