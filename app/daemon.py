@@ -193,7 +193,8 @@ class Loop:
         self.link = core.port.link
         self.ticker = Ticker(rate_hz, spin_ns=run.spin_us * 1000, max_catch_up=run.max_catch_up)
         topics = [f"/{role}/state", logschema.LOOP_TIMING, logschema.NET_COUNTERS, logschema.NET_CLOCK]
-        self.ch = logschema.open_channels(log, topics + [t for t in (side.topics if side else ()) if t not in topics])
+        self.ch = logschema.open_channels(log, topics + [t for t in (side.topics if side else ()) if t not in topics],
+                                          dof=core.dof)
         # the peer's monotonic clock, from the echoed stamps (logged on /net/clock): the link's own estimate,
         # the one its packet-age gate uses
         self.clock: ClockSync = self.link.clock
@@ -364,6 +365,8 @@ def add_common_arguments(p, role: str) -> None:
     p.add_argument("--emulate-delay", help="in-process delay on received packets, e.g. normal:50ms,5ms")
     p.add_argument("--timeout-ms", "--timeout", dest="timeout_ms", type=duration_arg("ms", unit="ms", allow_zero=False),
                    help="watchdog: safe state after this long without a valid packet, e.g. 100ms")
+    p.add_argument("--dof", type=int, help="number of axes of the wave channel and the device (control.dof; "
+                   "both daemons the same)")
     p.add_argument("--log", help="MCAP log path")
     p.add_argument("--log-max-s", type=duration_arg(allow_zero=False),
                    help="start a new log piece after this long, e.g. 10min (run.log_max_s; default 600 s)")
@@ -384,6 +387,7 @@ def load_daemon_config(cls, args, overrides: dict):
     numbers and gives the transport the session name."""
     ov = {"session": args.session, "link.key_file": args.key_file, "link.insecure": args.insecure,
           "link.emulate_delay": args.emulate_delay, "control.timeout_ms": args.timeout_ms, "run.log": args.log,
+          "control.dof": getattr(args, "dof", None),
           "run.log_max_s": args.log_max_s, "run.log_max_mb": args.log_max_mb, "run.log_keep": args.log_keep,
           "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
           "transport.listen": args.listen, "transport.connect": args.connect,

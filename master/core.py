@@ -17,12 +17,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from common.io.logschema import DelayRow, MasterState
-from common.proto.events import transition
+from common.proto.events import DeviceLost, transition
 from common.proto.link import Link
 from common.proto.peer import PeerPort, PortParams, TickOut
+from common.science.device import Device, SimMaster, zeros
 from common.science.passivity import GenerationGuard
-from common.science.plant import MasterCoeffs, OperatorProfile, hand_force, master_step
+from common.science.plant import MasterCoeffs, OperatorProfile
+from common.science.wave import master_port
 from common.wire.packet import FLAG_SAFE
 from master.events import Forecast, GainsChanged, ObserverTrip, OperatorStart
 from master.policy import GainPolicy
@@ -43,12 +47,28 @@ class MasterParams(PortParams):
         A deficit of the passivity observer above this counts as a trip (J): the policy forces sigma to 0.
     operator : OperatorProfile
         The simulated operator.
+    direction : tuple of float
+        With several axes: the direction the simulated operator pushes or reaches along (empty: the first
+        axis).
+    b_scale : tuple of float
+        With several axes: each axis' wave impedance as a multiple of the scheduled b (eq. 1 allows a
+        diagonal b; empty: all 1).
     """
 
     sigma_master: bool = True
     oneway_factor: float = 0.5
     observer_trip_j: float = 0.05
     operator: OperatorProfile = field(default_factory=OperatorProfile)
+    direction: tuple[float, ...] = ()
+    b_scale: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.b_scale and (len(self.b_scale) != self.dof or not all(x > 0 and math.isfinite(x)
+                                                                        for x in self.b_scale)):
+            raise ValueError(f"b_scale must be {self.dof} finite values > 0, got {self.b_scale}")
+        if self.direction and len(self.direction) != self.dof:
+            raise ValueError(f"direction must have {self.dof} values, got {len(self.direction)}")
 
 
 class MasterCore:
@@ -67,10 +87,20 @@ class MasterCore:
     inband_every : int, optional
         Feed the RTT the packets measure themselves (``Link.last_rtt_ns``) to the predictor every this many
         ticks (None: RTT samples come only through :meth:`rtt`, e.g. from a prober).
+    device : Device, optional
+        The operator's device (default: the simulated master and operator of ``params``).
     """
 
     def __init__(self, params: MasterParams, link: Link, policy: GainPolicy, predictor=None,
-                 inband_every: int | None = None):
+                 inband_every: int | None = None, device: Device | None = None):
+        if link.dof != params.dof:
+            raise ValueError(f"the link has {link.dof} axes, control.dof is {params.dof}")
+        self.dof = params.dof
+        self.dev = device if device is not None else SimMaster(params.plant, params.operator, 1.0 / params.rate_hz,
+                                                               params.dof, params.direction)
+        if self.dev.dof != params.dof:
+            raise ValueError(f"the device has {self.dev.dof} axes, control.dof is {params.dof}")
+        self._b_scale = np.asarray(params.b_scale, float) if params.b_scale else 1.0
         self.port = PeerPort(params.rate_hz, params.timeout_ms, link)
         self.link = link
         self.dt = self.port.dt
@@ -82,7 +112,9 @@ class MasterCore:
         self.mc = self._coeffs(policy.b)
         self.guard = GenerationGuard()
         self._guard_base = 0.0
-        self.x = self.xdot = 0.0
+        self.x = self.xdot = zeros(params.dof)
+        self.device_ok = True  # the device streams (a sample within the timeout)
+        self._safe_out = True  # the safe state the device was last told (it starts safe)
         self.last_rtt_ms = math.nan
         self.forecast_ms = math.nan
         self.observer_ok = True
@@ -94,7 +126,12 @@ class MasterCore:
 
     def _coeffs(self, b: float) -> MasterCoeffs:
         pl = self.p.plant
-        return MasterCoeffs.make(b, self.dt, pl.m_master, pl.b_master, pl.k_master)
+        return MasterCoeffs.make(self.axes_b(b), self.dt, pl.m_master, pl.b_master, pl.k_master)
+
+    def axes_b(self, b: float):
+        """The wave impedance of each axis for the scheduled ``b`` (N s/m): ``b`` for one axis, ``b * b_scale``
+        else."""
+        return b if self.dof == 1 else np.broadcast_to(b * self._b_scale, (self.dof,)).copy()
 
     # -- the peer port -----------------------------------------------------------------------------------
     def receive(self, datagram: bytes, now_ns: int):
@@ -214,35 +251,45 @@ class MasterCore:
             events.append(ev)
             if s.event == "resume":
                 self._guard_base = self.guard.generated
-        if self.k0 is None:
-            F_h = 0.0
+        safe = s.safe or not self.device_ok
+        if safe != self._safe_out:  # the device hears of it (a simulated operator starts at the first live tick)
+            self._safe_out = safe
+            self.dev.set_safe(now_ns, safe)
+        # the port as a force and a damping on the device (eq. 1: F_m = b xdot - sqrt(2b) v; the operator feels
+        # -F_m): in the safe state the incoming wave is treated as zero, so the port is a damper b: no force
+        # from the (lost) slave is displayed and the device cannot run away under the operator's push
+        v = s.wave_used
+        mc = self.mc
+        self.dev.command(now_ns, mc.s * v, mc.b)
+        st = self.dev.read(now_ns)
+        ok = st is not None and now_ns - st.t_ns <= self.port.timeout_ns
+        if ok != self.device_ok:
+            self.device_ok = ok
+            events.append(DeviceLost("master", not ok, None if st is None else (now_ns - st.t_ns) / 1e6))
+            safe = s.safe or not ok
+        if ok:
+            self.x, self.xdot, F_h = st.x, st.xdot, st.f_ext
+            F_m, u = master_port(self.xdot, v, mc.b, mc.s)  # u from the velocity the command produced
         else:
-            op = self.p.operator
-            t = (k - self.k0) * self.dt
-            if op.is_track:
-                r, rd = op.reference(float(t))
-                F_h = float(hand_force(r, rd, self.x, self.xdot, op.kh, op.bh))
-            else:
-                F_h = float(op.force(t))
-        # safe state: the incoming wave is treated as zero, so the port is a damper b: no force from the
-        # (lost) slave is displayed and the device cannot run away under the operator's push
-        self.x, self.xdot, F_m, u = master_step(self.x, self.xdot, F_h, s.wave_used, self.mc)
+            F_h = F_m = u = zeros(self.dof)  # no device: nothing is sent but a safe packet
         if not s.safe:
-            gen = self.guard.update(s.balance)
-            ok = gen - self._guard_base <= self.p.observer_trip_j
-            if not ok and self.observer_ok:
-                events.append(ObserverTrip(gen - self._guard_base, s.balance))
-            if not ok:
+            gen = self.guard.update(s.balance if self.dof == 1 else float(np.min(s.balance)))
+            ok_obs = gen - self._guard_base <= self.p.observer_trip_j
+            if not ok_obs and self.observer_ok:
+                events.append(ObserverTrip(gen - self._guard_base, float(np.sum(s.balance))))
+            if not ok_obs:
                 self._guard_base = gen  # re-arm: the policy holds sigma at 0 for its holdoff
-            self.observer_ok = ok
-        F_m, u = float(F_m), float(u)
-        seq, datagram = self.port.send(now_ns, u, sigma, s.safe, g.b)
+            self.observer_ok = ok_obs
+        if self.dof == 1:
+            F_m, u, F_h = float(F_m), float(u), float(F_h)
+        b_axes = self.mc.b if self.dof > 1 else g.b  # the coefficients were made for g.b (above)
+        seq, datagram = self.port.send(now_ns, u, sigma, safe, b_axes)
         has = s.seq >= 0
         state = MasterState(
             t_ns=now_ns, seq=seq, peer_seq=max(s.seq, 0), peer_send_ns=s.send_ns if has else 0, x=self.x,
             xdot=self.xdot, f=F_m, wave_out=u, wave_in=s.wave_hat, wave_used=s.wave_used, int_out=self.port.int_out,
             int_in=s.int_rx, int_used=s.int_used, delta=s.delta, sigma=sigma, f_h=F_h,
-            flags=FLAG_SAFE if s.safe else 0, has_peer=int(has and not s.safe), b=g.b, balance=s.balance)
+            flags=FLAG_SAFE if safe else 0, has_peer=int(has and not safe), b=b_axes, balance=s.balance)
         rows = ()
         if self._fresh_rtt:
             self._fresh_rtt = False

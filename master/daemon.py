@@ -110,7 +110,7 @@ def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
             predictor = make_predictor(cfg.probe.predictor)
         except ValueError as e:
             raise UserError(f"probe.predictor: {e}") from None
-    link = Link(session_id(cfg.session), key, "master", insecure=key is None,
+    link = Link(session_id(cfg.session), key, "master", insecure=key is None, dof=cfg.control.dof,
                 first_seq=time.monotonic_ns() // 1000)
     try:
         policy = GainPolicy(table, cfg.policy)

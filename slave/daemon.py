@@ -134,7 +134,7 @@ class SlaveRole:
     name = "slave"
 
     def build_core(self, cfg: SlaveConfig, key: bytes | None) -> SlaveCore:
-        link = Link(session_id(cfg.session), key, "slave", insecure=key is None,
+        link = Link(session_id(cfg.session), key, "slave", insecure=key is None, dof=cfg.control.dof,
                     first_seq=time.monotonic_ns() // 1000)
         return SlaveCore(cfg.control, link)
 

@@ -36,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--table", help="gain table JSON (default: the shipped one, master/table_default.json)")
     p.add_argument("--task", choices=("wall", "free", "cycle"), default="free",
                    help="the task both daemons simulate, and the table path the master follows (default free)")
+    p.add_argument("--dof", type=int, default=1, choices=range(1, 7), metavar="N",
+                   help="axes of the session (1-6; default 1): with N > 1 the simulated operator pushes along a "
+                        "diagonal and the slave meets a tilted planar wall, and the plots show each axis")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -71,6 +74,16 @@ def choose_mode(requested: str) -> tuple[str, str]:
     return ("netns", "") if ok else ("local", why)
 
 
+# the multi-DOF demo: a push along a diagonal into a wall tilted against it, so the axes couple through contact
+DEMO_DIRECTION = (1.0, 0.5, 0.25, 0.2, 0.15, 0.1)
+DEMO_WALL_NORMAL = (1.0, -0.3, 0.4, 0.0, 0.0, 0.0)
+
+
+def dof_toml(dof: int, key: str, values: tuple[float, ...]) -> str:
+    """A ``[control]`` TOML for an N-axis demo daemon: ``dof`` and its direction or wall normal."""
+    return f"[control]\ndof = {dof}\n{key} = [{', '.join(repr(v) for v in values[:dof])}]\n"
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
 
@@ -95,8 +108,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.json:
         print(f"gain table {table} (path tuned for {args.task}): {args.delay:g} ms -> b = {before[0]:.3g} N s/m, "
               f"sigma = {before[1]:g} 1/s; {args.step_to:g} ms -> b = {after[0]:.3g}, sigma = {after[1]:g}")
+    extra_m, extra_s = ["--task", args.task], ["--task", args.task]
+    if args.dof > 1:
+        (out / "master-dof.toml").write_text(dof_toml(args.dof, "direction", DEMO_DIRECTION))
+        (out / "slave-dof.toml").write_text(dof_toml(args.dof, "wall_normal", DEMO_WALL_NORMAL))
+        extra_m += ["--config", str(out / "master-dof.toml")]
+        extra_s += ["--config", str(out / "slave-dof.toml")]
     res = run_pair(out, table, args.duration, delay_ms=args.delay, step_to_ms=args.step_to, mode=mode,
-                   extra_master=["--task", args.task], extra_slave=["--task", args.task])
+                   extra_master=extra_m, extra_slave=extra_s)
     if res.returncodes.get("master") or res.returncodes.get("slave"):
         raise UserError(f"a daemon failed: {res.returncodes}\n{res.stderr.get('master', '')[-2000:]}\n"
                         f"{res.stderr.get('slave', '')[-2000:]}")
@@ -119,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         used[name] = {"used_of_received": held / max(received, 1),
                       "received_of_sent": received / max(other["net"]["tx"], 1)}
     summary = {"mode": res.mode, "out": str(out), "master": sm, "slave": ss, "metrics": mt, "injector": res.injector,
-               "task": args.task, "gain_switches": gains,
+               "task": args.task, "dof": args.dof, "gain_switches": gains,
                "b_range": [float(st["b"].min()), float(st["b"].max())],
                "sigma_range": [float(st["sigma"].min()), float(st["sigma"].max())],
                "packets_used": used}

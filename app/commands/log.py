@@ -447,7 +447,11 @@ def _panels(plt, panels: list, robust: tuple[str, ...]):
     axes = list(axes[:, 0])
     for ax, (ylabel, series) in zip(axes, panels, strict=True):
         for t, y, label in series:
-            ax.plot(t, y, lw=0.8, label=label)
+            if np.ndim(y) == 2:  # a multi-DOF field: one line per axis, labelled as Foxglove paths are (x[0])
+                for i in range(y.shape[1]):
+                    ax.plot(t, y[:, i], lw=0.8, label=f"{label}[{i}]")
+            else:
+                ax.plot(t, y, lw=0.8, label=label)
         ax.set_ylabel(ylabel, fontsize=8)
         if ylabel.startswith(robust):
             robust_ylim(ax, *[y for _, y, _ in series])

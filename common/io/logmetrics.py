@@ -46,7 +46,9 @@ def causal_error(rx: np.ndarray, tx: np.ndarray, field: str) -> dict:
     -------
     dict
         ``ticks``, ``held``, ``matched``, ``unmatched`` (held packets the sender's log does not hold),
-        and ``max_abs``, ``rms``, ``mean`` of the error in the field's unit (None without matches).
+        and ``max_abs``, ``rms``, ``mean`` of the error in the field's unit (None without matches). With several
+        axes these are of the error's Euclidean norm, and ``axes`` holds each axis' ``max_abs``, ``rms`` and
+        ``mean`` as lists.
 
     Raises
     ------
@@ -73,7 +75,14 @@ def causal_error(rx: np.ndarray, tx: np.ndarray, field: str) -> dict:
     err = rx_vals - tx_vals
     out = {"ticks": int(len(rx)), "held": int(held.sum()), "matched": int(found.sum()),
            "unmatched": int(held.sum() - found.sum())}
-    if len(err):
+    if len(err) and err.ndim == 2:
+        # several axes: the error is a vector; the headline figures are of its Euclidean norm, and each axis
+        # is reported too (``axes``)
+        norm = np.linalg.norm(err, axis=1)
+        out.update(max_abs=float(np.max(norm)), rms=float(np.sqrt(np.mean(norm ** 2))), mean=float(np.mean(norm)),
+                   axes={"max_abs": np.max(np.abs(err), axis=0).tolist(),
+                         "rms": np.sqrt(np.mean(err ** 2, axis=0)).tolist(), "mean": np.mean(err, axis=0).tolist()})
+    elif len(err):
         out.update(max_abs=float(np.max(np.abs(err))), rms=float(np.sqrt(np.mean(err ** 2))),
                    mean=float(np.mean(err)))
     else:

@@ -156,6 +156,39 @@ class Transition(Event):
         return {"side": self.side, "peer_seq": self.peer_seq}
 
 
+@dataclass(frozen=True)
+class DeviceLost(Event):
+    """The device behind the plant interface stopped streaming for longer than the watchdog timeout
+    (``device_lost``: the core is in the safe state) or streams again (``device_back``).
+
+    Parameters
+    ----------
+    side : str
+        ``master`` or ``slave``.
+    lost : bool
+        True: lost; False: back.
+    age_ms : float or None
+        Age of its newest sample (ms; None: it never sent one).
+    """
+
+    side: str
+    lost: bool
+    age_ms: float | None
+
+    @property
+    def kind(self) -> str:
+        return "device_lost" if self.lost else "device_back"
+
+    def fields(self) -> dict:
+        """The fields as logged.
+
+        Returns
+        -------
+        dict
+        """
+        return {"side": self.side, "age_ms": self.age_ms}
+
+
 def transition(kind: str | None, side: str, peer_seq: int) -> Transition | None:
     """The event of a receiver step's transition.
 

@@ -23,7 +23,7 @@ from common.proto.events import Event, PeerBye, Stall
 from common.proto.link import Link
 from common.science.plant import PlantParams
 from common.science.receiver import RxSample, WaveReceiver
-from common.wire.packet import FLAG_BYE, FLAG_SAFE, Packet
+from common.wire.packet import FLAG_BYE, FLAG_SAFE, MAX_DOF, Packet
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,10 @@ class PortParams:
     pc : bool
         The passivity controller on the incoming wave (common.science.passivity).
     plant : PlantParams
-        Both sides' plant parameters.
+        Both sides' plant parameters (the built-in simulated devices').
+    dof : int
+        Number of axes of the wave channel and the device (both daemons the same; packets of another dof
+        are refused).
     """
 
     rate_hz: float = field(default=1000.0, metadata={"min": 1.0, "max": 100_000.0})
@@ -50,11 +53,14 @@ class PortParams:
     timeout_ms: float = field(default=100.0, metadata={"min": 1})
     pc: bool = False
     plant: PlantParams = field(default_factory=PlantParams)
+    dof: int = field(default=1, metadata={"min": 1, "max": MAX_DOF})
 
     def __post_init__(self) -> None:
         # b = 0 ran (every wave then 0/0); rate_hz = 0 died in a ZeroDivisionError
         if not self.b > 0:
             raise ValueError(f"b must be > 0 N s/m, got {self.b}")
+        if not 1 <= self.dof <= MAX_DOF:
+            raise ValueError(f"dof must be in 1..{MAX_DOF}, got {self.dof}")
 
 
 @dataclass
@@ -89,19 +95,20 @@ class PeerPort:
     timeout_ms : float
         Watchdog timeout (ms); also the link's packet-age gate unless it has one, and its one-peer hold.
     link : Link
-        The authenticated link (owns sequence numbers and the newest packet).
+        The authenticated link (owns sequence numbers and the newest packet; its ``dof`` is the port's).
     """
 
     def __init__(self, rate_hz: float, timeout_ms: float, link: Link):
         self.dt = 1.0 / rate_hz
         self.link = link
-        self.rx = WaveReceiver(self.dt, int(timeout_ms * 1e6))
+        self.dof = link.dof
+        self.rx = WaveReceiver(self.dt, int(timeout_ms * 1e6), link.dof)
         # nothing older than the watchdog timeout reaches the plant; one peer: live = heard within it
         if link.max_age_ns is None:
             link.max_age_ns = self.rx.timeout_ns
         link.hold_ns = self.rx.timeout_ns
-        self.int_out = 0.0  # running integral of the wave we send (sqrt(W) s)
-        self.energy_out = 0.0  # running wave energy we send, 1/2 integral w^2 dt (J; in every packet)
+        self.int_out = self.rx.used  # running integral of the wave we send (sqrt(W) s; zero, per axis)
+        self.energy_out = self.rx.used  # running wave energy we send, 1/2 integral w^2 dt (J; in every packet)
         self.b_out = 10.0  # the wave impedance of our last packet (N s/m)
         self._events: list[Event] = []
         self._stalls_seen = 0
@@ -181,14 +188,14 @@ class PeerPort:
         ----------
         now_ns : int
             Send time (ns, our monotonic clock).
-        wave : float
-            The wave (sqrt(W)).
+        wave : float or ndarray
+            The wave (sqrt(W)), per axis.
         sigma : float
             Energy-balance gain in force (1/s).
         safe : bool
             Set ``FLAG_SAFE``.
-        b : float
-            The wave impedance ``wave`` was encoded with (N s/m).
+        b : float or ndarray
+            The wave impedance ``wave`` was encoded with (N s/m), scalar or per axis.
 
         Returns
         -------
@@ -196,8 +203,9 @@ class PeerPort:
             Its sequence number.
         datagram : bytes
         """
-        self.int_out += wave * self.dt
-        self.energy_out += 0.5 * wave * wave * self.dt
+        # not in place: with several axes these are arrays, and the rows already logged hold the old ones
+        self.int_out = self.int_out + wave * self.dt
+        self.energy_out = self.energy_out + 0.5 * wave * wave * self.dt
         self.b_out = b
         seq = self.link.next_seq
         return seq, self.link.encode(now_ns, wave, self.int_out, sigma, FLAG_SAFE if safe else 0, b=b,

@@ -154,7 +154,7 @@ class SimMaster:
         self._damping = None
 
     def _coeffs(self, damping) -> MasterCoeffs:
-        if self._mc is None or not np.array_equal(damping, self._damping):
+        if self._mc is None or (damping is not self._damping and not np.array_equal(damping, self._damping)):
             pl = self.p
             self._mc = MasterCoeffs.make(damping, self.dt, pl.m_master, pl.b_master, pl.k_master)
             self._damping = damping
@@ -260,7 +260,7 @@ class SimSlave:
         return DeviceState(self.x, self.xdot, self._f_env, now_ns)
 
     def command(self, now_ns: int, force, damping=0.0) -> None:
-        f = force if (np.ndim(damping) == 0 and damping == 0.0) else force - damping * self.xdot
+        f = force if (type(damping) is float and damping == 0.0) else force - damping * self.xdot
         f_env = self._f_env if self._f_env is not None else self.env_force()
         self._f_env = None
         self.x, self.xdot = slave_plant_step(self.x, self.xdot, f, f_env, self.sc)

@@ -22,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import numpy as np
+
 from common.science.integral import balance_step
 from common.science.passivity import passivity_step
 
@@ -161,14 +163,19 @@ class WaveReceiver:
     timeout_ns : int
         Watchdog timeout (ns): a held packet older than this, or a gap in our own ticks longer than
         this, puts the port in the safe state.
+    dof : int
+        Number of axes: the wave state is floats for one, arrays ``(dof,)`` for more (eq. (5) and the
+        observer run per axis).
     """
 
-    def __init__(self, dt: float, timeout_ns: int):
+    def __init__(self, dt: float, timeout_ns: int, dof: int = 1):
         self.dt = dt
         self.timeout_ns = timeout_ns
-        self.used = 0.0  # integral of the wave used (sqrt(W) s)
-        self.energy_in = 0.0  # sender's running wave energy in the newest packet used (J)
-        self.energy_used = 0.0  # what this port has used (J)
+        self.dof = dof
+        self._zero = 0.0 if dof == 1 else np.zeros(dof)
+        self.used = self._zero  # integral of the wave used (sqrt(W) s)
+        self.energy_in = self._zero  # sender's running wave energy in the newest packet used (J)
+        self.energy_used = self._zero  # what this port has used (J)
         self.safe = True  # until the first packet
         self._resync = True
         self.last_step_ns: int | None = None
@@ -231,7 +238,7 @@ class WaveReceiver:
         stall = self.check_stall(now_ns)
         self.last_step_ns = now_ns
         if held is None:
-            seq, send_ns, wave, integral, b = -1, 0, 0.0, 0.0, 10.0
+            seq, send_ns, wave, integral, b = -1, 0, self._zero, self._zero, 10.0
         else:
             seq, send_ns, wave, integral, b = held.seq, held.send_ns, held.wave, held.integral, held.b
             self.energy_in = held.energy
@@ -242,7 +249,7 @@ class WaveReceiver:
                 event = "safe"
             self.safe = True
             self._resync = True
-            return RxSample(wave, 0.0, integral, self.used, 0.0, seq, send_ns, True, event,
+            return RxSample(wave, self._zero, integral, self.used, self._zero, seq, send_ns, True, event,
                             b=b, balance=self.energy_in - self.energy_used, age_ns=age, stall=stall)
         if self.safe:
             event = "resume"
@@ -255,5 +262,7 @@ class WaveReceiver:
             self._resync = False
         out, self.used, delta, self.energy_used, balance = receive_step(
             wave, integral, self.used, self.energy_in, self.energy_used, sigma, self.dt, bool(pc))
-        return RxSample(wave, float(out), integral, float(self.used), float(delta), seq,
-                        send_ns, False, event, b=b, balance=float(balance), age_ns=age)
+        if self.dof == 1:  # no numpy scalars in the 1-DOF rows
+            out, self.used, delta, balance = float(out), float(self.used), float(delta), float(balance)
+        return RxSample(wave, out, integral, self.used, delta, seq, send_ns, False, event, b=b, balance=balance,
+                        age_ns=age)

@@ -264,10 +264,23 @@ def size(dof: int = 1) -> int:
 
 
 def _axes(name: str, v, n: int) -> np.ndarray:
+    if type(v) is np.ndarray and v.shape == (n,):  # the cores' case: no copy, no broadcast
+        return v
     a = np.asarray(v, dtype=float)
     if a.shape not in ((), (n,)):
         raise ValueError(f"packet {name} has shape {a.shape}, the packet has {n} axes")
     return np.broadcast_to(a, (n,))
+
+
+_AXES_STRUCT: dict[int, struct.Struct] = {}
+
+
+def _axes_struct(n: int) -> struct.Struct:
+    """The body of an n-axis packet: the 112 fixed bytes, then 4 (n-1) f64 (cached per n)."""
+    st = _AXES_STRUCT.get(n)
+    if st is None:
+        st = _AXES_STRUCT[n] = struct.Struct(_BODY.format + f"{4 * (n - 1)}d")
+    return st
 
 
 def encode(pkt: Packet, key: bytes | None) -> bytes:
@@ -297,16 +310,19 @@ def encode(pkt: Packet, key: bytes | None) -> bytes:
     n = pkt.dof
     if not 1 <= n <= MAX_DOF:
         raise ValueError(f"dof {n} is not in 1..{MAX_DOF}")
-    if n == 1:
-        wave, integral, b, energy, extra = pkt.wave, pkt.integral, pkt.b, pkt.energy, b""
-    else:
-        w, i, bb, e = (_axes(k, getattr(pkt, k), n) for k in ("wave", "integral", "b", "energy"))
-        wave, integral, b, energy = float(w[0]), float(i[0]), float(bb[0]), float(e[0])
-        extra = np.concatenate((w[1:], i[1:], bb[1:], e[1:])).astype("<f8").tobytes()
     try:  # struct range-checks every u64 (negative or >= 2**64 raises)
-        body = _BODY.pack(MAGIC, VERSION, pkt.flags, n, pkt.session, pkt.seq, pkt.send_ns, wave,
-                          integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
-                          b, energy, pkt.epoch, pkt.echo_epoch) + extra
+        if n == 1:
+            body = _BODY.pack(MAGIC, VERSION, pkt.flags, n, pkt.session, pkt.seq, pkt.send_ns, pkt.wave,
+                              pkt.integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
+                              pkt.b, pkt.energy, pkt.epoch, pkt.echo_epoch)
+        else:
+            # one numpy call for the four arrays, then plain floats (per-call numpy overhead dominates at n <= 16)
+            a = np.concatenate((_axes("wave", pkt.wave, n), _axes("integral", pkt.integral, n),
+                                _axes("b", pkt.b, n), _axes("energy", pkt.energy, n))).tolist()
+            body = _axes_struct(n).pack(MAGIC, VERSION, pkt.flags, n, pkt.session, pkt.seq, pkt.send_ns, a[0],
+                                        a[n], pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
+                                        a[2 * n], a[3 * n], pkt.epoch, pkt.echo_epoch,
+                                        *a[1:n], *a[n + 1:2 * n], *a[2 * n + 1:3 * n], *a[3 * n + 1:])
     except struct.error as e:
         raise ValueError(f"packet field out of range: {e} ({pkt})") from None
     return body + _tag(key, body)
@@ -344,12 +360,14 @@ def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | Non
     if not (b > 0 and sigma >= 0):
         return "bad_gain"  # a b <= 0 would make every decoded force 0/0; a negative sigma is not a gain
     if n > 1:
-        rest = np.frombuffer(data, dtype="<f8", count=4 * (n - 1), offset=_BODY.size).reshape(4, n - 1)
-        if not np.isfinite(rest).all():
+        axes = np.empty((4, n))
+        axes[:, 0] = (wave, integ, b, energy)
+        axes[:, 1:] = np.frombuffer(data, dtype="<f8", count=4 * (n - 1), offset=_BODY.size).reshape(4, n - 1)
+        if not np.isfinite(axes).all():
             return "non_finite"
-        if not (rest[2] > 0).all():
+        if not (axes[2] > 0).all():
             return "bad_gain"
-        wave, integ, b, energy = (np.concatenate(([x], r)) for x, r in zip((wave, integ, b, energy), rest))
+        wave, integ, b, energy = axes  # views of one array: rows of (4, n)
     return Packet(sess, seq, send_ns, wave, integ, sigma, flags, eseq, esend, edwell, b, energy, epoch, eepoch, n)
 
 

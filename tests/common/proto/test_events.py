@@ -10,7 +10,7 @@ import pytest
 
 from common.io.mcaplog import McapLog, read_log
 from common.proto import events
-from common.proto.events import Event, PeerBye, PeerEpoch, Refused, Stall, Transition, transition
+from common.proto.events import DeviceLost, Event, PeerBye, PeerEpoch, Refused, Stall, Transition, transition
 
 # event -> (kind, fields) exactly as the link, the peer port and the cores logged them before
 # (common/proto/link.py, common/proto/peer.py, master/core.py, slave/core.py at fba6fc8)
@@ -25,6 +25,9 @@ OLD_FORMAT = [
     (PeerBye(41), "peer_bye", {"seq": 41}),
     (Transition("safe", "slave", 12), "safe", {"side": "slave", "peer_seq": 12}),
     (Transition("resume", "master", 13), "resume", {"side": "master", "peer_seq": 13}),
+    # new with the plant interface (issue 12)
+    (DeviceLost("slave", True, 101.5), "device_lost", {"side": "slave", "age_ms": 101.5}),
+    (DeviceLost("master", False, 0.5), "device_back", {"side": "master", "age_ms": 0.5}),
 ]
 
 
