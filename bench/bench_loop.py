@@ -55,29 +55,18 @@ def _timed(fn, *args, **kw) -> dict:
     return box["r"]
 
 
-def bare_sleep() -> dict:
+def bare(spin_ns: int = 0) -> dict:
+    """A bare loop to absolute deadlines: ``time.sleep`` to the deadline (``spin_ns`` 0), or to ``spin_ns``
+    (ns) before it and then busy-wait (the sleep+spin floor)."""
     clock = time.monotonic_ns
     late = np.zeros(N, np.int64)
     t0 = clock()
     for k in range(N):
         d = t0 + k * PERIOD
         r = d - clock()
-        if r > 0:
-            time.sleep(r / 1e9)
-        late[k] = clock() - d
-    return _stats(late)
-
-
-def bare_spin() -> dict:
-    clock = time.monotonic_ns
-    late = np.zeros(N, np.int64)
-    t0 = clock()
-    for k in range(N):
-        d = t0 + k * PERIOD
-        r = d - clock()
-        if r > SPIN:
-            time.sleep((r - SPIN) / 1e9)
-        while clock() < d:
+        if r > spin_ns:
+            time.sleep((r - spin_ns) / 1e9)
+        while spin_ns and clock() < d:
             pass
         late[k] = clock() - d
     return _stats(late)
@@ -124,7 +113,7 @@ def _line(name: str, s: dict) -> str:
 
 
 def main() -> int:
-    res = {"bare time.sleep": _timed(bare_sleep), "bare sleep+spin 250 (floor)": _timed(bare_spin),
+    res = {"bare time.sleep": _timed(bare), "bare sleep+spin 250 (floor)": _timed(bare, SPIN),
            "Ticker fixed 250 us spin": _timed(ticker, adaptive=False), "Ticker adaptive spin": _timed(ticker),
            "Ticker adaptive + McapLog 3ch": _timed(ticker, with_log=True)}
     for name, s in res.items():
