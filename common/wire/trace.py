@@ -92,24 +92,11 @@ CANONICAL_HEADER = "t_s,rtt_ms"
 
 
 def parse_canonical_csv(text: str, source: str = "<text>") -> Trace:
-    """Parse the canonical CSV (``t_s,rtt_ms``; an empty ``rtt_ms`` is a lost probe).
+    """Parse the canonical CSV (``t_s,rtt_ms``; an empty ``rtt_ms`` is a lost probe); ``text`` and ``source``
+    as for :func:`parse_trace`.
 
-    Parameters
-    ----------
-    text : str
-        The file's text.
-    source : str
-        Its name, for messages.
-
-    Returns
-    -------
-    Trace
-
-    Raises
-    ------
-    TraceError
-        Naming the line: a bad header, field count or number, a negative or non-finite value, or time going
-        backwards by half a typical interval or more.
+    Raises :class:`TraceError` naming the line: a bad header, field count or number, a negative or non-finite
+    value, or time going backwards by half a typical interval or more.
     """
     lines = text.splitlines()
     if not lines or lines[0].strip().replace(" ", "") != CANONICAL_HEADER:
@@ -175,23 +162,15 @@ _LOST = re.compile(
 )
 
 
+def _first_line(text: str) -> str:
+    """The first non-blank line of ``text``, stripped ("" when there is none)."""
+    return next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
+
+
 def looks_like_ping(text: str) -> bool:
-    """Whether the first non-empty line is a ping header or reply (used for auto-detection).
-
-    Parameters
-    ----------
-    text : str
-        The file's text.
-
-    Returns
-    -------
-    bool
-    """
-    for line in text.splitlines():
-        s = line.strip()
-        if s:
-            return bool(_HEADER.match(s) or _REPLY_LIKE.match(s))
-    return False
+    """Whether the first non-empty line of ``text`` is a ping header or reply (used for auto-detection)."""
+    first = _first_line(text)
+    return bool(_HEADER.match(first) or _REPLY_LIKE.match(first))
 
 
 def _check_interval(interval_s: float | None, source: str) -> None:
@@ -199,34 +178,63 @@ def _check_interval(interval_s: float | None, source: str) -> None:
         raise TraceError(f"{source}: interval must be a positive number of seconds, got {interval_s!r}")
 
 
-def _numbered_lines(text: str) -> tuple[list[tuple[int, str, str]], int, bool]:
-    """The non-blank lines as (1-based number, line, stripped line); the number of the last of them; and
-    whether the text ends mid-line (a writer interrupted by Ctrl-C or a full disk leaves no line end)."""
-    numbered = [(n, ln, ln.strip()) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip()]
-    return numbered, numbered[-1][0] if numbered else 0, not text.endswith(("\n", "\r"))
+def _numbered_lines(text: str) -> list[tuple[int, str, str, bool]]:
+    """The non-blank lines as (1-based number, line, stripped line, cut): ``cut`` is true for the last one
+    when the text ends mid-line (a writer interrupted by Ctrl-C or a full disk leaves no line end)."""
+    numbered = [(n, ln, ln.strip(), False) for n, ln in enumerate(text.splitlines(), start=1) if ln.strip()]
+    if numbered and not text.endswith(("\n", "\r")):
+        numbered[-1] = (*numbered[-1][:3], True)
+    return numbered
+
+
+def _bad_line(source: str, n: int, line: str, what: str, droppable: bool) -> str:
+    """A line that does not parse: a :class:`TraceError` naming it, or, when ``droppable`` (a truncated last
+    line), a :class:`TraceWarning`, its message returned for :attr:`Trace.warnings` (the caller stops there)."""
+    if not droppable:
+        raise TraceError(f"{source}:{n}: {what}: {line!r}")
+    msg = f"{source}:{n}: dropped the truncated last line ({what}): {line!r}"
+    warnings.warn(msg, TraceWarning, stacklevel=3)
+    return msg
+
+
+def _rtt(text: str, source: str, n: int, line: str) -> float:
+    """A reply's RTT field (ms): a finite number >= 0, else a :class:`TraceError` naming the line."""
+    try:
+        rtt = float(text)
+    except ValueError:
+        raise TraceError(f"{source}:{n}: RTT is not a number: {line!r}") from None
+    if not math.isfinite(rtt) or rtt < 0:
+        raise TraceError(f"{source}:{n}: RTT out of range: {line!r}")
+    return rtt
+
+
+def _send_times(full: np.ndarray, seqs: np.ndarray, stamps: np.ndarray, interval_s: float | None,
+                extrapolate_before: bool = True) -> np.ndarray:
+    """The send time (s since the first) of every probe of ``full`` (consecutive sequence numbers).
+
+    With stamps (``stamps[i]``: the send time of reply ``seqs[i]``, s; ``seqs`` ascending): interpolated by
+    sequence, extrapolated past the last stamp (and, with ``extrapolate_before``, before the first; else
+    held) at the median step per sequence number (``interval_s`` or 1 s with a single stamp), kept
+    monotonic where the clock stepped back. Without: ``interval_s`` (s; None: 1 s) apart.
+    """
+    if not len(stamps):
+        return (full - full[0]) * (interval_s or 1.0)
+    step = float(np.median(np.diff(stamps) / np.diff(seqs))) if len(seqs) >= 2 else (interval_s or 1.0)
+    t = np.interp(full, seqs, stamps)
+    after = full > seqs[-1]
+    t[after] = stamps[-1] + (full[after] - seqs[-1]) * step
+    if extrapolate_before:
+        before = full < seqs[0]
+        t[before] = stamps[0] - (seqs[0] - full[before]) * step
+    return np.maximum.accumulate(t - t[0])
 
 
 def parse_ping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
-    """Parse raw ``ping`` output (iputils with or without ``-D``, BusyBox, macOS; rules: module docstring).
+    """Parse raw ``ping`` output (iputils with or without ``-D``, BusyBox, macOS; rules: module docstring);
+    arguments as for :func:`parse_trace`, ``interval_s`` (s) inferred from the statistics line when not given
+    (else 1 s).
 
-    Parameters
-    ----------
-    text : str
-        The captured output.
-    source : str
-        Its name, for messages.
-    interval_s : float, optional
-        The probe interval (s) for output without ``-D`` stamps (else inferred from the statistics line,
-        else 1 s).
-
-    Returns
-    -------
-    Trace
-
-    Raises
-    ------
-    TraceError
-        A line that is not what ping writes, naming the file and line.
+    Raises :class:`TraceError` for a line that is not what ping writes, naming the file and line.
     """
     _check_interval(interval_s, source)
     seqs: list[int] = []
@@ -239,8 +247,7 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
     wrap = 0
     last_raw: int | None = None
     dropped: list[str] = []
-    numbered, last_line, cut = _numbered_lines(text)
-    for n, line, s in numbered:
+    for n, line, s, cut in _numbered_lines(text):
         m = _REPLY.match(s)
         if m is None:
             lm = _LOST.match(s)
@@ -255,10 +262,8 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
             if _INFO.match(s) and not _REPLY_LIKE.match(s):
                 continue
             what = "malformed ping reply" if _REPLY_LIKE.match(s) else "not a ping output line"
-            if n == last_line and seqs and cut and _CUT.match(s):
-                dropped.append(_truncated(source, n, line, what))
-                break
-            raise TraceError(f"{source}:{n}: {what}: {line!r}")
+            dropped.append(_bad_line(source, n, line, what, bool(cut and seqs and _CUT.match(s))))
+            break
         if "DUP!" in m["rest"]:
             continue
         raw = int(m["seq"])
@@ -271,12 +276,7 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
             wrap -= 65536  # a late reply from before the wrap
         last_raw = raw
         seq = raw + wrap
-        try:
-            rtt = float(m["rtt"])
-        except ValueError:
-            raise TraceError(f"{source}:{n}: RTT is not a number: {line!r}") from None
-        if not math.isfinite(rtt) or rtt < 0:
-            raise TraceError(f"{source}:{n}: RTT out of range: {line!r}")
+        rtt = _rtt(m["rtt"], source, n, line)
         has_stamp = m["stamp"] is not None
         if seqs and has_stamp != bool(stamps):
             raise TraceError(f"{source}:{n}: mixes lines with and without -D timestamps")
@@ -305,33 +305,12 @@ def parse_ping_output(text: str, source: str = "<text>", interval_s: float | Non
     full = np.arange(first, last + 1)
     rtt_full = np.full(len(full), math.nan)
     rtt_full[seq_a - first] = rtt_a
-    if stamps:
-        st_a = np.asarray(stamps, float)[order]
-        if len(st_a) >= 2:
-            step = float(np.median(np.diff(st_a) / np.diff(seq_a)))
-        else:
-            step = interval_s or 1.0
-        # Lost probes get a send time interpolated by sequence (extrapolated at the ends).
-        t_full = np.interp(full, seq_a, st_a)
-        after = full > seq_a[-1]
-        t_full[after] = st_a[-1] + (full[after] - seq_a[-1]) * step
-        t_full = t_full - t_full[0]
-        if np.any(np.diff(t_full) < 0):
-            t_full = np.maximum.accumulate(t_full)  # clock steps backwards: keep time monotonic
-    else:
-        if interval_s is None:
-            if transmitted and transmitted > 1 and elapsed_ms:
-                interval_s = elapsed_ms / 1000.0 / (transmitted - 1)
-            else:
-                interval_s = 1.0
-        t_full = (full - first) * interval_s
+    if not stamps and interval_s is None and transmitted and transmitted > 1 and elapsed_ms:
+        interval_s = elapsed_ms / 1000.0 / (transmitted - 1)
+    # Probes reported lost before the first reply keep its send time (they are not extrapolated).
+    t_full = _send_times(full, seq_a, np.asarray(stamps, float)[order] if stamps else np.zeros(0), interval_s,
+                         extrapolate_before=False)
     return Trace(np.asarray(t_full, float), rtt_full, source, tuple(dropped))
-
-
-def _truncated(source: str, n: int, line: str, what: str) -> str:
-    msg = f"{source}:{n}: dropped the truncated last line ({what}): {line!r}"
-    warnings.warn(msg, TraceWarning, stacklevel=3)
-    return msg
 
 
 # --- fping ---------------------------------------------------------------------------------------------
@@ -345,44 +324,15 @@ _FPING_SUMMARY = re.compile(r"(?P<host>\S+)\s+:\s+xmt/rcv/%(?:loss|return) = (?P
 
 
 def looks_like_fping(text: str) -> bool:
-    """Whether the first non-empty line is an fping reply or loss line (used for auto-detection).
-
-    Parameters
-    ----------
-    text : str
-        The file's text.
-
-    Returns
-    -------
-    bool
-    """
-    for line in text.splitlines():
-        s = line.strip()
-        if s:
-            return bool(_FPING_LIKE.match(s))
-    return False
+    """Whether the first non-empty line of ``text`` is an fping reply or loss line (used for auto-detection)."""
+    return bool(_FPING_LIKE.match(_first_line(text)))
 
 
 def parse_fping_output(text: str, source: str = "<text>", interval_s: float | None = None) -> Trace:
-    """Parse ``fping -D -e -c N HOST`` (or without ``-D``) output (module docstring).
+    """Parse ``fping -D -e -c N HOST`` (or without ``-D``) output (module docstring); arguments as for
+    :func:`parse_trace`.
 
-    Parameters
-    ----------
-    text : str
-        The captured output.
-    source : str
-        Its name, for messages.
-    interval_s : float, optional
-        The probe interval (s) for output without ``-D`` stamps.
-
-    Returns
-    -------
-    Trace
-
-    Raises
-    ------
-    TraceError
-        A line that does not parse, or lines of a second target.
+    Raises :class:`TraceError` for a line that does not parse, or lines of a second target.
     """
     _check_interval(interval_s, source)
     rtt_by_seq: dict[int, float] = {}
@@ -391,19 +341,17 @@ def parse_fping_output(text: str, source: str = "<text>", interval_s: float | No
     host: str | None = None
     transmitted: int | None = None
     dropped: list[str] = []
-    numbered, last_line, cut = _numbered_lines(text)
-    for n, line, s in numbered:
+    for n, line, s, cut in _numbered_lines(text):
+        summary = _FPING_SUMMARY.match(s)  # never a reply or loss line: no ``[N]``
+        if summary is not None:
+            transmitted = int(summary["tx"])
+            continue
         m = _FPING.match(s)
         if m is None:
-            sm = _FPING_SUMMARY.match(s)
-            if sm is not None:
-                transmitted = int(sm["tx"])
-                continue
             what = "malformed fping line" if _FPING_LIKE.match(s) else "not an fping output line"
-            if n == last_line and seen and cut and (_FPING_LIKE.match(s) or _CUT.match(s)):
-                dropped.append(_truncated(source, n, line, what))
-                break
-            raise TraceError(f"{source}:{n}: {what}: {line!r}")
+            droppable = bool(cut and seen and (_FPING_LIKE.match(s) or _CUT.match(s)))
+            dropped.append(_bad_line(source, n, line, what, droppable))
+            break
         if host is None:
             host = m["host"]
         elif m["host"] != host:
@@ -414,13 +362,7 @@ def parse_fping_output(text: str, source: str = "<text>", interval_s: float | No
         seen.add(seq)
         if m["lost"]:
             continue
-        try:
-            rtt = float(m["rtt"])
-        except ValueError:
-            raise TraceError(f"{source}:{n}: RTT is not a number: {line!r}") from None
-        if not math.isfinite(rtt) or rtt < 0:
-            raise TraceError(f"{source}:{n}: RTT out of range: {line!r}")
-        rtt_by_seq[seq] = rtt
+        rtt = rtt_by_seq[seq] = _rtt(m["rtt"], source, n, line)
         if m["stamp"] is not None:
             stamp_by_seq[seq] = float(m["stamp"]) - rtt / 1000.0
     if not rtt_by_seq:
@@ -432,16 +374,8 @@ def parse_fping_output(text: str, source: str = "<text>", interval_s: float | No
     rtt_full = np.full(full.size, math.nan)
     for q, r in rtt_by_seq.items():
         rtt_full[q - first] = r
-    if stamp_by_seq:
-        ks = np.array(sorted(stamp_by_seq))
-        st = np.array([stamp_by_seq[k] for k in ks])
-        step = float(np.median(np.diff(st) / np.diff(ks))) if ks.size >= 2 else (interval_s or 1.0)
-        t = np.interp(full, ks, st)
-        t[full > ks[-1]] = st[-1] + (full[full > ks[-1]] - ks[-1]) * step
-        t[full < ks[0]] = st[0] - (ks[0] - full[full < ks[0]]) * step
-        t = np.maximum.accumulate(t - t[0])
-    else:
-        t = (full - first) * (interval_s or 1.0)
+    ks = np.array(sorted(stamp_by_seq), dtype=np.int64)
+    t = _send_times(full, ks, np.array([stamp_by_seq[k] for k in ks], float), interval_s)
     return Trace(np.asarray(t, float), rtt_full, source, tuple(dropped))
 
 
@@ -449,23 +383,10 @@ def parse_fping_output(text: str, source: str = "<text>", interval_s: float | No
 
 
 def parse_irtt_json(text: str, source: str = "<text>") -> Trace:
-    """Parse irtt's JSON output (``irtt client -o FILE``; module docstring).
+    """Parse irtt's JSON output (``irtt client -o FILE``; module docstring); ``text`` and ``source`` as for
+    :func:`parse_trace`.
 
-    Parameters
-    ----------
-    text : str
-        The JSON text.
-    source : str
-        Its name, for messages.
-
-    Returns
-    -------
-    Trace
-
-    Raises
-    ------
-    TraceError
-        Not JSON, or no usable round trips.
+    Raises :class:`TraceError`: not JSON, or no usable round trips.
     """
     try:
         doc = json.loads(text)
@@ -536,13 +457,14 @@ def parse_trace(text: str, source: str = "<text>", interval_s: float | None = No
     Returns
     -------
     Trace
+        Every probe in sequence order, a lost one with NaN RTT.
 
     Raises
     ------
     TraceError
-        An unknown format or a line that does not parse.
+        An unknown format or a line that does not parse, naming the file and line.
     """
-    first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
+    first = _first_line(text)
     if first.replace(" ", "") == CANONICAL_HEADER:
         return parse_canonical_csv(text, source)
     if first.startswith("{"):
@@ -568,6 +490,7 @@ def load_trace(path: str | Path, interval_s: float | None = None) -> Trace:
     Returns
     -------
     Trace
+        As :func:`parse_trace`, with the path as ``source``.
 
     Raises
     ------
