@@ -211,26 +211,8 @@ def evaluate(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int =
 
 def evaluate_upper(rtt_ms: np.ndarray, predictors: Sequence[Predictor], horizon: int = 1, q: float = 0.95
                    ) -> tuple[dict[str, Scores], np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`evaluate` with the upper bounds.
-
-    Parameters
-    ----------
-    rtt_ms : ndarray
-        The trace (ms; NaN: lost).
-    predictors : sequence of Predictor
-        Fresh predictors.
-    horizon : int
-        H (samples).
-    q : float
-        The bound's quantile.
-
-    Returns
-    -------
-    scores : dict of str to Scores
-    forecasts, upper : ndarray
-        (predictors, samples) (ms).
-    mask : ndarray of bool
-    """
+    """:func:`evaluate` (the same arguments, scores, forecasts and mask) with the upper bounds at quantile
+    ``q``: ``(scores, forecasts, upper, mask)``, ``upper`` shaped like the forecasts, (predictors, samples) (ms)."""
     x = np.asarray(rtt_ms, float)
     fc, upper = run_forecasts_upper(x, predictors, horizon, None, q)
     mask = np.isfinite(x) & np.all(np.isfinite(fc), axis=0)

@@ -81,20 +81,8 @@ class IcmpCore:
         self.tracker = Tracker(timeout_ns)
 
     def request(self, seq: int, now_ns: int) -> bytes:
-        """The echo request of a probe, recorded as sent.
-
-        Parameters
-        ----------
-        seq : int
-            Full sequence number (its low 16 bits go in the header).
-        now_ns : int
-            Send time (ns, monotonic clock).
-
-        Returns
-        -------
-        bytes
-            The ICMP message.
-        """
+        """:meth:`ProbeCore.request`: the ICMP echo request of probe ``seq`` (the full number in the body, its
+        low 16 bits in the header) sent at ``now_ns`` (ns, monotonic clock), recorded as sent."""
         body = _BODY.pack(self.nonce, seq).ljust(self.payload_size, b"\xa5")
         hdr = _HDR.pack(ICMP_ECHO_REQUEST, 0, 0, self.ident, seq & 0xFFFF)
         csum = checksum(hdr + body)
@@ -141,20 +129,8 @@ class IcmpCore:
         return seq
 
     def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None:
-        """The sample of an echo reply.
-
-        Parameters
-        ----------
-        data : bytes
-            The datagram.
-        recv_ns : int
-            Its receive time (ns, monotonic clock; the kernel stamp when there is one).
-
-        Returns
-        -------
-        Sample or None
-            None when it is not ours, or a late or duplicate reply.
-        """
+        """:meth:`ProbeCore.on_datagram` for an echo reply, ``recv_ns`` (ns, monotonic clock) the kernel's
+        receive stamp when there is one; None when it is not ours, or a late or duplicate reply."""
         seq = self.parse(data)
         if seq is None:
             return None

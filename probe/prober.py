@@ -270,18 +270,8 @@ class Tracker:
         return Sample(seq, sent, rtt / 1e6, offset_ms)
 
     def expire(self, now_ns: int) -> list[Sample]:
-        """Probes older than the timeout, as lost samples.
-
-        Parameters
-        ----------
-        now_ns : int
-            Current time (ns, monotonic clock).
-
-        Returns
-        -------
-        list of Sample
-            Oldest first, ``rtt_ms`` NaN.
-        """
+        """The probes outstanding for the timeout or longer at ``now_ns`` (ns, monotonic clock), as lost samples
+        (``rtt_ms`` NaN), oldest first."""
         out = []
         while self._out:
             seq, sent = next(iter(self._out.items()))
@@ -320,40 +310,18 @@ class Tracker:
 
 
 class ProbeCore(Protocol):
-    """Sans-I/O protocol core: bytes in, bytes out, time as an argument."""
+    """Sans-I/O protocol core: bytes in, bytes out, time as an argument (ns, monotonic clock)."""
 
     tracker: Tracker
 
     def request(self, seq: int, now_ns: int) -> bytes:
-        """The request datagram of a probe (recorded as sent in ``tracker``).
-
-        Parameters
-        ----------
-        seq : int
-            Sequence number.
-        now_ns : int
-            Send time (ns, monotonic clock).
-
-        Returns
-        -------
-        bytes
-        """
+        """The request datagram of probe ``seq`` sent at ``now_ns`` (ns, monotonic clock), recorded as sent in
+        ``tracker``."""
         ...
 
     def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None:
-        """The sample of a received datagram, or None.
-
-        Parameters
-        ----------
-        data : bytes
-            The datagram.
-        recv_ns : int
-            Receive time (ns, monotonic clock).
-
-        Returns
-        -------
-        Sample or None
-        """
+        """The sample of the datagram ``data`` received at ``recv_ns`` (ns, monotonic clock); None for anything
+        but a valid reply to an outstanding probe (``tracker`` counts why)."""
         ...
 
 

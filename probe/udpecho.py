@@ -571,37 +571,15 @@ class EchoClientCore:
         self.drops = EchoStats()
 
     def request(self, seq: int, now_ns: int) -> bytes:
-        """The request of a probe, recorded as sent.
-
-        Parameters
-        ----------
-        seq : int
-            Sequence number.
-        now_ns : int
-            Send stamp t0 (ns, monotonic clock).
-
-        Returns
-        -------
-        bytes
-        """
+        """:meth:`ProbeCore.request`: the request of probe ``seq`` carrying its send stamp t0 = ``now_ns`` (ns,
+        monotonic clock), recorded as sent."""
         self.tracker.sent(seq, now_ns)
         return encode(KIND_REQUEST, seq, now_ns, key=self.key)
 
     def on_datagram(self, data: bytes, recv_ns: int) -> Sample | None:
-        """The sample of a reply: RTT with the server's dwell removed and the NTP offset.
-
-        Parameters
-        ----------
-        data : bytes
-            The datagram.
-        recv_ns : int
-            Its receive stamp t3 (ns, monotonic clock).
-
-        Returns
-        -------
-        Sample or None
-            None for anything but a valid, matching reply (counted).
-        """
+        """:meth:`ProbeCore.on_datagram` for a reply received at stamp t3 = ``recv_ns`` (ns, monotonic clock):
+        the RTT with the server's dwell removed, and the NTP offset; None for anything but a valid, matching
+        reply (counted)."""
         p = decode(data, self.key)
         if isinstance(p, str) or p.kind != KIND_REPLY:
             self.tracker.stats.malformed += 1

@@ -228,19 +228,9 @@ class NetemDelay:
         return float(r[i] + (r[i + 1] - r[i]) * min(max(f, 0.0), 1.0)) / 2  # interpolated, as the simulator
 
     def one(self, now_ns: int) -> float | None:
-        """One copy's delay: the base plus jitter, truncated at 0, never due before the packet queued ahead of
-        it unless ``reorder``.
-
-        Parameters
-        ----------
-        now_ns : int
-            Arrival time (ns, monotonic clock).
-
-        Returns
-        -------
-        float or None
-            Delay (ns); None: lost (a lost trace sample).
-        """
+        """One copy's delay (ns) for a packet arriving at ``now_ns`` (ns, monotonic clock), for :meth:`decide`:
+        the base plus jitter, truncated at 0, never due before the packet queued ahead of it unless ``reorder``;
+        None: lost (a lost trace sample)."""
         base = self.base_ms(now_ns)
         if math.isnan(base):
             return None
