@@ -38,23 +38,28 @@ class UnitError(ValueError):
     """Text that is not a valid duration or loss; the message is one line."""
 
 
+def _number(text: str | float | int, pattern: re.Pattern, what: str, grammar: str) -> tuple[float, str]:
+    """``text`` as (number, suffix): a number as itself with no suffix (""), a string by ``pattern`` (group 1
+    the number, group 2 the suffix); a bool or a string it does not match is a ``UnitError``, "not a
+    {what}", showing ``grammar``."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        return float(text), ""
+    m = None if isinstance(text, bool) else pattern.fullmatch(str(text))
+    if not m:
+        raise UnitError(f"not a {what}: {text!r} ({grammar})")
+    return float(m.group(1)), m.group(2)
+
+
 def parse_duration(text: str | float | int, *, default_unit: str = "s", allow_negative: bool = False,
                    allow_zero: bool = True) -> float:
     """``text`` -> seconds. A bare number is in ``default_unit``. Negative values, NaN and infinities
     are refused (``allow_negative`` permits the sign); ``allow_zero=False`` refuses 0 too."""
     if default_unit not in DURATION_UNITS:
         raise ValueError(f"default_unit must be one of {', '.join(DURATION_UNITS)}")
-    if isinstance(text, bool):
-        raise UnitError(f"not a duration: {text!r} ({DURATION_HELP})")
-    if isinstance(text, (int, float)):
-        value, unit = float(text), default_unit
-    else:
-        m = _DURATION.fullmatch(str(text))
-        if not m:
-            raise UnitError(f"not a duration: {text!r} ({DURATION_HELP})")
-        value, unit = float(m.group(1)), m.group(2) or default_unit
-        if unit not in DURATION_UNITS:
-            raise UnitError(f"unknown time unit {unit!r} in {text!r} (units: ns, us, ms, s, min, h)")
+    value, unit = _number(text, _DURATION, "duration", DURATION_HELP)
+    unit = unit or default_unit
+    if unit not in DURATION_UNITS:
+        raise UnitError(f"unknown time unit {unit!r} in {text!r} (units: ns, us, ms, s, min, h)")
     if not math.isfinite(value):
         raise UnitError(f"not a finite duration: {text!r}")
     if value < 0 and not allow_negative:
@@ -67,15 +72,8 @@ def parse_duration(text: str | float | int, *, default_unit: str = "s", allow_ne
 def parse_loss(text: str | float | int) -> float:
     """``0.02`` or ``2%`` -> 0.02; must lie in [0, 1] (0-100 %). A bare number above 1 is refused rather
     than read as a percentage (``tc``'s habit), so ``1`` always means 100 %."""
-    if isinstance(text, bool):
-        raise UnitError(f"not a loss: {text!r} ({LOSS_HELP})")
-    if isinstance(text, (int, float)):
-        value, pct = float(text), False
-    else:
-        m = _LOSS.fullmatch(str(text))
-        if not m:
-            raise UnitError(f"not a loss: {text!r} ({LOSS_HELP})")
-        value, pct = float(m.group(1)), bool(m.group(2))
+    value, suffix = _number(text, _LOSS, "loss", LOSS_HELP)
+    pct = bool(suffix)
     frac = value / 100 if pct else value
     if not math.isfinite(frac) or not 0 <= frac <= 1:
         hint = f" (did you mean {value:g}%?)" if not pct and 1 < value <= 100 else ""
