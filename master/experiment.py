@@ -92,18 +92,8 @@ class Replay:
                           step=self.step_s, label=f"replay:{self.name}")
 
     def write_csv(self, path: Path) -> Path:
-        """The replay as a canonical CSV (t_s = i*step_s, rtt_ms = 2 T) for the injector/emulator.
-
-        Parameters
-        ----------
-        path : Path
-            Where to write.
-
-        Returns
-        -------
-        Path
-            ``path``.
-        """
+        """Write the replay to ``path`` as a canonical CSV (t_s = i*step_s, rtt_ms = 2 T) for the
+        injector/emulator; returns ``path``."""
         n = self.oneway_s.size
         write_trace(path, Trace(np.arange(n) * self.step_s, self.oneway_s * 2000.0, self.name))
         return path
@@ -574,36 +564,16 @@ def schedules_conds() -> tuple[str, ...]:
 
 
 def is_volatile(rp: Replay) -> bool:
-    """Whether a replay is volatile: RTT p95/p5 >= 2 (cellular bursts, handovers, satellite spikes).
-
-    Parameters
-    ----------
-    rp : Replay
-        The replay.
-
-    Returns
-    -------
-    bool
-    """
+    """Whether the replay ``rp`` is volatile: RTT p95/p5 >= ``VOLATILE_RATIO`` (2; cellular bursts, handovers,
+    satellite spikes)."""
     x = rp.oneway_s[np.isfinite(rp.oneway_s)]
     p5, p95 = np.percentile(x, [5, 95])
     return bool(p95 >= VOLATILE_RATIO * max(p5, 1e-9))
 
 
 def replay_info(rp: Replay) -> dict:
-    """What the report says about a replay.
-
-    Parameters
-    ----------
-    rp : Replay
-        The replay.
-
-    Returns
-    -------
-    dict
-        Source, step (s), trace interval (s), compression, samples and the one-way delay's min, median,
-        max (ms).
-    """
+    """What the report says about the replay ``rp``: source, step (s), trace interval (s), compression,
+    samples and the one-way delay's min, median, max (ms)."""
     ms = rp.oneway_s * 1e3
     return {"source": rp.source, "step_s": rp.step_s, "trace_interval_s": rp.interval_s,
             "compression": rp.compression, "samples": int(rp.oneway_s.size),

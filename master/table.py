@@ -153,18 +153,8 @@ class TableSpec:
             raise ValueError("b_ref must be > 0 N s/m")
 
     def channel(self, d: float) -> ChannelSpec:
-        """The cell's steady channel.
-
-        Parameters
-        ----------
-        d : float
-            Mean one-way delay (s).
-
-        Returns
-        -------
-        ChannelSpec
-            FIFO correlated jitter of std ``jitter * d``, Bernoulli ``loss``.
-        """
+        """The cell's steady channel at the mean one-way delay ``d`` (s): FIFO correlated jitter of std
+        ``jitter * d``, Bernoulli ``loss``."""
         return ChannelSpec(DelayModel("normal", mean=d, std=self.jitter * d, tau=self.tau), loss=self.loss)
 
     def channels(self, d: float) -> list[ChannelSpec]:
@@ -615,6 +605,7 @@ class GainTable:
         Returns
         -------
         GainTable
+            Validated by :meth:`from_json`, the path naming it in messages.
 
         Raises
         ------
@@ -634,17 +625,7 @@ class GainTable:
 
 
 def scenario_dict(sc: Scenario) -> dict:
-    """A JSON-able description of a scenario (trace samples and long schedules elided).
-
-    Parameters
-    ----------
-    sc : Scenario
-        The scenario.
-
-    Returns
-    -------
-    dict
-    """
+    """A JSON-able description of the scenario ``sc`` (trace samples and long schedules elided)."""
     d = asdict(sc)
     for key in ("m2s", "s2m"):
         if d.get(key) and d[key]["delay"]["trace_s"]:

@@ -46,18 +46,8 @@ def netem_args(spec: NetemSpec) -> list[str]:
 
 
 def ifb_name(dev: str) -> str:
-    """The IFB device an ingress impairment of a device goes through.
-
-    Parameters
-    ----------
-    dev : str
-        The device.
-
-    Returns
-    -------
-    str
-        ``ifb`` + its alphanumerics, at most 15 characters (IFNAMSIZ).
-    """
+    """The IFB device an ingress impairment of the device ``dev`` goes through: ``ifb`` + the alphanumerics of
+    ``dev``, at most 15 characters (IFNAMSIZ)."""
     return ("ifb" + re.sub(r"[^A-Za-z0-9]", "", dev))[:15]
 
 
@@ -168,21 +158,8 @@ def _run(netns: str | None, cmd: list[str], check: bool = True) -> subprocess.Co
 
 
 def netem_available(netns: str | None, dev: str) -> tuple[bool, str]:
-    """Whether ``tc`` accepts a netem qdisc on a device (tries one and removes it).
-
-    Parameters
-    ----------
-    netns : str or None
-        Network namespace (None: the current one).
-    dev : str
-        The device.
-
-    Returns
-    -------
-    ok : bool
-    why : str
-        tc's message when not ("" when ok).
-    """
+    """Whether ``tc`` accepts a netem qdisc on the device ``dev`` in the network namespace ``netns`` (None: the
+    current one); tries one and removes it. Returns ``(ok, why)``, ``why`` tc's message when not ("" when ok)."""
     r = _run(netns, ["tc", "qdisc", "add", "dev", dev, "root", "netem", "delay", "0ms"], check=False)
     if r.returncode == 0:
         _run(netns, ["tc", "qdisc", "del", "dev", dev, "root"], check=False)

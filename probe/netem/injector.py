@@ -367,14 +367,8 @@ def clear(netns: str | None, dev: str | None = None) -> list[str]:
 
 class Partition:
     """Drop all IPv4 traffic in and out of a device (iptables filter DROP both ways) until removed.
-    ``with Partition(ns, dev): ...`` or ``p = Partition(ns, dev).apply(); ...; p.remove()``.
-
-    Parameters
-    ----------
-    netns : str or None
-        Network namespace (None: the current one).
-    dev : str
-        The device.
+    ``with Partition(ns, dev): ...`` or ``p = Partition(ns, dev).apply(); ...; p.remove()``; ``netns`` (None:
+    the current one) and ``dev`` as for :class:`Injector`.
     """
 
     def __init__(self, netns: str | None, dev: str):
