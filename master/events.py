@@ -21,6 +21,7 @@ class Forecast(Event):
     """``stale``: no valid RTT sample for the policy's ``max_age_s``, so the table's fallback gains are
     used (logged as ``forecast_stale``); else valid samples again (``forecast_fresh``)."""
 
+    KIND_FIELD: ClassVar[str] = "stale"
     stale: bool
     last_sample_age_ms: float | None
     forecast_oneway_ms: float
@@ -28,9 +29,6 @@ class Forecast(Event):
     @property
     def kind(self) -> str:
         return "forecast_stale" if self.stale else "forecast_fresh"
-
-    def fields(self) -> dict:
-        return {"last_sample_age_ms": self.last_sample_age_ms, "forecast_oneway_ms": self.forecast_oneway_ms}
 
 
 @dataclass(frozen=True)

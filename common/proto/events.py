@@ -14,29 +14,35 @@ from typing import ClassVar
 
 @dataclass(frozen=True)
 class Event:
-    """Base class. Subclasses set ``KIND`` (or override :attr:`kind`)."""
+    """Base class. Subclasses set ``KIND``, or ``KIND_FIELD``: the field whose value is the kind (or decides
+    it, where the subclass overrides :attr:`kind`), which is then not logged among the fields;
+    ``SPREAD_FIELD`` names a dict field whose items are logged as fields of their own."""
 
     KIND: ClassVar[str] = ""
+    KIND_FIELD: ClassVar[str] = ""
+    SPREAD_FIELD: ClassVar[str] = ""
 
     @property
     def kind(self) -> str:
-        return self.KIND
+        return getattr(self, self.KIND_FIELD) if self.KIND_FIELD else self.KIND
 
     def fields(self) -> dict:
-        """The fields as logged.
-
-        Returns
-        -------
-        dict
-            Field name -> JSON-able value.
-        """
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """The fields as logged: field name -> JSON-able value, in field order (the ``KIND_FIELD`` left out,
+        the ``SPREAD_FIELD``'s items in its place)."""
+        out: dict = {}
+        for f in dataclasses.fields(self):
+            if f.name == self.SPREAD_FIELD:
+                out.update(getattr(self, f.name))
+            elif f.name != self.KIND_FIELD:
+                out[f.name] = getattr(self, f.name)
+        return out
 
 
 # -- link (common.proto.link) ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Refused(Event):
-    """A rate-limited summary of refused datagrams of one group; ``kind`` is the group.
+    """A rate-limited summary of refused datagrams of one group; ``kind`` is the group; logged: counts, total,
+    since_ms and the details.
 
     Parameters
     ----------
@@ -52,24 +58,13 @@ class Refused(Event):
         Group-specific fields (e.g. the epochs), logged beside the others.
     """
 
+    KIND_FIELD: ClassVar[str] = "group"
+    SPREAD_FIELD: ClassVar[str] = "details"
     group: str
     counts: dict
     total: int
     since_ms: float | None
     details: dict = dataclasses.field(default_factory=dict)
-
-    @property
-    def kind(self) -> str:
-        return self.group
-
-    def fields(self) -> dict:
-        """The fields as logged: counts, total, since_ms and the details.
-
-        Returns
-        -------
-        dict
-        """
-        return {"counts": self.counts, "total": self.total, "since_ms": self.since_ms, **self.details}
 
 
 @dataclass(frozen=True)
@@ -126,7 +121,8 @@ class PeerBye(Event):
 
 @dataclass(frozen=True)
 class Transition(Event):
-    """The watchdog's transition of this side's port; ``kind`` is ``what``.
+    """The watchdog's transition of this side's port; ``kind`` is ``what``, and the fields logged are side and
+    peer_seq.
 
     Parameters
     ----------
@@ -138,22 +134,10 @@ class Transition(Event):
         ``safe``: the packet last held; ``resume``: the one now held.
     """
 
+    KIND_FIELD: ClassVar[str] = "what"
     what: str  # "safe" or "resume"
     side: str
     peer_seq: int
-
-    @property
-    def kind(self) -> str:
-        return self.what
-
-    def fields(self) -> dict:
-        """The fields as logged: side and peer_seq.
-
-        Returns
-        -------
-        dict
-        """
-        return {"side": self.side, "peer_seq": self.peer_seq}
 
 
 def transition(kind: str | None, side: str, peer_seq: int) -> Transition | None:
