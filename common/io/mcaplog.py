@@ -690,6 +690,22 @@ def iter_records(path: str | Path):
             yield ("error", f"{type(e).__name__}: {e}")
 
 
+class _IntactRecords:
+    """Iterate the records of ``path`` up to the first broken one (:func:`iter_records`); ``error`` then says
+    what broke (None: the file read to its end)."""
+
+    def __init__(self, path: str | Path):
+        self.path = path
+        self.error: str | None = None
+
+    def __iter__(self):
+        for rec in iter_records(self.path):
+            if isinstance(rec, tuple):
+                self.error = rec[1]
+                return
+            yield rec
+
+
 def piece_number(path: Path, candidate: Path) -> int | None:
     """N if ``candidate`` is the piece ``STEM.N.SUFFIX`` of the log ``path`` (same directory), else None."""
     stem, suf = path.stem, path.suffix
@@ -749,7 +765,7 @@ def recover(src: str | Path, out: str | Path) -> dict:
     if out.exists():
         raise UserError(f"{out} exists: recover never overwrites (choose another --out)")
     counts = {"schemas": 0, "channels": 0, "messages": 0, "metadata": 0, "attachments": 0}
-    error = None
+    records = _IntactRecords(src)
     last_log_time = None
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
@@ -757,10 +773,7 @@ def recover(src: str | Path, out: str | Path) -> dict:
     with open(tmp, "wb") as fh:
         w = Writer(fh, compression=CompressionType.ZSTD)
         started = False
-        for rec in iter_records(src):
-            if isinstance(rec, tuple):
-                error = rec[1]
-                break
+        for rec in records:
             if isinstance(rec, Header):
                 w.start(profile=rec.profile, library=rec.library or "waveteleop recover")
                 started = True
@@ -790,7 +803,7 @@ def recover(src: str | Path, out: str | Path) -> dict:
         w.finish()
     tmp.replace(out)
     return {"source": str(src), "out": str(out), **counts, "last_log_time_ns": last_log_time,
-            "stopped_at": error}
+            "stopped_at": records.error}
 
 
 def read_log(path: str | Path) -> LogData:
@@ -819,12 +832,9 @@ def read_log(path: str | Path) -> LogData:
     other: dict[str, int] = {}
     attachments: list[dict] = []
     header: dict[str, str] = {}
-    error = None
     finished = False
-    for rec in iter_records(p):
-        if isinstance(rec, tuple):
-            error = rec[1]
-            break
+    records = _IntactRecords(p)
+    for rec in records:
         if isinstance(rec, Schema):
             schemas[rec.id] = rec
         elif isinstance(rec, RChannel):
@@ -878,6 +888,7 @@ def read_log(path: str | Path) -> LogData:
         out[ch.topic] = np.frombuffer(data, dtype=dt).copy() if data else np.zeros(0, dtype=dt)
         ltimes[ch.topic] = np.asarray(times.get(cid, [])[: len(rows)], dtype=np.int64)
     events.sort(key=lambda e: e.get("t_ns", 0))
+    error = records.error
     truncated = error is not None or not finished
     if truncated and error is None:
         error = "file ends before the MCAP footer (writer did not finish)"
