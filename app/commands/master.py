@@ -13,7 +13,8 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from app.daemon import add_common_arguments, load_daemon_config, print_config, run_daemon
+from app.commands import run_role
+from app.daemon import add_common_arguments, load_daemon_config
 from common.errors import UserError
 from master.daemon import MasterConfig, MasterRole
 
@@ -61,7 +62,4 @@ def config_from_args(args: argparse.Namespace) -> MasterConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    if args.print_config:
-        return print_config(cfg)
-    return run_daemon(MasterRole(), cfg, args.json)
+    return run_role(MasterRole, config_from_args(args), args)

@@ -12,7 +12,8 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from app.daemon import add_common_arguments, load_daemon_config, print_config, run_daemon
+from app.commands import run_role
+from app.daemon import add_common_arguments, load_daemon_config
 from slave.daemon import SlaveConfig, SlaveRole
 
 
@@ -34,7 +35,4 @@ def config_from_args(args: argparse.Namespace) -> SlaveConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    if args.print_config:
-        return print_config(cfg)
-    return run_daemon(SlaveRole(), cfg, args.json)
+    return run_role(SlaveRole, config_from_args(args), args)
