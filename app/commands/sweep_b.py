@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.cli import check_output
+from app.commands import add_output_arguments, check_outputs
 from app.commands.sim import add_scenario_args, scenario_from_args
 from app.commands.table import _floats
 from common.io.progress import Progress
@@ -28,15 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sigma", type=nonneg(), default=0.0, help="sigma during the sweep [1/s]")
     p.add_argument("--seeds", type=nonneg(int, positive=True), default=3, help="channel realisations per cell")
     p.add_argument("--workers", type=nonneg(int, positive=True), default=None, help="processes (default: CPU count)")
-    p.add_argument("--out", metavar="JSON", default="sweep_b.json")
-    p.add_argument("--plot", metavar="PNG", help="draw Fig. 4")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_output_arguments(p, "sweep_b.json", None, "draw Fig. 4", "print the result as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output(args.out, "--out")
-    if args.plot:
-        check_output(args.plot, "--plot")
+    check_outputs(args)
     base = scenario_from_args(args)
     loss = base.m2s.loss
     scs = [replace(base, b=b, sigma=args.sigma, seed=base.seed + k, s2m=None,

@@ -11,7 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.cli import check_output
+from app.commands import add_output_arguments, check_outputs
 from common.errors import UserError
 from common.io.progress import Progress
 from common.units import duration_arg, duration_list_arg, loss_arg, nonneg
@@ -50,16 +50,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--steps", type=nonneg(), help="also run each cell with the delay stepping between d/(1+F) "
                    "and d(1+F) every 2 s (default 0: off)")
     g.add_argument("--workers", type=nonneg(int, positive=True), default=None, help="processes (default: CPU count)")
-    p.add_argument("--out", metavar="JSON", default="table.json", help="where to write the table (default table.json)")
-    p.add_argument("--plot", metavar="PNG", help="draw Fig. 5 (b and sigma over the delay)")
-    p.add_argument("--json", action="store_true", help="print a JSON summary (paths, timing)")
+    add_output_arguments(p, "table.json", "where to write the table (default table.json)",
+                         "draw Fig. 5 (b and sigma over the delay)", "print a JSON summary (paths, timing)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    check_output(args.out, "--out")
-    if args.plot:
-        check_output(args.plot, "--plot")
+    check_outputs(args)
     kw = {}
     for name in ("jitter", "seeds", "loss", "duration", "pc", "margin", "steps"):
         if getattr(args, name) is not None:
