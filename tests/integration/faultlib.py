@@ -157,9 +157,10 @@ def counters_at(log, t_ns_: int) -> dict:
     return {k: int(nc[k][i]) for k in nc.dtype.names}
 
 
-def capture_master_stream(lab, pcap: Path) -> None:
+def capture_master_stream(lab, pcap: Path) -> tuple:
     """From the attacker's host c: route to the master's link through the slave's host, then capture
-    ~400 genuine master -> slave data packets on the master's side of the wire into ``pcap``."""
+    ~400 genuine master -> slave data packets on the master's side of the wire into ``pcap``. Returns the
+    slave's host b and the attacker's host c, between which the captured stream is then replayed."""
     import time
 
     a, b, c = lab.a, lab.b, lab.c
@@ -167,6 +168,7 @@ def capture_master_stream(lab, pcap: Path) -> None:
     time.sleep(0.8)
     a.run(["timeout", "5", "tcpdump", "-n", "-U", "-i", a.dev, "-c", "400", "-w", str(pcap),
            f"udp and dst host {b.addr} and dst port 7447"], check=False, timeout=10)
+    return b, c
 
 
 def tick_lateness_us(st: np.ndarray, period_ns: int = 1_000_000, stall_periods: int = 40) -> np.ndarray:

@@ -50,11 +50,9 @@ def test_attacks_from_a_third_namespace(tmp_path, table, require):
     pcap = tmp_path / "capture.pcap"
 
     def attack(ctx):
-        lab = ctx.lab
-        b, c = lab.b, lab.c
         # the attacker reaches the slave's address on the master link through the slave's host, and
         # captures genuine master->slave traffic on the wire
-        fl.capture_master_stream(lab, pcap)
+        b, c = fl.capture_master_stream(ctx.lab, pcap)
         marks["snmp0"] = _udp_snmp(b)
         marks["raw0"] = time.monotonic_ns()
         marks["raw"] = fl.attacker(c, "raw", b.addr, "--replay", pcap, "--n", N, "--rate", 4 * RATE)

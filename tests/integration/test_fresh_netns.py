@@ -28,9 +28,7 @@ def test_replay_of_a_captured_stream_after_a_master_restart_is_never_accepted(tm
     pcap = tmp_path / "capture.pcap"
 
     def scenario(ctx):
-        lab = ctx.lab
-        b, c = lab.b, lab.c
-        fl.capture_master_stream(lab, pcap)
+        b, c = fl.capture_master_stream(ctx.lab, pcap)
         marks["kill_ns"] = time.monotonic_ns()
         ctx.master.send_signal(signal.SIGKILL)
         ctx.master.wait(timeout=5)
