@@ -346,6 +346,21 @@ class _nolab:
         return False
 
 
+def _both(r: dict, key: str) -> float:
+    """The mean of a run's two directions (master->slave, slave->master) of ``key`` (us)."""
+    return float(np.mean([r["m2s"][key], r["s2m"][key]]))
+
+
+def _fleet_verdict(fl: list[dict]) -> str:
+    """The fleet's one-line verdict: every N sustained up to the first that was not (and any larger that was)."""
+    first_bad = next((r["n"] for r in fl if not r["ok"]), None)
+    upto = max([r["n"] for r in fl if first_bad is None or r["n"] < first_bad], default=0)
+    also = [r["n"] for r in fl if r["ok"] and first_bad is not None and r["n"] > first_bad]
+    return (f"bench_router: one router sustained every N up to {upto} pairs at 1 kHz with >= 99 % delivery "
+            f"(every pair, both directions){'' if first_bad is None else f'; not {first_bad}'}"
+            f"{f' (but {also} did)' if also else ''}, on this shared 2-core machine (router and both sites on it)")
+
+
 def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -354,25 +369,19 @@ def main() -> int:
               f"of {OVERHEAD_S:g} s (one-way us, master->slave / slave->master):")
         base = rows["direct udp/"]
         for case, rs in rows.items():
-            p50 = [np.mean([r["m2s"]["p50_med"], r["s2m"]["p50_med"]]) for r in rs]
-            p99 = [np.mean([r["m2s"]["p99_max"], r["s2m"]["p99_max"]]) for r in rs]
-            ratio = [a / np.mean([b["m2s"]["p50_med"], b["s2m"]["p50_med"]]) for a, b in zip(p50, base, strict=True)]
+            p50 = [_both(r, "p50_med") for r in rs]
+            p99 = [_both(r, "p99_max") for r in rs]
+            ratio = [a / _both(b, "p50_med") for a, b in zip(p50, base, strict=True)]
             dl = min(min(r["m2s"]["deliv_min"], r["s2m"]["deliv_min"]) for r in rs)
             print(f"  {case:<22} median {min(p50):6.0f}-{max(p50):6.0f} us, p99 {min(p99):6.0f}-{max(p99):6.0f} us, "
                   f"x{min(ratio):.2f}-{max(ratio):.2f} the direct udp/ median, delivery >= {100 * dl:.2f} %")
-        r_tcp = [np.mean([a["m2s"]["p50_med"], a["s2m"]["p50_med"]]) - np.mean([b["m2s"]["p50_med"],
-                 b["s2m"]["p50_med"]]) for a, b in zip(rows["router tcp/"], rows["direct tcp/"], strict=True)]
+        r_tcp = [_both(a, "p50_med") - _both(b, "p50_med")
+                 for a, b in zip(rows["router tcp/"], rows["direct tcp/"], strict=True)]
         print(f"bench_router: the router adds {min(r_tcp):.0f}-{max(r_tcp):.0f} us to the one-way median "
               "(router tcp/ - direct tcp/, same runs)")
         print(f"fleet: N pairs through one router at 1 kHz, mTLS + ACL, "
               f"{'three namespaces' if os.geteuid() == 0 else 'loopback'}, {FLEET_S:g} s each:", flush=True)
-        fl = fleet(tmp)
-        first_bad = next((r["n"] for r in fl if not r["ok"]), None)
-        upto = max([r["n"] for r in fl if first_bad is None or r["n"] < first_bad], default=0)
-        also = [r["n"] for r in fl if r["ok"] and first_bad is not None and r["n"] > first_bad]
-        print(f"bench_router: one router sustained every N up to {upto} pairs at 1 kHz with >= 99 % delivery "
-              f"(every pair, both directions){'' if first_bad is None else f'; not {first_bad}'}"
-              f"{f' (but {also} did)' if also else ''}, on this shared 2-core machine (router and both sites on it)")
+        print(_fleet_verdict(fleet(tmp)))
     return 0
 
 
