@@ -43,6 +43,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "certs": ("certs", "make a CA and per-host TLS certificates (v3, subjectAltName) for mutual TLS"),
     "demo": ("demo", "run master + slave locally with a changing delay"),
     "experiment": ("experiment", "compare gain schedules with plain, best fixed and oracle on delay traces"),
+    "device": ("device", "run a reference device process (a simulated plant over Zenoh) for a daemon's external plant"),
 }
 
 
