@@ -110,10 +110,10 @@ def _encode(fields, values) -> bytes:
 
 
 def _decode(fields, data) -> tuple[list | None, str | None]:
-    try:
-        buf = bytes(data)
-    except Exception:  # noqa: BLE001 -- not bytes-like at all: a bad message, never an exception
+    # bytes-like only: bytes(12345) would be 12345 zero bytes, not an error
+    if not isinstance(data, (bytes, bytearray, memoryview)):
         return None, "length"
+    buf = bytes(data)
     if len(buf) < 4:
         return None, "length"
     if buf[:2] != CDR_LE[:2]:  # the options (bytes 2-3) are ignored, as ROS 2 readers do
