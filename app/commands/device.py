@@ -183,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
                                listen=tuple(args.listen or ()), connect=tuple(args.connect or ()))
     except ValueError as e:
         raise UserError(str(e)) from None
-    runner = DeviceRunner(plant, int(args.timeout * 1e6), args.hold_damping)
+    runner = DeviceRunner(plant, int(args.timeout * 1e9), args.hold_damping)  # --timeout is in s
     stop = threading.Event()
     reason = ["duration reached"]
 
