@@ -35,6 +35,7 @@ from common.io.runconfig import (
 from common.io.sdnotify import notify
 from common.proto.clocksync import ClockSync
 from common.proto.peer import PeerPort, TickOut
+from common.science.device import Device
 from common.science.channel import DelayLine
 from common.units import duration_arg
 
@@ -151,6 +152,8 @@ class Core(Protocol):
     """What the loop needs from a role's sans-I/O core (master.core.MasterCore, slave.core.SlaveCore)."""
 
     port: PeerPort
+    dev: Device  # the plant interface (common.science.device): closed when the daemon exits
+    dof: int
 
     def receive(self, datagram: bytes, now_ns: int): ...
 
@@ -367,6 +370,10 @@ def add_common_arguments(p, role: str) -> None:
                    help="watchdog: safe state after this long without a valid packet, e.g. 100ms")
     p.add_argument("--dof", type=int, help="number of axes of the wave channel and the device (control.dof; "
                    "both daemons the same)")
+    p.add_argument("--device", choices=("sim", "zenoh", "replay", "arm"),
+                   help="the plant the core drives (device.kind): the built-in simulation, an external process over "
+                        "Zenoh (`teleop device`, a driver, ROS 2 via the Zenoh bridge), a recorded operator (master), "
+                        "an arm model (slave)")
     p.add_argument("--log", help="MCAP log path")
     p.add_argument("--log-max-s", type=duration_arg(allow_zero=False),
                    help="start a new log piece after this long, e.g. 10min (run.log_max_s; default 600 s)")
@@ -387,7 +394,7 @@ def load_daemon_config(cls, args, overrides: dict):
     numbers and gives the transport the session name."""
     ov = {"session": args.session, "link.key_file": args.key_file, "link.insecure": args.insecure,
           "link.emulate_delay": args.emulate_delay, "control.timeout_ms": args.timeout_ms, "run.log": args.log,
-          "control.dof": getattr(args, "dof", None),
+          "control.dof": getattr(args, "dof", None), "device.kind": getattr(args, "device", None),
           "run.log_max_s": args.log_max_s, "run.log_max_mb": args.log_max_mb, "run.log_keep": args.log_keep,
           "run.duration_s": args.duration, "run.realtime": args.realtime, "run.spin_us": args.spin_us,
           "transport.listen": args.listen, "transport.connect": args.connect,
@@ -446,46 +453,49 @@ def log_notice_line(kind: str, f: dict) -> tuple[str, int]:
 
 def run_daemon(role: Role, cfg, as_json: bool = False) -> int:
     """The one daemon skeleton: key -> core -> emulator -> side (prober/echo; refused before any log
-    exists) -> log with its run files -> Zenoh session -> loop -> close (the side, then the log), and with
-    ``as_json`` the final summary on stderr."""
+    exists) -> log with its run files -> Zenoh session -> loop -> close (the side, then the log, then the
+    device), and with ``as_json`` the final summary on stderr."""
     from common.io.transport import ZenohTransport  # zenoh is imported only by a daemon that runs
 
     key = packet_key(cfg.link)
     core = role.build_core(cfg, key)
-    emu = emulator(cfg.link)
-    log_path = Path(cfg.run.log) if cfg.run.log else default_log_path(role.name)
     try:
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise NoSpaceError(f"log {log_path}: cannot create {log_path.parent}: {e.strerror}") from None
-        raise
-    side = role.open_side(cfg, core)
-    try:
-        log = open_log(log_path, role.name, cfg.run)
-    except BaseException:
-        side.close()
-        raise
-    try:
-        log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
-        attach_run_files(log, role.name, cfg, table=role.table(cfg))
-        with ZenohTransport(cfg.transport, role.name) as tr:
-            side.start()
-            res = Loop(role.name, core, tr, log, cfg.run, cfg.control.rate_hz, emu, side,
-                       Reporter(role.name, as_json)).run()
+        emu = emulator(cfg.link)
+        log_path = Path(cfg.run.log) if cfg.run.log else default_log_path(role.name)
+        try:
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            if e.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise NoSpaceError(f"log {log_path}: cannot create {log_path.parent}: {e.strerror}") from None
+            raise
+        side = role.open_side(cfg, core)
+        try:
+            log = open_log(log_path, role.name, cfg.run)
+        except BaseException:
+            side.close()
+            raise
+        try:
+            log.metadata("config", {k: json.dumps(v, default=str) for k, v in to_dict(cfg).items()})
+            attach_run_files(log, role.name, cfg, table=role.table(cfg))
+            with ZenohTransport(cfg.transport, role.name) as tr:
+                side.start()
+                res = Loop(role.name, core, tr, log, cfg.run, cfg.control.rate_hz, emu, side,
+                           Reporter(role.name, as_json)).run()
+        finally:
+            side.close()
+            log.close()
+            say = Reporter(role.name, as_json)
+            while log.notices:  # what the writer said while finishing (a disk still full at close)
+                kind, fields = log.notices.popleft()
+                say.say(kind, log_notice_line(kind, fields)[0], level=3, **fields)
+        res.update(side.summary())
+        res["log_pieces"] = [str(p) for p in log.pieces]
+        res["log_dropped"] = log.dropped
+        if as_json:
+            print(json.dumps({"role": role.name, "log": str(log_path), **res}, default=str), file=sys.stderr)
+        return 0
     finally:
-        side.close()
-        log.close()
-        say = Reporter(role.name, as_json)
-        while log.notices:  # what the writer said while finishing (a disk still full at close)
-            kind, fields = log.notices.popleft()
-            say.say(kind, log_notice_line(kind, fields)[0], level=3, **fields)
-    res.update(side.summary())
-    res["log_pieces"] = [str(p) for p in log.pieces]
-    res["log_dropped"] = log.dropped
-    if as_json:
-        print(json.dumps({"role": role.name, "log": str(log_path), **res}, default=str), file=sys.stderr)
-    return 0
+        core.dev.close()  # the device (a Zenoh session, a file) is released whatever happened
 
 
 def print_config(cfg) -> int:

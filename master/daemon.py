@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.errors import UserError
+from common.io.devices import DeviceConfig, open_device
 from common.io.logschema import ProbeRttRow
 from common.io.runconfig import LinkConfig, RunConfig, packet_key, session_id
 from common.io.transport import TransportConfig
@@ -51,6 +52,7 @@ class MasterConfig:
         connect=("udp/127.0.0.1:7447",), listen=("udp/127.0.0.1:7448",)))
     link: LinkConfig = field(default_factory=LinkConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    device: DeviceConfig = field(default_factory=DeviceConfig)
 
 
 class ProbeProcess:
@@ -117,7 +119,8 @@ def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
     except ValueError as e:
         raise UserError(f"policy: {e}") from None
     inband = max(1, int(cfg.control.rate_hz / cfg.probe.rate_hz)) if cfg.probe.kind == "inband" else None
-    return MasterCore(cfg.control, link, policy, predictor, inband_every=inband)
+    device = open_device(cfg.device, "master", cfg.session, cfg.control)
+    return MasterCore(cfg.control, link, policy, predictor, inband_every=inband, device=device)
 
 
 class MasterSide:

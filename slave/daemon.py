@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.errors import UserError
+from common.io.devices import DeviceConfig, open_device
 from common.io.runconfig import LinkConfig, RunConfig, packet_key, session_id
 from common.io.transport import TransportConfig
 from common.proto.link import Link
@@ -79,6 +80,7 @@ class SlaveConfig:
     transport: TransportConfig = field(default_factory=lambda: TransportConfig(listen=("udp/127.0.0.1:7447",)))
     link: LinkConfig = field(default_factory=LinkConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    device: DeviceConfig = field(default_factory=DeviceConfig)
 
 
 class SlaveSide:
@@ -136,7 +138,7 @@ class SlaveRole:
     def build_core(self, cfg: SlaveConfig, key: bytes | None) -> SlaveCore:
         link = Link(session_id(cfg.session), key, "slave", insecure=key is None, dof=cfg.control.dof,
                     first_seq=time.monotonic_ns() // 1000)
-        return SlaveCore(cfg.control, link)
+        return SlaveCore(cfg.control, link, device=open_device(cfg.device, "slave", cfg.session, cfg.control))
 
     def open_side(self, cfg: SlaveConfig, core: SlaveCore) -> SlaveSide:
         return SlaveSide(cfg)

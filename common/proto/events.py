@@ -155,6 +155,7 @@ class DeviceLost(Event):
         Age of its newest sample (ms; None: it never sent one).
     """
 
+    KIND_FIELD: ClassVar[str] = "lost"  # decides the kind; not logged
     side: str
     lost: bool
     age_ms: float | None
@@ -162,15 +163,6 @@ class DeviceLost(Event):
     @property
     def kind(self) -> str:
         return "device_lost" if self.lost else "device_back"
-
-    def fields(self) -> dict:
-        """The fields as logged.
-
-        Returns
-        -------
-        dict
-        """
-        return {"side": self.side, "age_ms": self.age_ms}
 
 
 def transition(kind: str | None, side: str, peer_seq: int) -> Transition | None:
