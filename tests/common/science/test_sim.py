@@ -203,3 +203,126 @@ def test_integral_reconstruction_mode_is_exact_for_constant_delay_and_stays_boun
 def test_mixed_dt_batch_is_refused():
     with pytest.raises(ValueError):
         simulate_batch([default_scenario(), default_scenario(dt=0.002)])
+
+
+# --- several axes (Scenario.dof): independent wave channels sharing the packets ---
+
+D3 = (3.0, -4.0, 12.0)  # |D3| = 13: the unit direction's components are 3/13, -4/13, 12/13
+U3 = np.array(D3) / 13.0
+
+
+def _axis_runs(sc3: Scenario):
+    """The 1-DOF scenarios whose side-by-side runs a 3-axis step scenario must equal: axis i's operator
+    pushes with amplitude A d_i."""
+    d, op = sc3.unit_direction, sc3.operator
+    return [replace(sc3, dof=1, direction=(), operator=replace(op, amplitude=op.amplitude * d[i]))
+            for i in range(sc3.dof)]
+
+
+@pytest.mark.parametrize("mode", ["hold", "integral", "gains"])
+def test_three_axes_equal_three_one_axis_runs_bit_for_bit(mode):
+    """A step of amplitude A along d pushes axis i with A d_i (one product, the same float as a 1-DOF step of
+    amplitude A d_i); the box wall, the channel and eq. (5) act per axis, so each axis of the (C, 3) run is
+    the 1-DOF run of its own, to the bit, in every series and per-axis metric."""
+    ch = ChannelSpec(DelayModel("iid", mean=0.08, std=0.02), loss=0.05)
+    kw = dict(m2s=ch, duration=2.0, wall=Wall(500.0, 2.0, 0.01), dof=3, direction=D3,
+              reconstruction="integral" if mode == "integral" else "hold")
+    if mode == "gains":
+        kw["gains"] = ((0.0, 8.0, 1.0), (0.7, 30.0, 4.0), (1.3, 12.0, 0.0))
+    scs = [Scenario(sigma=2.0, seed=3, pc=True, **kw), Scenario(sigma=0.0, b=25.0, seed=5, **kw)]
+    r3 = simulate_batch(scs, record=True)
+    for c, sc in enumerate(scs):
+        ones = simulate_batch(_axis_runs(sc), record=True)
+        for k in ("F_h", "F_m", "F_s", "F_env", "x_m", "x_s", "xdot_s", "u_m", "v_s", "delta_u", "balance_v"):
+            assert np.array_equal(r3.series[k][:, c, :], ones.series[k]), (mode, c, k)
+        assert np.array_equal(r3.series["energy_axes"][:, c, :], ones.series["energy"]), (mode, c)
+        for k, v in r3.axes.items():
+            assert np.array_equal(v[c], ones.metrics[k]), (mode, c, k)
+        assert np.array_equal(r3.series["b_s"][:, c], ones.series["b_s"][:, 0])
+    assert np.all(np.abs(r3.axes["x_s_final"]) > 1e-3)  # every axis moved
+
+
+def test_a_track_hand_along_one_axis_moves_that_axis_as_a_one_axis_run():
+    op = OperatorProfile("track", points=((0.0, 0.0), (0.5, 0.04), (1.2, 0.01)))
+    sc = Scenario(operator=op, m2s=const(40), duration=1.5, dof=3, direction=(0.0, 5.0, 0.0), sigma=1.0)
+    _, r3 = simulate(sc)
+    _, r1 = simulate(replace(sc, dof=1, direction=()))
+    for k in ("x_m", "x_s", "F_h", "F_m"):
+        assert np.array_equal(r3.series[k][:, 0, 1], r1.series[k][:, 0]), k
+        assert not r3.series[k][:, 0, [0, 2]].any(), k
+    assert r1.series["x_s"][:, 0].max() > 0.02
+
+
+def test_the_scalar_metrics_of_several_axes_are_norms_and_totals():
+    sc = Scenario(m2s=ChannelSpec(DelayModel("normal", mean=0.05, std=0.01)), duration=2.0, sigma=1.0,
+                  dof=3, direction=D3, wall=Wall(800.0, 2.0, 0.005))
+    res, batch = simulate(sc)
+    ax = {k: np.array(v) for k, v in res.axes.items()}
+    assert res.dof == 3 and set(ax) == set(batch.axes)
+    for k in ("x_m_final", "x_s_final", "F_m_final", "F_s_final", "delta_u_final", "delta_v_final"):
+        assert getattr(res, k) == pytest.approx(np.linalg.norm(ax[k]), rel=1e-12), k
+    assert res.drift == pytest.approx(np.linalg.norm(ax["x_s_final"] - ax["x_m_final"]), rel=1e-12)
+    # RMS of the mismatch vector: the squares add over the axes
+    for k in ("F_rms", "xdot_rms", "pos_rms"):
+        assert getattr(res, k) == pytest.approx(np.linalg.norm(ax[k]), rel=1e-9), k
+    # the largest norm lies between the largest axis and the norm of the per-axis maxima
+    for k in ("F_err", "xdot_err"):
+        assert ax[k].max() <= getattr(res, k) <= np.linalg.norm(ax[k]) * (1 + 1e-12), k
+    assert res.energy_through == pytest.approx(ax["energy_through"].sum(), rel=1e-12)
+    E = batch.series["energy"][:, 0]
+    assert np.allclose(E, batch.series["energy_axes"][:, 0, :].sum(axis=1), rtol=0, atol=1e-12)
+    assert res.energy_min == E.min() and res.energy_min >= ax["energy_min"].sum() - 1e-12
+    d = res.as_dict()
+    assert d["axes"]["F_err"] == list(res.axes["F_err"])
+    assert res.stable, res.verdict
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    pts=st.lists(st.tuples(st.floats(0, 1.5), st.floats(-5, 5)), min_size=1, max_size=5),
+    delay_ms=st.integers(0, 200),
+    direction=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(0.1, 1)),
+)
+def test_constant_delay_is_passive_per_axis_and_in_total(pts, delay_ms, direction):
+    op = OperatorProfile("script", points=tuple(sorted(pts)))
+    sc = Scenario(sigma=0.0, operator=op, m2s=const(delay_ms), duration=1.5, wall=Wall(800.0, 2.0, 0.02),
+                  dof=3, direction=direction)
+    res, batch = simulate(sc)
+    scale = 1e-9 * (1 + res.energy_through)
+    E_ax = batch.series["energy_axes"][:, 0, :]
+    assert E_ax.min() >= -scale, f"an axis generated {-E_ax.min()} J"
+    assert batch.series["energy"][:, 0].min() >= -scale
+    assert max(res.axes["generated_u"] + res.axes["generated_v"]) <= 1e-8
+    assert res.generated_u <= 1e-8 and res.generated_v <= 1e-8
+
+
+def test_under_jitter_the_controller_keeps_every_axis_passive():
+    """i.i.d. jitter and sigma = 10 make each axis's channel generate energy; the passivity controller clips
+    every axis's wave, so each axis's observer (and the total) stays at its slack."""
+    ch = ChannelSpec(DelayModel("iid", mean=0.1, std=0.03), loss=0.05)
+    kw = dict(m2s=ch, sigma=10.0, duration=3.0, dof=3, direction=D3, operator=OperatorProfile("sine", 3.0, period=0.8))
+    r = simulate_batch([Scenario(pc=False, **kw), Scenario(pc=True, **kw)])
+    g_off = r.axes["generated_u"][0] + r.axes["generated_v"][0]
+    g_on = r.axes["generated_u"][1] + r.axes["generated_v"][1]
+    assert np.all(g_off > 1e-4), g_off
+    assert np.all(g_on < 1e-6), g_on
+    # the total observer cannot see more than the axes' deficits together
+    tot = r.metrics["generated_u"] + r.metrics["generated_v"]
+    assert np.all(tot <= (r.axes["generated_u"] + r.axes["generated_v"]).sum(axis=1) + 1e-12)
+    assert tot[1] < 1e-6 and tot[0] > 1e-4
+
+
+def test_several_axes_alone_equal_inside_a_batch_and_are_checked():
+    scs = [default_scenario(duration=1.0, dof=2, direction=(1.0, 1.0), sigma=s, seed=s) for s in (0, 3)]
+    batch = simulate_batch(scs)
+    for i, sc in enumerate(scs):
+        alone, _ = simulate(sc, record=False)
+        assert alone == batch.run(i)
+    with pytest.raises(ValueError, match="dof"):
+        simulate_batch([default_scenario(), default_scenario(dof=2)])
+    for bad in (dict(dof=0), dict(dof=2, direction=(1.0, 0.0, 0.0)), dict(dof=2, direction=(0.0, 0.0))):
+        with pytest.raises(ValueError):
+            default_scenario(**bad)
+    one, _ = simulate(default_scenario(duration=0.5), record=False)
+    assert one.axes is None and one.dof == 1 and "axes" not in one.as_dict()
+    assert hash(default_scenario(dof=2, direction=[0.0, 1.0])) == hash(default_scenario(dof=2, direction=(0.0, 1.0)))
