@@ -107,6 +107,6 @@ def open_device(cfg: DeviceConfig, role: str, session: str, control) -> Device |
     from common.science.arm import ArmParams, PlanarArm
 
     try:
-        return PlanarArm(ArmParams(joints=control.dof), control.wall, dt, normal=control.wall_normal)
+        return PlanarArm(ArmParams.default(control.dof), control.wall, dt, normal=control.wall_normal)
     except ValueError as e:
         raise UserError(f"device: {e}") from None

@@ -101,10 +101,17 @@ class ArmParams:
         Returns
         -------
         ArmParams
+
+        Raises
+        ------
+        ValueError
+            ``n`` is not 2 or 3.
         """
         if n == 3:
             return cls((0.4, 0.3, 0.1), (1.0, 1.0, 0.5), (0.0, 0.0, 0.0), (0.3, 1.4, -0.8))
-        return cls()
+        if n == 2:
+            return cls()
+        raise ValueError(f"a planar arm has 2 joints (task space x, y) or 3 (x, y, phi), not {n}")
 
 
 def _angles(q: np.ndarray) -> np.ndarray:
