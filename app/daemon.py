@@ -35,8 +35,8 @@ from common.io.runconfig import (
 from common.io.sdnotify import notify
 from common.proto.clocksync import ClockSync
 from common.proto.peer import PeerPort, TickOut
-from common.science.device import Device
 from common.science.channel import DelayLine
+from common.science.device import Device
 from common.units import duration_arg
 
 

@@ -117,3 +117,36 @@ def test_router_json5_is_the_toml_in_zenoh_form():
 def test_zenoh_configs_parse(name):
     zenoh = pytest.importorskip("zenoh")
     zenoh.Config.from_file(str(DEPLOY / "zenoh" / name))
+
+
+def test_the_readme_device_driver_example_drives_a_zenoh_device():
+    """deploy/examples/device_driver.py, run as a user runs it, is a device a daemon's ZenohDevice can drive:
+    a commanded force moves its mass along that axis only."""
+    import subprocess
+    import sys
+    import time
+
+    import numpy as np
+
+    from common.io.zdevice import DeviceLinkConfig, ZenohDevice
+
+    dev = ZenohDevice(DeviceLinkConfig(session="readme-example", role="slave", dof=3))
+    proc = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "examples" / "device_driver.py"), "--session",
+                             "readme-example", "--seconds", "20"], cwd=ROOT)
+    try:
+        dev.set_safe(time.monotonic_ns(), False)
+        st, t_end = None, time.monotonic() + 15.0
+        while time.monotonic() < t_end:
+            now = time.monotonic_ns()
+            dev.command(now, np.array([1.0, 0.0, 0.0]), 0.0)
+            st = dev.read(now)
+            if st is not None and st.x[0] > 0.01:
+                break
+            time.sleep(0.001)
+        assert st is not None, "the example never published a state"
+        assert st.x[0] > 0.01 and st.x[1] == 0.0 and st.x[2] == 0.0, st
+        assert np.isnan(st.f_ext).all()  # it does not measure the external force, and says so
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        dev.close()

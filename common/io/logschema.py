@@ -300,7 +300,8 @@ ProbeRttRow = row_type("/probe/rtt", "ProbeRttRow")
 
 
 def rows_array(rows: list):
-    """Typed rows (one row type) as a numpy record array with their field names, e.g. ``a["sigma"]``.
+    """Typed rows (one row type) as a numpy record array with their field names, e.g. ``a["sigma"]``; a per-axis
+    field (an array in each row, ``dof > 1``) becomes a ``(rows, dof)`` column.
 
     Parameters
     ----------
@@ -315,7 +316,13 @@ def rows_array(rows: list):
 
     if not rows:
         raise ValueError("no rows")
-    return np.rec.fromrecords([tuple(r) for r in rows], names=list(type(rows[0])._fields))
+    first = rows[0]
+    dt = []
+    for name, v in zip(type(first)._fields, first):
+        a = np.asarray(v)
+        kind = np.float64 if a.dtype.kind == "f" else (np.uint64 if a.dtype.kind == "u" else np.int64)
+        dt.append((name, kind, a.shape) if a.ndim else (name, kind))
+    return np.array([tuple(r) for r in rows], dtype=dt).view(np.recarray)
 
 
 def counters_row(t_ns: int, counters: dict[str, int], log_dropped: int = 0) -> tuple:

@@ -34,8 +34,8 @@ def _device(ns: str, role: str, out, extra: list[str]) -> subprocess.Popen:
     # nice -10: at normal priority a starved device ran its plant late (7-10 % overruns at 1 kHz); under
     # SCHED_FIFO or nice -15 the devices starved the daemons' Zenoh I/O threads (normal priority beside their
     # SCHED_FIFO loops) and the master's packets reached the slave 100-140 ms late (watchdog trips)
-    cmd = ["nice", "-n", "-10", "ip", "netns", "exec", ns, *teleop_cmd(), "device", "--role", role, "--dof", str(DOF), "--json",
-           "--rate-hz", str(DEVICE_HZ),
+    cmd = ["nice", "-n", "-10", "ip", "netns", "exec", ns, *teleop_cmd(), "device", "--role", role,
+           "--dof", str(DOF), "--json", "--rate-hz", str(DEVICE_HZ),
            "--duration", "120s", *extra]
     return subprocess.Popen(cmd, stdout=open(out / f"device-{role}.out", "w"),
                             stderr=open(out / f"device-{role}.err", "w"))
@@ -70,7 +70,8 @@ def test_three_axes_with_external_devices_and_a_killed_device(tmp_path, table, r
         # no jitter: a reordering link makes Zenoh drop frames (see test_faults)
         res = run_pair(out, table, 13.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
                        during=kill_the_slaves, before_start=start_devices,
-                       extra_master=["--config", str(rate), "--dof", str(DOF), "--device", "zenoh", "--sigma-fixed", "1"],
+                       extra_master=["--config", str(rate), "--dof", str(DOF), "--device", "zenoh",
+                                     "--sigma-fixed", "1"],
                        extra_slave=["--config", str(rate), "--dof", str(DOF), "--device", "zenoh"])
     finally:
         for p in devs.values():
@@ -130,9 +131,10 @@ def test_three_axes_with_external_devices_and_a_killed_device(tmp_path, table, r
     lost = [e for e in s.events if e["kind"] == "device_lost" and e.get("t_ns", 0) >= marks["kill_ns"] - 50_000_000]
     assert lost, "no device_lost event"
     gap_ms = (int(t_s[onset]) - marks["kill_ns"]) / 1e6
-    assert gap_ms <= TIMEOUT_MS + 2 * 1e3 / DEVICE_HZ + 10.0, f"safe {gap_ms:.1f} ms after the kill (timeout {TIMEOUT_MS} ms)"
+    assert gap_ms <= TIMEOUT_MS + 2 * 1e3 / DEVICE_HZ + 10.0, \
+        f"safe {gap_ms:.1f} ms after the kill (timeout {TIMEOUT_MS} ms)"
     assert fl.safe_mask(ss[onset:]).all(), "left the safe state without a device"
     assert not np.any(ss["wave_out"][onset:]), "a wave was sent without a device"
-    print(f"MEASURED devices_netns trips_before_kill={len(trips)} safe_after_device_kill_ms={gap_ms:.1f} x_slave={x_s.round(4).tolist()} "
-          f"x_master={x_m.round(4).tolist()} pos_err_rms_mm={[round(1e3 * v, 2) for v in pos['axes']['rms']]} "
+    print(f"MEASURED devices_netns trips_before_kill={len(trips)} safe_after_device_kill_ms={gap_ms:.1f} "
+          f"x_slave={x_s.round(4).tolist()} x_master={x_m.round(4).tolist()} pos_err_rms_mm={[round(1e3 * v, 2) for v in pos['axes']['rms']]} "
           f"f_env={f_env.round(3).tolist()} f_master={f_m.round(3).tolist()} f_h={f_h.round(3).tolist()}")

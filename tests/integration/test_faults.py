@@ -149,8 +149,10 @@ def test_sigkill_then_restart(tmp_path, table, require, victim):
             log_truncated=summ["truncated"], log_rows=len(dst))
 
 
-def test_partition_2s_then_heal(tmp_path, table, require):
-    """iptables DROP both ways for 2 s: both sides safe through it, both resume after it heals."""
+@pytest.mark.parametrize("dof", [1, 6])
+def test_partition_2s_then_heal(tmp_path, table, require, dof):
+    """iptables DROP both ways for 2 s: both sides safe through it, both resume after it heals. The same at six
+    axes (issue 12: faults behave the same for n = 6)."""
     require("iptables", "ip")
     marks: dict = {}
 
@@ -166,8 +168,9 @@ def test_partition_2s_then_heal(tmp_path, table, require):
         marks["t1"] = time.monotonic_ns()
 
     # sigma > 0 so that resuming exercises the integral resynchronisation
+    axes = ["--dof", str(dof)]
     res = run_pair(tmp_path / "run", table, 8.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0, mode="netns",
-                   during=partition, extra_master=["--sigma-fixed", str(fl.SIGMA_HI)])
+                   during=partition, extra_master=["--sigma-fixed", str(fl.SIGMA_HI), *axes], extra_slave=axes)
     assert res.returncodes == {"master": 0, "slave": 0}, res.stderr
     t0, t0a, t1 = marks["t0"], marks["t0a"], marks["t1"]
     out = {"apply_ms": (t0a - t0) / 1e6}
@@ -203,7 +206,7 @@ def test_partition_2s_then_heal(tmp_path, table, require):
         assert "safe" in kinds and "resume" in kinds, kinds
         out[role] = {"watchdog_gap_ms": gap, "safe_after_partition_ms": t_safe, "resume_s_after_heal": back_s,
                      "spike": spike, "live_after": live_after, "all_onset_gaps_ms": gaps}
-    _report("partition_2s", **out)
+    _report(f"partition_2s_dof{dof}", **out)
 
 
 LOSS, DUP, MEAN_MS, JITTER_MS = 0.30, 0.10, 20.0, 20.0

@@ -111,6 +111,8 @@ def test_safe_bit_follows_set_safe_and_entering_it_publishes_at_once(pair):
 def test_bad_messages_are_counted_and_dropped(pair):
     dev, srv = pair(3)
     assert wait_for(lambda: (srv.publish_state(0, [0.0] * 3, [0.0] * 3, [0.0] * 3), dev.read(1))[1] is not None)
+    time.sleep(0.3)  # the states the wait published after the first one arrive too (else rx grows below)
+    dev.read(1)
     rx = dev.counters["rx"]
     good = dm.encode_state(5, 5, [9.0] * 3, [0.0] * 3, [0.0] * 3)
     bad = [good[:-5], b"\x00\x00" + good[2:], dm.encode_state(5, 5, [9.0] * 2, [0.0] * 2, [0.0] * 2),

@@ -235,10 +235,11 @@ def test_packet_age_gate_refuses_queued_packets():
     assert s.receive(ok, t + 310 * MS) is not None and s.last_age_ns == 90 * MS
 
 
-def test_two_slave_cores_on_one_master_only_the_first_follows_and_both_report():
+@pytest.mark.parametrize("dof", [1, 6])
+def test_two_slave_cores_on_one_master_only_the_first_follows_and_both_report(dof):
     """Issue 8, item 3, with the real cores: a second slave started on the session (it gets the master's
     packets too) never leaves its safe state; the master refuses it (second_peer) and the second slave
-    reports that the master answers another slave (foreign_session)."""
+    reports that the master answers another slave (foreign_session). The same at six axes (issue 12)."""
     from collections import deque
 
     from common.science.sim import default_scenario
@@ -247,10 +248,10 @@ def test_two_slave_cores_on_one_master_only_the_first_follows_and_both_report():
     from slave.core import SlaveCore, SlaveParams
 
     sc = default_scenario()
-    m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator), Link(7, KEY, "master"),
-                   GainPolicy(None, PolicyParams(mode="fixed", sigma_rate=1e9)))
-    s1 = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall), Link(7, KEY, "slave"))
-    s2 = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall), Link(7, KEY, "slave"))
+    m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator, dof=dof),
+                   Link(7, KEY, "master", dof=dof), GainPolicy(None, PolicyParams(mode="fixed", sigma_rate=1e9)))
+    s1 = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall, dof=dof), Link(7, KEY, "slave", dof=dof))
+    s2 = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall, dof=dof), Link(7, KEY, "slave", dof=dof))
     to_m, to_s1, to_s2 = deque(), deque(), deque()
     ev = {"m": [], "s1": [], "s2": []}
     safe2 = []

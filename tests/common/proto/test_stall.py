@@ -22,11 +22,16 @@ MS = 1_000_000
 TIMEOUT_MS = 100.0
 
 
-def run(stalled: str, stall_ticks: int = 3000, delay_ticks: int = 20, n: int = 6000, k_stall: int = 1500):
+def run(stalled: str, stall_ticks: int = 3000, delay_ticks: int = 20, n: int = 6000, k_stall: int = 1500,
+        dof: int = 1):
     sc = default_scenario()
-    m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator, timeout_ms=TIMEOUT_MS),
-                   Link(7, KEY, "master"), GainPolicy(None, PolicyParams(mode="fixed", sigma=2.0, sigma_rate=1e9)))
-    s = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall, timeout_ms=TIMEOUT_MS), Link(7, KEY, "slave"))
+    d = tuple(1.0 / (i + 1) for i in range(dof)) if dof > 1 else ()
+    m = MasterCore(MasterParams(b=sc.b, plant=sc.plant, operator=sc.operator, timeout_ms=TIMEOUT_MS, dof=dof,
+                                direction=d),
+                   Link(7, KEY, "master", dof=dof),
+                   GainPolicy(None, PolicyParams(mode="fixed", sigma=2.0, sigma_rate=1e9)))
+    s = SlaveCore(SlaveParams(b=sc.b, plant=sc.plant, wall=sc.wall, timeout_ms=TIMEOUT_MS, dof=dof),
+                  Link(7, KEY, "slave", dof=dof))
     q = {"m": deque(), "s": deque()}  # datagrams in flight *to* the master / the slave: (due tick, data)
     rows = {"m": [], "s": []}
     events = {"m": [], "s": []}
@@ -44,9 +49,11 @@ def run(stalled: str, stall_ticks: int = 3000, delay_ticks: int = 20, n: int = 6
     return {n_: rows_array(r) for n_, r in rows.items()}, events, m, s
 
 
+@pytest.mark.parametrize("dof", [1, 6])
 @pytest.mark.parametrize("stalled", ["slave", "master"])
-def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(stalled):
-    rows, events, m, s = run(stalled)
+def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(stalled, dof):
+    """The same at one axis and at six (issue 12: faults behave the same for n = 6)."""
+    rows, events, m, s = run(stalled, dof=dof)
     me = stalled[0]
     st = rows[me]
     t = st["t_ns"]
@@ -58,7 +65,7 @@ def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(st
     acted = live & after
     assert acted.sum() > 1000, "never resumed after the stall"
     oldest = float(ages_ms[acted].max())
-    print(f"MEASURED stall_{stalled} oldest_command_after_resume_ms={oldest:.1f} "
+    print(f"MEASURED stall_{stalled}_dof{dof} oldest_command_after_resume_ms={oldest:.1f} "
           f"resume_after_ms={(t[np.nonzero(acted)[0][0]] - t[k_resume]) / 1e6:.1f}")
     assert oldest <= TIMEOUT_MS, f"acted on a command {oldest:.0f} ms old after the stall"
     # resync: nothing sent while we were stopped is taken, however little it queued -- only what would
@@ -72,7 +79,7 @@ def test_after_a_3s_stall_no_command_older_than_the_timeout_reaches_the_plant(st
     core = s if stalled == "slave" else m
     assert core.link.counters["late"] > 0
     # the integrals resynchronised: Delta restarts at 0 on the resume (no energy dumped into the port)
-    assert abs(st["delta"][first_live]) < 1e-9
+    assert np.abs(st["delta"][first_live]).max() < 1e-9
 
 
 def test_without_stall_the_pair_runs_live_and_ages_stay_at_the_path_delay():
