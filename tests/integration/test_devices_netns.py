@@ -136,5 +136,6 @@ def test_three_axes_with_external_devices_and_a_killed_device(tmp_path, table, r
     assert fl.safe_mask(ss[onset:]).all(), "left the safe state without a device"
     assert not np.any(ss["wave_out"][onset:]), "a wave was sent without a device"
     print(f"MEASURED devices_netns trips_before_kill={len(trips)} safe_after_device_kill_ms={gap_ms:.1f} "
-          f"x_slave={x_s.round(4).tolist()} x_master={x_m.round(4).tolist()} pos_err_rms_mm={[round(1e3 * v, 2) for v in pos['axes']['rms']]} "
+          f"x_slave={x_s.round(4).tolist()} x_master={x_m.round(4).tolist()} "
+          f"pos_err_rms_mm={[round(1e3 * v, 2) for v in pos['axes']['rms']]} "
           f"f_env={f_env.round(3).tolist()} f_master={f_m.round(3).tolist()} f_h={f_h.round(3).tolist()}")
