@@ -333,6 +333,10 @@ def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | Non
     """Packet, or the reason it was refused. Stateless (no replay check)."""
     if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < SIZE:
         return "length"
+    if dof is not None and len(data) != size(dof):
+        # Not our length. Junk of any length stays "length", as it was before packets had axes; only a
+        # well-formed, authentic packet of another n is a peer with other axes ("dof").
+        return "dof" if isinstance(_parse(data, key, session, s2m), Packet) else "length"
     data = bytes(data)
     if data[:4] != MAGIC:
         return "magic"

@@ -53,10 +53,12 @@ def no_spike(st, role: str, t_start_ns: int, t_fault_ns: int, resume: int, onset
     p_post = float(np.max(np.abs(fl.port_power(post, role))))
     assert f_post <= SPIKE_RATIO * f_pre, f"{role}: |F| {f_post:.3f} N after resume vs {f_pre:.3f} N before"
     assert p_post <= SPIKE_RATIO * p_pre, f"{role}: port power {p_post:.3f} W after resume vs {p_pre:.3f} W before"
-    assert abs(float(post["delta"][0])) < 1e-9, "Delta did not restart at 0"
+    # per axis (a row's fields are scalars at n = 1, arrays of n at n > 1)
+    assert np.max(np.abs(post["delta"][0])) < 1e-9, "Delta did not restart at 0"
     live_before = np.nonzero(~fl.safe_mask(st[:onset]))[0]
-    used_before = float(st["int_used"][live_before[-1]])
-    avoided = float(post["int_in"][0]) - used_before - float(post["wave_in"][0]) * 1e-3
+    used_before = np.atleast_1d(st["int_used"][live_before[-1]])
+    avoided_axes = np.atleast_1d(post["int_in"][0]) - used_before - np.atleast_1d(post["wave_in"][0]) * 1e-3
+    avoided = float(avoided_axes[np.argmax(np.abs(avoided_axes))])  # the axis that would have kicked most
     return {"F_pre": f_pre, "F_post": f_post, "P_pre": p_pre, "P_post": p_post,
             "delta_post_max": float(np.max(np.abs(post["delta"]))), "sigma_post_max": float(np.max(post["sigma"])),
             "delta_without_resync": avoided, "wave_kick_without_resync": fl.SIGMA_HI * avoided}
