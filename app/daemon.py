@@ -491,6 +491,7 @@ def run_daemon(role: Role, cfg, as_json: bool = False) -> int:
         res.update(side.summary())
         res["log_pieces"] = [str(p) for p in log.pieces]
         res["log_dropped"] = log.dropped
+        res["log_drop_causes"] = log.drop_causes
         if as_json:
             print(json.dumps({"role": role.name, "log": str(log_path), **res}, default=str), file=sys.stderr)
         return 0

@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.io.logschema import DelayRow, MasterState
-from common.proto.events import DeviceLost, transition
+from common.proto.events import transition
 from common.proto.link import Link
-from common.proto.peer import PeerPort, PortParams, TickOut
+from common.proto.peer import PeerPort, PortCore, PortParams, TickOut
 from common.science.device import Device, SimMaster, zeros
 from common.science.passivity import GenerationGuard
 from common.science.plant import MasterCoeffs, OperatorProfile
@@ -71,7 +71,7 @@ class MasterParams(PortParams):
             raise ValueError(f"direction must have {self.dof} values, got {len(self.direction)}")
 
 
-class MasterCore:
+class MasterCore(PortCore):
     """The master's per-tick control law, sans-I/O.
 
     Parameters
@@ -90,6 +90,8 @@ class MasterCore:
     device : Device, optional
         The operator's device (default: the simulated master and operator of ``params``).
     """
+
+    ROLE = "master"
 
     def __init__(self, params: MasterParams, link: Link, policy: GainPolicy, predictor=None,
                  inband_every: int | None = None, device: Device | None = None):
@@ -113,8 +115,7 @@ class MasterCore:
         self.guard = GenerationGuard()
         self._guard_base = 0.0
         self.x = self.xdot = zeros(params.dof)
-        self.device_ok = True  # the device streams (a sample within the timeout)
-        self._safe_out = True  # the safe state the device was last told (it starts safe)
+        self._init_device_watch()
         self.last_rtt_ms = math.nan
         self.forecast_ms = math.nan
         self.observer_ok = True
@@ -132,39 +133,6 @@ class MasterCore:
         """The wave impedance of each axis for the scheduled ``b`` (N s/m): ``b`` for one axis, ``b * b_scale``
         else."""
         return b if self.dof == 1 else np.broadcast_to(b * self._b_scale, (self.dof,)).copy()
-
-    # -- the peer port -----------------------------------------------------------------------------------
-    def receive(self, datagram: bytes, now_ns: int):
-        """A datagram from the slave (:meth:`common.proto.peer.PeerPort.receive`).
-
-        Parameters
-        ----------
-        datagram : bytes
-            The slave's bytes as received.
-        now_ns : int
-            Arrival time (ns, monotonic clock).
-
-        Returns
-        -------
-        Packet or None
-            The slave's packet (its wave is v) when the link accepted it.
-        """
-        return self.port.receive(datagram, now_ns)
-
-    def bye(self, now_ns: int) -> bytes:
-        """The last packet, sent on shutdown: the slave goes safe at once instead of after its watchdog.
-
-        Parameters
-        ----------
-        now_ns : int
-            Send time (ns, monotonic clock).
-
-        Returns
-        -------
-        bytes
-            A BYE packet (:meth:`common.proto.peer.PeerPort.bye`).
-        """
-        return self.port.bye(now_ns)
 
     # -- inputs ------------------------------------------------------------------------------------------
     def rtt(self, rtt_ms: float, now_ns: int | None = None) -> None:
@@ -252,9 +220,7 @@ class MasterCore:
             if s.event == "resume":
                 self._guard_base = self.guard.generated
         safe = s.safe or not self.device_ok
-        if safe != self._safe_out:  # the device hears of it (a simulated operator starts at the first live tick)
-            self._safe_out = safe
-            self.dev.set_safe(now_ns, safe)
+        self._tell_safe(now_ns, safe)
         # the port as a force and a damping on the device (eq. 1: F_m = b xdot - sqrt(2b) v; the operator feels
         # -F_m): in the safe state the incoming wave is treated as zero, so the port is a damper b: no force
         # from the (lost) slave is displayed and the device cannot run away under the operator's push
@@ -262,11 +228,8 @@ class MasterCore:
         mc = self.mc
         self.dev.command(now_ns, mc.s * v, mc.b)
         st = self.dev.read(now_ns)
-        ok = st is not None and now_ns - st.t_ns <= self.port.timeout_ns
-        if ok != self.device_ok:
-            self.device_ok = ok
-            events.append(DeviceLost("master", not ok, None if st is None else (now_ns - st.t_ns) / 1e6))
-            safe = s.safe or not ok
+        ok = self._watch_device(st, now_ns, events)
+        safe = s.safe or not ok
         if ok:
             self.x, self.xdot, F_h = st.x, st.xdot, st.f_ext
             F_m, u = master_port(self.xdot, v, mc.b, mc.s)  # u from the velocity the command produced

@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.io.logschema import SlaveState
-from common.proto.events import DeviceLost, transition
+from common.proto.events import transition
 from common.proto.link import Link
-from common.proto.peer import PeerPort, PortParams, TickOut
+from common.proto.peer import PeerPort, PortCore, PortParams, TickOut
 from common.science.device import Device, SimSlave, zeros
 from common.science.plant import SlaveCoeffs, Wall, slave_port
 from common.wire.packet import FLAG_SAFE
@@ -48,7 +48,7 @@ class SlaveParams(PortParams):
     wall_normal: tuple[float, ...] = ()
 
 
-class SlaveCore:
+class SlaveCore(PortCore):
     """The slave's per-tick control law, sans-I/O.
 
     Parameters
@@ -60,6 +60,8 @@ class SlaveCore:
     device : Device, optional
         The robot (default: the simulated slave of ``params``).
     """
+
+    ROLE = "slave"
 
     def __init__(self, params: SlaveParams, link: Link, device: Device | None = None):
         if link.dof != params.dof:
@@ -77,8 +79,7 @@ class SlaveCore:
         self.sc = SlaveCoeffs.make(params.b, self.dt, pl.m_slave, pl.kp, pl.kd, pl.b_slave)
         self._b = params.b  # the b self.sc was made for
         self.x = self.xdot = self.x_sd = zeros(params.dof)
-        self.device_ok = True  # the device streams (a sample within the timeout)
-        self._safe_out = True  # the safe state the device was last told (it starts safe)
+        self._init_device_watch()
         self._b_logged = (None, None)
 
     @property
@@ -86,38 +87,6 @@ class SlaveCore:
         """The sigma (1/s) the master put in the packet held (0 before the first): the slave applies it."""
         pkt = self.link.peer
         return pkt.sigma if pkt is not None and pkt.sigma >= 0 else 0.0
-
-    def receive(self, datagram: bytes, now_ns: int):
-        """A datagram from the master (:meth:`common.proto.peer.PeerPort.receive`).
-
-        Parameters
-        ----------
-        datagram : bytes
-            The master's bytes as received.
-        now_ns : int
-            Arrival time (ns, monotonic clock).
-
-        Returns
-        -------
-        Packet or None
-            The master's packet (its wave is u) when the link accepted it.
-        """
-        return self.port.receive(datagram, now_ns)
-
-    def bye(self, now_ns: int) -> bytes:
-        """The last packet, sent on shutdown: the master goes safe at once instead of after its watchdog.
-
-        Parameters
-        ----------
-        now_ns : int
-            Send time (ns, monotonic clock).
-
-        Returns
-        -------
-        bytes
-            A BYE packet (:meth:`common.proto.peer.PeerPort.bye`).
-        """
-        return self.port.bye(now_ns)
 
     def _b_row(self):
         """The b logged: a float for one axis, one per axis else (cached per b)."""
@@ -144,18 +113,13 @@ class SlaveCore:
         events = self.port.take_events()
         sigma = self.sigma
         st = self.dev.read(now_ns)
-        ok = st is not None and now_ns - st.t_ns <= self.port.timeout_ns
-        if ok != self.device_ok:
-            self.device_ok = ok
-            events.append(DeviceLost("slave", not ok, None if st is None else (now_ns - st.t_ns) / 1e6))
+        ok = self._watch_device(st, now_ns, events)
         s = self.port.step(now_ns, sigma, self.p.pc)
         ev = transition(s.event, "slave", s.seq)
         if ev is not None:
             events.append(ev)
         safe = s.safe or not ok
-        if safe != self._safe_out:
-            self._safe_out = safe
-            self.dev.set_safe(now_ns, safe)
+        self._tell_safe(now_ns, safe)
         if s.seq >= 0 and s.b is not self._b and not _same(s.b, self._b):
             # the master's schedule moved b: decode (and answer) with the packet's b
             pl = self.p.plant

@@ -30,3 +30,68 @@ def check_outputs(args) -> None:
     check_output(args.out, "--out")
     if args.plot:
         check_output(args.plot, "--plot")
+
+
+def operator_and_wall(args, op, wall):
+    """The operator profile and wall after the scenario flags that are present: ``--task`` (replaces both),
+    then ``--force`` (N), ``--operator``, ``--period`` (s) and ``--wall-stiffness`` (N/m), ``--wall-damping``
+    (N s/m), ``--wall-position`` (m). Flags a command does not define count as absent.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed flags.
+    op : OperatorProfile
+        The operator before the flags.
+    wall : Wall
+        The wall before the flags.
+
+    Returns
+    -------
+    tuple of (OperatorProfile, Wall)
+    """
+    from dataclasses import replace
+
+    if getattr(args, "task", None):
+        from common.science.tasks import task
+
+        op, wall = task(args.task).operator, task(args.task).wall
+    for name, key in (("force", "amplitude"), ("operator", "kind"), ("period", "period")):
+        if getattr(args, name, None) is not None:
+            op = replace(op, **{key: getattr(args, name)})
+    for name, key in (("wall_stiffness", "stiffness"), ("wall_damping", "damping"), ("wall_position", "position")):
+        if getattr(args, name, None) is not None:
+            wall = replace(wall, **{key: getattr(args, name)})
+    return op, wall
+
+
+class SignalStop:
+    """SIGINT and SIGTERM end a long-running command cleanly: they set :attr:`stop` and name themselves in
+    :attr:`reason`; :meth:`restore` puts the previous handlers back (call it in a ``finally``).
+
+    Parameters
+    ----------
+    reason : str
+        The reason reported when no signal came (e.g. ``"duration reached"``).
+    """
+
+    def __init__(self, reason: str = "duration reached"):
+        import signal
+        import threading
+
+        self.stop = threading.Event()
+        self.reason = reason
+        self._old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum, _frame) -> None:
+        import signal
+
+        self.reason = signal.Signals(signum).name
+        self.stop.set()
+
+    def restore(self) -> None:
+        """Reinstall the handlers that were there before."""
+        import signal
+
+        for s, h in self._old.items():
+            signal.signal(s, h)

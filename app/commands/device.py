@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 import time
 from dataclasses import replace
 
 import numpy as np
 
+from app.commands import SignalStop, operator_and_wall
 from common.errors import UserError
 from common.science.device import SimMaster, SimSlave, zeros
 from common.science.plant import OperatorProfile, PlantParams, Wall
@@ -78,20 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_plant(args: argparse.Namespace):
     """The SimMaster or SimSlave the flags describe (ValueError: an inconsistent value)."""
-    op, wall = OperatorProfile(), Wall()
-    if args.task:
-        from common.science.tasks import task
-
-        op, wall = task(args.task).operator, task(args.task).wall
-    if args.force is not None:
-        op = replace(op, amplitude=args.force)
-    if args.operator is not None:
-        op = replace(op, kind=args.operator)
-    if args.period is not None:
-        op = replace(op, period=args.period)
-    for name, key in (("wall_stiffness", "stiffness"), ("wall_damping", "damping"), ("wall_position", "position")):
-        if getattr(args, name) is not None:
-            wall = replace(wall, **{key: getattr(args, name)})
+    op, wall = operator_and_wall(args, OperatorProfile(), Wall())
     pl = PlantParams()
     m = "master" if args.role == "master" else "slave"
     if args.mass is not None:
@@ -184,14 +170,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         raise UserError(str(e)) from None
     runner = DeviceRunner(plant, int(args.timeout * 1e9), args.hold_damping)  # --timeout is in s
-    stop = threading.Event()
-    reason = ["duration reached"]
-
-    def on_signal(signum, _frame):
-        reason[0] = signal.Signals(signum).name
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    sig = SignalStop()
+    stop = sig.stop
     server = DeviceServer(cfg)  # after the handlers: a signal while opening still ends in close()
     period = int(round(1e9 / args.rate_hz))
     ticks = overruns = 0
@@ -226,9 +206,8 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(-late / 1e9)
     finally:
         server.close()
-        for s, h in old.items():
-            signal.signal(s, h)
-    out = {"ticks": ticks, "overruns": overruns, "changes": runner.changes, "stopped": reason[0],
+        sig.restore()
+    out = {"ticks": ticks, "overruns": overruns, "changes": runner.changes, "stopped": sig.reason,
            "commands": server.counters["rx"], "states": server.counters["tx"],
            "refused": {k: server.counters[k] for k in ("header", "length", "dof", "value")}}
     print(json.dumps(out) if args.json else

@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
+from app.commands import SignalStop
 from common.errors import UserError
 from common.units import duration_arg
 
@@ -60,14 +59,8 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(zc)
     except Exception as e:  # noqa: BLE001
         raise UserError(f"cannot open the router session: {str(e).splitlines()[0]}") from None
-    stop = threading.Event()
-    reason = ["duration reached"]
-
-    def on_signal(signum, _frame):
-        reason[0] = signal.Signals(signum).name
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    sig = SignalStop()
+    stop = sig.stop
     try:
         eps = cfg.transport.listen
         acl = f", ACL: {len(cfg.acl.pair)} pairs" if cfg.acl.enabled else ", no ACL"
@@ -88,11 +81,10 @@ def run(args: argparse.Namespace) -> int:
             stop.wait(cfg.status_s)
     finally:
         notify("STOPPING=1")
-        for s, h in old.items():
-            signal.signal(s, h)
+        sig.restore()
         try:
             session.close()
         except Exception as e:  # noqa: BLE001
             print(f"router: session close: {e}", file=sys.stderr)
-    _say(args.json, "stop", f"stopped ({reason[0]})", reason=reason[0])
+    _say(args.json, "stop", f"stopped ({sig.reason})", reason=sig.reason)
     return 0

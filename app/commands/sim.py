@@ -7,6 +7,7 @@ import json
 from dataclasses import replace
 
 from app.cli import check_output
+from app.commands import operator_and_wall
 from common.errors import UserError
 from common.io.config import load_config
 from common.science.channel import ChannelSpec, DelayModel
@@ -52,20 +53,7 @@ def scenario_from_args(args: argparse.Namespace) -> Scenario:
         if getattr(args, "config", None):
             sc = load_config(Scenario, args.config)
         op, wall, plant = sc.operator, sc.wall, sc.plant
-        if getattr(args, "task", None):
-            from common.science.tasks import task
-
-            op, wall = task(args.task).operator, task(args.task).wall
-        if args.force is not None:
-            op = replace(op, amplitude=args.force)
-        if args.operator is not None:
-            op = replace(op, kind=args.operator)
-        if args.period is not None:
-            op = replace(op, period=args.period)
-        if args.wall_stiffness is not None:
-            wall = replace(wall, stiffness=args.wall_stiffness)
-        if args.wall_position is not None:
-            wall = replace(wall, position=args.wall_position)
+        op, wall = operator_and_wall(args, op, wall)
         kw: dict = {"operator": op, "wall": wall, "plant": plant}
         for name in ("b", "sigma", "duration", "dt", "seed", "reconstruction"):
             v = getattr(args, name, None)

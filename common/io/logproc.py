@@ -92,6 +92,7 @@ class LogProcess:
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self._ring = ShmRing(int(ring_mb * (1 << 20)))
         self._dropped = 0
+        self._causes = {"closed": 0, "unencodable": 0, "ring_full": 0}  # what _dropped counts, by cause
         self._channels: dict[str, Channel] = {}
         self._next_id = 1  # 0: the child's /events channel
         self._closed = False
@@ -199,29 +200,29 @@ class LogProcess:
     def write(self, ch: Channel, t_ns: int, values: tuple) -> bool:
         """Queue one message (``values`` in field order). False if dropped (ring full or closed)."""
         if self._closed:
-            self._dropped += 1
-            return False
+            return self._drop("closed")
         try:
             rec = b"W" + _ID.pack(ch.id) + _T.pack(int(t_ns)) + ch.struct.pack(
                 *(flatten_row(values) if ch.flat else values))
         except (struct.error, TypeError):
-            self._dropped += 1
-            return False
+            return self._drop("unencodable")
         if self._ring.put(rec):
             return True
+        return self._drop("ring_full")
+
+    def _drop(self, cause: str) -> bool:
         self._dropped += 1
+        self._causes[cause] += 1
         return False
 
     def event(self, t_ns: int, kind: str, **fields: Any) -> bool:
         """Queue a JSON event on ``/events``. False if dropped."""
         if self._closed:
-            self._dropped += 1
-            return False
+            return self._drop("closed")
         rec = b"E" + _T.pack(int(t_ns)) + json.dumps({"kind": kind, "fields": fields}, default=str).encode()
         if self._ring.put(rec):
             return True
-        self._dropped += 1
-        return False
+        return self._drop("ring_full")
 
     def metadata(self, name: str, data: dict[str, Any]) -> None:
         d = {"name": name, "data": {str(k): str(v) for k, v in data.items()}}
@@ -239,6 +240,18 @@ class LogProcess:
             return self._dropped + st[1] + st[2]
         f = self.final or {}  # closed: the writer's own final count (the ring and its stats are gone)
         return self._dropped + int(f.get("dropped", 0)) + int(f.get("errors", 0))
+
+    @property
+    def drop_causes(self) -> dict[str, int]:
+        """``dropped`` by cause: here (``closed``, ``unencodable``, ``ring_full``) and in the writer
+        (``writer_refused``: its queue full or the disk full; ``writer_errors``: records it could not write)."""
+        if self._ring.buf is not None:
+            st = self._ring.stats()
+            w = {"writer_refused": st[1], "writer_errors": st[2]}
+        else:
+            f = self.final or {}
+            w = {"writer_refused": int(f.get("dropped", 0)), "writer_errors": int(f.get("errors", 0))}
+        return {**self._causes, **w}
 
     @property
     def written(self) -> int:
@@ -360,7 +373,7 @@ def _child_main(ring_name: str, path: str, profile: str, flush_s: float, wall_of
             elif tag == b"S":
                 stop = True
                 break
-        ring.set_stats((log.written, log.dropped, log.errors, 0, 0))
+        ring.set_stats((log.written, log.drop_causes["refused"], log.errors, 0, 0))
         while log.notices:  # disk full / resumed / rotated: the parent prints them
             kind, fields = log.notices.popleft()
             _say({"notice": kind, "fields": fields})
@@ -368,9 +381,9 @@ def _child_main(ring_name: str, path: str, profile: str, flush_s: float, wall_of
     while log.notices:
         kind, fields = log.notices.popleft()
         _say({"notice": kind, "fields": fields})
-    ring.set_stats((log.written, log.dropped, log.errors, 0, 1))
-    _say({"written": log.written, "dropped": log.dropped, "errors": log.errors, "last_error": log.last_error,
-          "orphan": orphan, "pieces": [str(x) for x in getattr(log, "pieces", [])],
+    ring.set_stats((log.written, log.drop_causes["refused"], log.errors, 0, 1))
+    _say({"written": log.written, "dropped": log.drop_causes["refused"], "errors": log.errors,
+          "last_error": log.last_error, "orphan": orphan, "pieces": [str(x) for x in getattr(log, "pieces", [])],
           "deleted": [str(x) for x in getattr(log, "deleted", [])]})
     ring.close(unlink=orphan)  # a dead parent cannot remove the ring's file
 

@@ -354,8 +354,14 @@ class McapLog:
 
     @property
     def dropped(self) -> int:
-        """Records lost: refused by write()/event() (queue full, closed, or the disk full)."""
-        return self._dropped_q
+        """Records lost: refused by write()/event() (queue full, closed, or the disk full) plus those the
+        writer could not encode or write (``errors``)."""
+        return self._dropped_q + self.errors
+
+    @property
+    def drop_causes(self) -> dict[str, int]:
+        """``dropped`` by cause: ``refused`` (queue full, closed, disk full) and ``errors``."""
+        return {"refused": self._dropped_q, "errors": self.errors}
 
     # -- producer side (control loop) -------------------------------------------------------------------
     def channel(self, topic: str, schema_name: str, fields: list[tuple[str, str]] | tuple,

@@ -95,7 +95,7 @@ class RunConfig:
     max_catch_up: int = field(default=50, metadata={"min": 0})
     # the MCAP writer in its own process (common.io.logproc), fed through a shared-memory ring of
     # log_ring_mb; false: a writer thread in the loop's process (common.io.mcaplog)
-    log_process: bool = False
+    log_process: bool = True
     log_ring_mb: float = field(default=16.0, metadata={"min": 1.0, "max": 4096.0})
     # the cyclic garbage collector off while the loop runs (objects made before it frozen)
     gc_off: bool = True

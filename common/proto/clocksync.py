@@ -35,8 +35,9 @@ class ClockSync:
         if window < 1:
             raise ValueError("window must be >= 1")
         self.window = int(window)
-        self._samples: deque[tuple[int, int]] = deque()  # (rtt_ns, offset_ns) in arrival order
-        self._best: tuple[int, int] | None = None
+        # the window's minimum in O(1) amortised per sample (a monotonic queue): (index, rtt_ns, offset_ns) of
+        # the samples that can still become the minimum, RTTs strictly increasing from the front
+        self._cand: deque[tuple[int, int, int]] = deque()
         self.samples = 0  # accepted samples, total
         self.rejected = 0  # samples with a negative RTT (impossible stamps)
 
@@ -65,34 +66,32 @@ class ClockSync:
             self.rejected += 1
             return False
         offset = ((t3_peer_ns - dwell_ns - t1_ns) + (t3_peer_ns - t4_ns)) // 2
-        self._samples.append((rtt, offset))
-        if len(self._samples) > self.window:
-            old = self._samples.popleft()
-            if old == self._best:
-                self._best = min(self._samples, key=lambda s: s[0])
-        if self._best is None or rtt <= self._best[0]:
-            self._best = (rtt, offset)
+        i, cand = self.samples, self._cand
+        while cand and cand[-1][1] >= rtt:  # a newer sample at least as fast: the older never becomes the min
+            cand.pop()
+        cand.append((i, rtt, offset))
+        if cand[0][0] <= i - self.window:  # the minimum left the window
+            cand.popleft()
         self.samples += 1
         return True
 
     def reset(self) -> None:
         """Forget every sample (a new peer incarnation: its clock may be another one, e.g. after a reboot)."""
-        self._samples.clear()
-        self._best = None
+        self._cand.clear()
 
     @property
     def valid(self) -> bool:
-        return self._best is not None
+        return bool(self._cand)
 
     @property
     def offset_ns(self) -> int:
         """Peer monotonic clock minus ours (0 until ``valid``)."""
-        return self._best[1] if self._best is not None else 0
+        return self._cand[0][2] if self._cand else 0
 
     @property
     def rtt_ns(self) -> int:
         """RTT of the sample the offset comes from (0 until ``valid``)."""
-        return self._best[0] if self._best is not None else 0
+        return self._cand[0][1] if self._cand else 0
 
     @property
     def uncertainty_ns(self) -> int:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from common.proto.events import Event, PeerBye, Stall
+from common.proto.events import DeviceLost, Event, PeerBye, Stall
 from common.proto.link import Link
 from common.science.plant import PlantParams
 from common.science.receiver import RxSample, WaveReceiver
@@ -237,3 +237,68 @@ class PeerPort:
         """
         return self.link.encode(now_ns, 0.0, self.int_out, 0.0, FLAG_BYE | FLAG_SAFE, b=self.b_out,
                                 energy=self.energy_out)
+
+
+class PortCore:
+    """What a master or slave core does the same way around its composed :class:`PeerPort` (``self.port``)
+    and its device (``self.dev``): hand datagrams and the BYE to the port, watch the device's stream and
+    tell the device the safe state when it changes.
+
+    A subclass sets ``port``, ``dev`` and ``ROLE`` (``"master"`` or ``"slave"``) and calls
+    :meth:`_init_device_watch` in its ``__init__``.
+    """
+
+    ROLE = ""
+    port: PeerPort
+
+    def _init_device_watch(self) -> None:
+        self.device_ok = True  # the device streams (a sample within the timeout)
+        self._safe_out = True  # the safe state the device was last told (it starts safe)
+
+    def receive(self, datagram: bytes, now_ns: int) -> Packet | None:
+        """A datagram from the peer (:meth:`PeerPort.receive`).
+
+        Parameters
+        ----------
+        datagram : bytes
+            The peer's bytes as received.
+        now_ns : int
+            Arrival time (ns, monotonic clock).
+
+        Returns
+        -------
+        Packet or None
+            The peer's packet when the link accepted it.
+        """
+        return self.port.receive(datagram, now_ns)
+
+    def bye(self, now_ns: int) -> bytes:
+        """The last packet, sent on shutdown: the peer goes safe at once instead of after its watchdog.
+
+        Parameters
+        ----------
+        now_ns : int
+            Send time (ns, monotonic clock).
+
+        Returns
+        -------
+        bytes
+            A BYE packet (:meth:`PeerPort.bye`).
+        """
+        return self.port.bye(now_ns)
+
+    def _watch_device(self, st, now_ns: int, events: list) -> bool:
+        """Whether the device's newest sample ``st`` (a ``DeviceState`` or None) is within the watchdog
+        timeout; a change is reported as a ``DeviceLost`` event (the plant interface's own watchdog)."""
+        ok = st is not None and now_ns - st.t_ns <= self.port.timeout_ns
+        if ok != self.device_ok:
+            self.device_ok = ok
+            events.append(DeviceLost(self.ROLE, not ok, None if st is None else (now_ns - st.t_ns) / 1e6))
+        return ok
+
+    def _tell_safe(self, now_ns: int, safe: bool) -> None:
+        """Tell the device the safe state when it changes (a simulated operator starts at the first live
+        tick; a real device brakes or holds)."""
+        if safe != self._safe_out:
+            self._safe_out = safe
+            self.dev.set_safe(now_ns, safe)

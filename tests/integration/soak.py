@@ -6,10 +6,12 @@ minutes to hours); run it by hand, as root, in the background:
         [-- EXTRA DAEMON ARGS]
 
 Every ``--every`` seconds it samples VmRSS of both daemon processes (``/proc/PID/status``; ``ip netns exec``
-execs the daemon, so the Popen pid is the daemon itself). At the end it writes ``OUT/soak.json``: the
-samples, per daemon the RSS slope (MB/min, a least-squares line over the samples after ``--warmup`` s),
-the growth from the end of the warm-up to the end, the log pieces and their sizes, the log's drop counter
-(``log_dropped`` on the last ``/net/counters`` row) and the safe/stall events after the link came up.
+execs the daemon, so the Popen pid is the daemon itself) and of their helper processes (log writer, echo
+responder, prober: ``/proc/PID/task/PID/children``), each summarised on its own. At the end it writes
+``OUT/soak.json``: the samples, per daemon the RSS slope (MB/min, a least-squares line over the samples after
+``--warmup`` s), the growth from the end of the warm-up to the end, the log pieces and their sizes, the log's
+drop counter (``log_dropped`` on the last ``/net/counters`` row) and the safe/stall events after the link came
+up.
 Prints one JSON line with the summary.
 """
 
@@ -33,6 +35,24 @@ def rss_mb(pid: int) -> float | None:
     except OSError:
         return None
     return None
+
+
+def children(pid: int) -> dict[str, int]:
+    """The daemon's helper processes by what they are (``writer``, ``echo``, ``prober``): their pids."""
+    out: dict[str, int] = {}
+    try:
+        kids = [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return out
+    for c in kids:
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        name = next((n for k, n in (("logproc", "writer"), ("udpecho", "echo"), ("sidecar", "prober"),
+                                    ("prob", "prober")) if k in cmd), f"child{c}")
+        out[name] = c
+    return out
 
 
 def slope_mb_per_min(ts: np.ndarray, mb: np.ndarray) -> float:
@@ -106,6 +126,9 @@ def main() -> int:
             for role in ("master", "slave"):
                 p = getattr(ctx, role)
                 row[role] = rss_mb(p.pid) if p.poll() is None else None
+                if row[role] is not None:  # its helper processes (the log writer, the echo, the prober)
+                    for name, c in children(p.pid).items():
+                        row[f"{role}.{name}"] = rss_mb(c)
             samples.append(row)
             with open(a.out / "samples.jsonl", "a") as fh:
                 fh.write(json.dumps(row) + "\n")
@@ -119,14 +142,19 @@ def main() -> int:
     res = run_pair(a.out / "run", table, a.minutes * 60.0 + 1.0, delay_ms=20, step_to_ms=None, jitter_frac=0.0,
                    mode="netns", during=sample, extra_master=extra, extra_slave=extra)
     summary: dict = {"minutes": a.minutes, "returncodes": res.returncodes, "extra": extra, "daemons": {}}
-    for role, log in (("master", res.master_log), ("slave", res.slave_log)):
-        ts = np.array([s["t_s"] for s in samples if s[role] is not None])
-        mb = np.array([s[role] for s in samples if s[role] is not None])
+    def rss_summary(key: str) -> dict:
+        ts = np.array([s["t_s"] for s in samples if s.get(key) is not None])
+        mb = np.array([s[key] for s in samples if s.get(key) is not None])
         keep = ts >= a.warmup
-        d = {"rss_first_mb": float(mb[0]) if len(mb) else None, "rss_last_mb": float(mb[-1]) if len(mb) else None,
-             "slope_mb_per_min": slope_mb_per_min(ts[keep], mb[keep]),
-             "growth_after_warmup_mb": float(mb[keep][-1] - mb[keep][0]) if keep.sum() >= 2 else None,
-             "max_mb": float(mb.max()) if len(mb) else None}
+        return {"rss_first_mb": float(mb[0]) if len(mb) else None, "rss_last_mb": float(mb[-1]) if len(mb) else None,
+                "slope_mb_per_min": slope_mb_per_min(ts[keep], mb[keep]),
+                "growth_after_warmup_mb": float(mb[keep][-1] - mb[keep][0]) if keep.sum() >= 2 else None,
+                "max_mb": float(mb.max()) if len(mb) else None}
+
+    for role, log in (("master", res.master_log), ("slave", res.slave_log)):
+        d = rss_summary(role)
+        helpers = sorted({k for s in samples for k in s if k.startswith(role + ".")})
+        d["helpers"] = {k.split(".", 1)[1]: rss_summary(k) for k in helpers}
         d.update(log_report(log, role, res.t_up_ns))
         summary["daemons"][role] = d
     (a.out / "soak.json").write_text(json.dumps({"summary": summary, "samples": samples}, indent=1))

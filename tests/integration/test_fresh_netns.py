@@ -105,9 +105,12 @@ def test_replay_of_a_captured_stream_after_a_master_restart_is_never_accepted(tm
     old_pairs = set(zip(m1["seq"].astype(np.int64).tolist(), m1["t_ns"].astype(np.int64).tolist()))
     held_after = set(zip(after["peer_seq"].astype(np.int64).tolist(), after["peer_send_ns"].astype(np.int64).tolist()))
     reheld = {p for p in held_after & old_pairs if p[1] > 0}
-    last_before_kill = (int(ss["peer_seq"][fl.t_ns(ss) <= marks["kill_ns"]][-1]),
-                        int(ss["peer_send_ns"][fl.t_ns(ss) <= marks["kill_ns"]][-1]))
-    reheld.discard(last_before_kill)  # the packet held when the master died (held, safe, until the resume)
+    # the dead master's last packet (held, safe, until the resume): the one held 200 ms after the kill, when
+    # its packets in flight (20 ms path) have landed -- the master's log holds them too, written up to the kill
+    # by its writer process
+    held_at = fl.t_ns(ss) <= marks["kill_ns"] + 200_000_000
+    last_of_dead = (int(ss["peer_seq"][held_at][-1]), int(ss["peer_send_ns"][held_at][-1]))
+    reheld.discard(last_of_dead)
     assert not reheld, f"{len(reheld)} packets of the dead master were taken again after its death"
     print("MEASURED replay_after_restart " + json.dumps({
         "phase_a": {"sent": sent_a, "counted": got_a}, "phase_b": {"sent": sent_b, "counted": got_b},

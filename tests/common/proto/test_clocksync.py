@@ -56,3 +56,25 @@ def test_impossible_stamps_change_nothing():
     assert not cs.valid and cs.offset_ns == 0
     with pytest.raises(ValueError):
         ClockSync(window=0)
+
+
+@pytest.mark.parametrize("window", [1, 3, 64])
+def test_the_minimum_is_the_windows_brute_force_minimum(window):
+    """The O(1) monotonic queue keeps exactly the minimum RTT of the last ``window`` samples (ties included:
+    the newest of equal RTTs is the one trusted), and its offset."""
+    import random
+
+    rng = random.Random(window)
+    cs, rtts, offs = ClockSync(window=window), [], []
+    for k in range(2000):
+        t1 = (k + 1) * MS
+        rtt = rng.choice([20, 20, 21, 25, 40, 90]) * MS
+        dwell = rng.randrange(0, 2 * MS)
+        up = rng.randrange(0, rtt + 1)  # an asymmetric path: each sample sees another offset
+        assert cs.update(t1, t1 + up + OFFSET + dwell, dwell, t1 + rtt + dwell)
+        rtts.append(rtt)
+        offs.append((2 * up + 2 * OFFSET - rtt) // 2)  # RFC 5905 on these stamps
+        last = rtts[-window:]
+        j = len(rtts) - 1 - last[::-1].index(min(last))  # the newest sample with the window's minimum RTT
+        assert (cs.rtt_ns, cs.offset_ns) == (rtts[j], offs[j]), k
+        assert abs(cs.offset_ns - OFFSET) <= cs.uncertainty_ns
