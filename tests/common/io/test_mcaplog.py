@@ -69,7 +69,8 @@ def test_round_trip_bytes_events_metadata(tmp_path):
                          "reason": "forecast"}]
     assert d.metadata["config"] == {"rate_hz": "1000"}
     assert d.wall_offset_ns == log.wall_offset_ns and d.metadata["clock"]["t_ns"].startswith("monotonic")
-    assert d.log_times["/t"][3] - d["/t"]["t_ns"][3] == log.wall_offset_ns
+    # as ints: numpy makes int64 - uint64 a float64, which rounds epoch nanoseconds
+    assert int(d.log_times["/t"][3]) - int(d["/t"]["t_ns"][3]) == log.wall_offset_ns
 
 
 def test_attachments_and_legacy_field_names(tmp_path):
