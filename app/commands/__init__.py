@@ -3,6 +3,10 @@
 
 from __future__ import annotations
 
+import signal
+import threading
+from dataclasses import replace
+
 
 def run_role(role_type, cfg, args) -> int:
     """``run`` of a daemon command (``teleop master``, ``teleop slave``): print the resolved config ``cfg`` with
@@ -50,8 +54,6 @@ def operator_and_wall(args, op, wall):
     -------
     tuple of (OperatorProfile, Wall)
     """
-    from dataclasses import replace
-
     if getattr(args, "task", None):
         from common.science.tasks import task
 
@@ -76,22 +78,15 @@ class SignalStop:
     """
 
     def __init__(self, reason: str = "duration reached"):
-        import signal
-        import threading
-
         self.stop = threading.Event()
         self.reason = reason
         self._old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def _on_signal(self, signum, _frame) -> None:
-        import signal
-
         self.reason = signal.Signals(signum).name
         self.stop.set()
 
     def restore(self) -> None:
         """Reinstall the handlers that were there before."""
-        import signal
-
         for s, h in self._old.items():
             signal.signal(s, h)

@@ -91,8 +91,7 @@ class LogProcess:
         self.notices = _Notices(self._poll)
         self.wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self._ring = ShmRing(int(ring_mb * (1 << 20)))
-        self._dropped = 0
-        self._causes = {"closed": 0, "unencodable": 0, "ring_full": 0}  # what _dropped counts, by cause
+        self._causes = {"closed": 0, "unencodable": 0, "ring_full": 0}  # records refused here, by cause
         self._channels: dict[str, Channel] = {}
         self._next_id = 1  # 0: the child's /events channel
         self._closed = False
@@ -211,7 +210,6 @@ class LogProcess:
         return self._drop("ring_full")
 
     def _drop(self, cause: str) -> bool:
-        self._dropped += 1
         self._causes[cause] += 1
         return False
 
@@ -235,11 +233,7 @@ class LogProcess:
     @property
     def dropped(self) -> int:
         """Records lost: refused here (the ring full) plus dropped or unencodable in the writer."""
-        if self._ring.buf is not None:
-            st = self._ring.stats()
-            return self._dropped + st[1] + st[2]
-        f = self.final or {}  # closed: the writer's own final count (the ring and its stats are gone)
-        return self._dropped + int(f.get("dropped", 0)) + int(f.get("errors", 0))
+        return sum(self.drop_causes.values())
 
     @property
     def drop_causes(self) -> dict[str, int]:
@@ -248,7 +242,7 @@ class LogProcess:
         if self._ring.buf is not None:
             st = self._ring.stats()
             w = {"writer_refused": st[1], "writer_errors": st[2]}
-        else:
+        else:  # closed: the writer's own final count (the ring and its stats are gone)
             f = self.final or {}
             w = {"writer_refused": int(f.get("dropped", 0)), "writer_errors": int(f.get("errors", 0))}
         return {**self._causes, **w}

@@ -49,8 +49,8 @@ def children(pid: int) -> dict[str, int]:
             cmd = Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        name = next((n for k, n in (("logproc", "writer"), ("udpecho", "echo"), ("sidecar", "prober"),
-                                    ("prob", "prober")) if k in cmd), f"child{c}")
+        kinds = (("logproc", "writer"), ("udpecho", "echo"), ("sidecar", "prober"))
+        name = next((n for k, n in kinds if k in cmd), f"child{c}")
         out[name] = c
     return out
 
