@@ -102,6 +102,9 @@ def test_ten_pairs_on_one_router_each_isolated(tmp_path, require):
         marks["key_t0"] = time.monotonic_ns()
         ctx.spawn("intruder_key", "a", ["master", "--config", str(hcfg), *common])
         assert ctx.wait_event("intruder_key", "start"), ctx.lines["intruder_key"]
+        # from the victim's first refusal on (its "auth_fail" line), not from the intruder's start: the
+        # intruder's TLS session to the router took more than 3 s once in CI (26 processes on 2 cores)
+        assert ctx.wait_event("victim_slave", "auth_fail", timeout=60.0), ctx.lines["victim_slave"]
         time.sleep(3.0)
         marks["key_t1"] = time.monotonic_ns()
 
