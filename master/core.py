@@ -236,7 +236,7 @@ class MasterCore(PortCore):
         else:
             F_h = F_m = u = zeros(self.dof)  # no device: nothing is sent but a safe packet
         if not s.safe:
-            gen = self.guard.update(s.balance if self.dof == 1 else float(np.min(s.balance)))
+            gen = self.guard.update(s.balance if self.dof == 1 else min(s.balance.tolist()))
             ok_obs = gen - self._guard_base <= self.p.observer_trip_j
             if not ok_obs and self.observer_ok:
                 events.append(ObserverTrip(gen - self._guard_base, float(np.sum(s.balance))))

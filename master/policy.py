@@ -142,6 +142,8 @@ class GainPolicy:
         self._ramp_rate = 0.0  # |d log b / dt| of the ramp in progress (1/s)
         self._small_since: int | None = None  # since when a small (< retarget) b difference persists
         self.stale = False
+        self._looked_up: tuple = (math.nan, None)  # (forecast, table.lookup of it): the forecast moves per RTT
+        # sample (tens of Hz), the policy runs per tick: one lookup per new forecast, not one per tick
 
     def is_fresh(self, now_ns: int, forecast_ns: int | None) -> bool:
         """Whether a forecast is recent enough to use.
@@ -172,7 +174,9 @@ class GainPolicy:
             b, s = p.b, self.table.sigma_lookup(forecast_oneway_s if fresh else math.nan)
             why = "sigma path" if fresh else "sigma path: no fresh forecast"
         elif fresh:
-            b, s, why = self.table.lookup(forecast_oneway_s)
+            if self._looked_up[0] != forecast_oneway_s:
+                self._looked_up = (forecast_oneway_s, self.table.lookup(forecast_oneway_s))
+            b, s, why = self._looked_up[1]
         else:
             b, s = self.table.fallback
             why = "no fresh forecast: fallback"

@@ -155,7 +155,10 @@ class SlaveCore(PortCore):
 
 
 def _same(a, b) -> bool:
-    """Equal gains, scalars or per-axis arrays."""
+    """Equal gains, scalars or per-axis arrays (a packet's b is a new array each tick: compared as floats,
+    several times cheaper than numpy's array_equal at n <= 16)."""
+    if type(a) is np.ndarray and type(b) is np.ndarray and a.shape == b.shape and a.ndim == 1:
+        return a.tolist() == b.tolist()
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
         return bool(np.array_equal(a, b))
     return a == b

@@ -100,7 +100,9 @@ def flatten_row(values) -> list:
     """A row whose per-axis fields are arrays (or sequences) as the flat list ``struct.pack`` takes."""
     out: list = []
     for v in values:
-        if isinstance(v, (np.ndarray, list, tuple)):
+        if type(v) is np.ndarray and v.ndim == 1:  # the cores' rows: tolist() alone (numpy calls dominate)
+            out.extend(v.tolist())
+        elif isinstance(v, (np.ndarray, list, tuple)):
             out.extend(np.asarray(v).ravel().tolist())
         else:
             out.append(v)

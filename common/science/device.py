@@ -246,7 +246,10 @@ class SimSlave:
         self.sc = SlaveCoeffs.make(10.0, dt, plant.m_slave, plant.kp, plant.kd, plant.b_slave)  # h, c, dt only
         self.x = zeros(dof)
         self.xdot = zeros(dof)
-        self._f_env = None  # the environment force read() computed for the present state
+        # the environment force at the state (x, xdot) it was computed for: a core reads twice per tick (before
+        # and after its command), and the state after one tick's command is the next tick's
+        self._f_env = None
+        self._env_at: tuple | None = None
 
     def env_force(self):
         """The environment's force on the slave now (N)."""
@@ -255,15 +258,18 @@ class SimSlave:
         f = wall_force(self.x, self.xdot, self.wall)
         return float(f) if self.dof == 1 else f
 
+    def _env_now(self):
+        at = self._env_at
+        if at is None or at[0] is not self.x or at[1] is not self.xdot:  # the state moved (a new object)
+            self._f_env, self._env_at = self.env_force(), (self.x, self.xdot)
+        return self._f_env
+
     def read(self, now_ns: int) -> DeviceState:
-        self._f_env = self.env_force()
-        return DeviceState(self.x, self.xdot, self._f_env, now_ns)
+        return DeviceState(self.x, self.xdot, self._env_now(), now_ns)
 
     def command(self, now_ns: int, force, damping=0.0) -> None:
         f = force if (type(damping) is float and damping == 0.0) else force - damping * self.xdot
-        f_env = self._f_env if self._f_env is not None else self.env_force()
-        self._f_env = None
-        self.x, self.xdot = slave_plant_step(self.x, self.xdot, f, f_env, self.sc)
+        self.x, self.xdot = slave_plant_step(self.x, self.xdot, f, self._env_now(), self.sc)
         if self.dof == 1:
             self.x, self.xdot = float(self.x), float(self.xdot)
 

@@ -283,6 +283,17 @@ def _axes_struct(n: int) -> struct.Struct:
     return st
 
 
+_TAIL_STRUCT: dict[int, struct.Struct] = {}
+
+
+def _tail_struct(m: int) -> struct.Struct:
+    """The 4 m f64 after the fixed body of a packet of m + 1 axes (cached per m)."""
+    st = _TAIL_STRUCT.get(m)
+    if st is None:
+        st = _TAIL_STRUCT[m] = struct.Struct(f"<{4 * m}d")
+    return st
+
+
 def encode(pkt: Packet, key: bytes | None) -> bytes:
     """Serialise a packet and append its tag.
 
@@ -316,13 +327,12 @@ def encode(pkt: Packet, key: bytes | None) -> bytes:
                               pkt.integral, pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
                               pkt.b, pkt.energy, pkt.epoch, pkt.echo_epoch)
         else:
-            # one numpy call for the four arrays, then plain floats (per-call numpy overhead dominates at n <= 16)
-            a = np.concatenate((_axes("wave", pkt.wave, n), _axes("integral", pkt.integral, n),
-                                _axes("b", pkt.b, n), _axes("energy", pkt.energy, n))).tolist()
-            body = _axes_struct(n).pack(MAGIC, VERSION, pkt.flags, n, pkt.session, pkt.seq, pkt.send_ns, a[0],
-                                        a[n], pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
-                                        a[2 * n], a[3 * n], pkt.epoch, pkt.echo_epoch,
-                                        *a[1:n], *a[n + 1:2 * n], *a[2 * n + 1:3 * n], *a[3 * n + 1:])
+            # plain floats (numpy's per-call cost dominates at n <= 16: tolist() beats one concatenate)
+            w, i, b, e = (_axes("wave", pkt.wave, n).tolist(), _axes("integral", pkt.integral, n).tolist(),
+                          _axes("b", pkt.b, n).tolist(), _axes("energy", pkt.energy, n).tolist())
+            body = _axes_struct(n).pack(MAGIC, VERSION, pkt.flags, n, pkt.session, pkt.seq, pkt.send_ns, w[0],
+                                        i[0], pkt.sigma, pkt.echo_seq, pkt.echo_send_ns, pkt.echo_dwell_ns,
+                                        b[0], e[0], pkt.epoch, pkt.echo_epoch, *w[1:], *i[1:], *b[1:], *e[1:])
     except struct.error as e:
         raise ValueError(f"packet field out of range: {e} ({pkt})") from None
     return body + _tag(key, body)
@@ -364,14 +374,16 @@ def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | Non
     if not (b > 0 and sigma >= 0):
         return "bad_gain"  # a b <= 0 would make every decoded force 0/0; a negative sigma is not a gain
     if n > 1:
-        axes = np.empty((4, n))
-        axes[:, 0] = (wave, integ, b, energy)
-        axes[:, 1:] = np.frombuffer(data, dtype="<f8", count=4 * (n - 1), offset=_BODY.size).reshape(4, n - 1)
-        if not np.isfinite(axes).all():
+        # plain floats for the checks, then one array: numpy's per-call cost dominates at n <= 16 (the
+        # numpy version of this block took 3x the whole n = 1 parse)
+        m = n - 1
+        r = _tail_struct(m).unpack_from(data, _BODY.size)
+        if not all(map(math.isfinite, r)):
             return "non_finite"
-        if not (axes[2] > 0).all():
+        if not min(r[2 * m:3 * m]) > 0:
             return "bad_gain"
-        wave, integ, b, energy = axes  # views of one array: rows of (4, n)
+        wave, integ, b, energy = np.array((wave, *r[:m], integ, *r[m:2 * m], b, *r[2 * m:3 * m], energy,
+                                           *r[3 * m:])).reshape(4, n)  # views of one array: rows of (4, n)
     return Packet(sess, seq, send_ns, wave, integ, sigma, flags, eseq, esend, edwell, b, energy, epoch, eepoch, n)
 
 

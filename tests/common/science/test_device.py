@@ -69,6 +69,28 @@ def test_sim_slave_driven_by_the_port_force_is_slave_step_bit_for_bit():
     assert touched
 
 
+@pytest.mark.parametrize("dof", [1, 3])
+def test_sim_slave_environment_force_is_that_of_the_present_state_however_it_is_read(dof):
+    """The force is computed once per state (a core reads before and after its command): every read, and a
+    command without a read before it, sees the force of the state the device is in now."""
+    wall = Wall(800.0, 3.0, 0.002)
+    dev, ref = SimSlave(PLANT, wall, DT, dof=dof), SimSlave(PLANT, wall, DT, dof=dof)
+    rng = np.random.default_rng(3)
+    touched = False
+    for j in range(600):
+        f = rng.normal(2.0, 3.0, dof) if dof > 1 else float(rng.normal(2.0, 3.0))
+        for _ in range(j % 3):  # 0, 1 or 2 reads between commands
+            s = dev.read(j)
+            assert np.array_equal(s.f_ext, wall_force(dev.x, dev.xdot, wall)), j
+            touched |= bool(np.any(np.asarray(s.f_ext) > 0))
+        dev.command(j, f)
+        # the reference recomputes everything: bit for bit the same trajectory
+        ref._f_env, ref._env_at = None, None
+        ref.command(j, f)
+        assert np.array_equal(dev.x, ref.x) and np.array_equal(dev.xdot, ref.xdot), j
+    assert touched  # in contact part of the time: the force moved with the state
+
+
 def test_sim_slave_damping_is_force_minus_damping_times_velocity():
     a, b = SimSlave(PLANT, Wall(), DT), SimSlave(PLANT, Wall(), DT)
     rng = np.random.default_rng(2)
