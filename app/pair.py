@@ -113,7 +113,8 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
     ``ctx.restart(role, wrap=None)`` (from ``during``) starts that daemon again with the same arguments (run
     under the ``wrap`` command if given, e.g. ``unshare --time --monotonic=-N``) but its own
     log ``<role>-<n>.mcap`` (after a kill: tests of resumption); later ``ctx.master``/``ctx.slave`` and
-    the run's end refer to the new process.
+    the run's end refer to the new process; ``ctx.wait_link_up(role, timeout)`` waits for the restarted one's
+    link-up line.
     ``router`` (issue 16): master and slave are Zenoh clients of a ``teleop router`` (``ctx.router``): in netns
     mode in a third namespace ``ctx.lab.r``, with no route between the daemons' namespaces (``proto`` tcp or
     tls; the delay injected on each daemon's egress towards the router; in-band RTT, since no probe packet
@@ -238,14 +239,29 @@ def run_pair(out: Path, table: Path, duration: float, *, delay_ms: float = 20.0,
                 cmd = cmd[:at] + list(wrap) + cmd[at:]
             p = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
             procs.append(p)
-            t = threading.Thread(target=_reader, args=(p.stderr, role, lines[role], {}), daemon=True)
+            up_again[role] = {}
+            t = threading.Thread(target=_reader, args=(p.stderr, role, lines[role], up_again[role]), daemon=True)
             t.start()
             readers.append(t)
             setattr(ctx, role, p)
             res.restarts.append((role, new_log, time.monotonic()))
             return p
 
-        ctx.restart = restart
+        def wait_link_up(role: str, timeout: float = 30.0) -> bool:
+            """Until the newest restarted ``role`` daemon reported its link up (False: it exited, or not
+            within ``timeout`` s). A restart's start-up and Zenoh open take 0.9-4.4 s (load 3-8), more on a
+            loaded CI machine: wait for the line, not for a guess."""
+            t_end = time.monotonic() + timeout
+            while time.monotonic() < t_end:
+                if role in up_again.get(role, {}):
+                    return True
+                if getattr(ctx, role).poll() is not None:
+                    return False
+                time.sleep(0.02)
+            return False
+
+        up_again: dict[str, dict] = {}
+        ctx.restart, ctx.wait_link_up = restart, wait_link_up
         try:
             t_start = time.monotonic()
             while len(up) < 2:

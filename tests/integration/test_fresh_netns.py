@@ -38,7 +38,9 @@ def test_replay_of_a_captured_stream_after_a_master_restart_is_never_accepted(tm
         marks["a1"] = time.monotonic_ns()
         ctx.restart("master", wrap=["unshare", "--time", f"--monotonic=-{int(time.monotonic()) - 5}"])
         marks["restart_ns"] = time.monotonic_ns()
-        time.sleep(4.5)  # a restarted master links up 0.9-4.4 s later (measured, load 3-8)
+        # the new master is up (0.9-4.4 s after its restart at load 3-8), and the slave has resumed with it
+        assert ctx.wait_link_up("master", 60.0), "the restarted master never linked up"
+        time.sleep(0.5)
         # phase B: the new master is up; the old capture again, interleaved with its genuine packets
         marks["b0"] = time.monotonic_ns()
         marks["b"] = fl.attacker(c, "zenoh", b.addr, "--replay", pcap, "--n", 3000, "--rate", 2000, "--kinds", "replay")
