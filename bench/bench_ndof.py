@@ -111,7 +111,7 @@ def main() -> int:
           f"{os.getloadavg()[0]:.1f}; n = 6 vs n = 1: {ratio(res[6], res[1], 2)}, n = 3: {ratio(res[3], res[1], 2)} "
           "(the sans-I/O cores alone: numpy's per-call cost against the scalar path of one axis)")
     seconds = float(os.environ.get("BENCH_NDOF_DAEMON_S", "10"))
-    rounds = int(os.environ.get("BENCH_NDOF_ROUNDS", "2"))
+    rounds = int(os.environ.get("BENCH_NDOF_ROUNDS", "3"))
     runs: dict[int, list] = {1: [], 6: []}
     for _ in range(rounds):  # interleaved, as above: 1, 6, 1, 6
         for n in (1, 6):
