@@ -132,7 +132,9 @@ class SlaveCore(PortCore):
             F_env = zeros(self.dof)
         F_s, xd_sd, v = slave_port(u, self.x_sd, self.x, self.xdot, self.sc)
         if ok:
-            self.dev.command(now_ns, F_s)
+            # the PD force and the set-point it tracks this tick, F_s = kp (x_sd - x) + kd (xd_sd - xdot) (for
+            # a device that closes the PD itself); then the set-point moves on
+            self.dev.command(now_ns, F_s, setpoint=(self.x_sd, xd_sd))
             self.x_sd = self.x_sd + self.dt * xd_sd
             after = self.dev.read(now_ns)  # the state the command produced (a simulated device steps at once)
             if after is not None:

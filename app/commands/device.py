@@ -9,7 +9,10 @@ Each tick (``--rate-hz``) it takes the newest command the daemon published on
 very plants a daemon runs in-process) and publishes the state on ``.../state``. It holds -- zero force plus
 ``--hold-damping``, a brake -- before the first command, on a command with ``safe = 1`` and when no command
 came for ``--timeout``; it calls the plant's ``set_safe`` on each change, so a simulated operator starts
-pushing when the daemon's teleoperation first comes up.
+pushing when the daemon's teleoperation first comes up. With ``--pd KP,KD`` it renders the slave's PD itself
+from the command's set-point, ``kp (x_ref - x) + kd (xdot_ref - xdot)`` on its own state at its own rate (as
+a robot's impedance controller would), x_ref carried forward along xdot_ref between commands; at the daemon's
+``[control.plant] kp``/``kd`` and rate that is the daemon's own force.
 
 Status lines on stderr (``--json``: one JSON object per line): ``ready`` once the session is open, ``live`` /
 ``hold`` on each change. The summary (ticks, commands, refused messages) goes to stdout at the end.
@@ -57,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="hold when no command came for this long (default 100ms)")
     p.add_argument("--hold-damping", type=nonneg(), default=20.0,
                    help="the brake's damping while holding (N s/m, default 20)")
+    p.add_argument("--pd", type=_floats, metavar="KP,KD",
+                   help="slave: render kp (x_ref - x) + kd (xdot_ref - xdot) from the command's set-point itself "
+                        "(N/m, N s/m; e.g. the slave daemon's [control.plant] kp,kd) instead of applying its force")
     g = p.add_argument_group("plant")
     g.add_argument("--mass", type=nonneg(positive=True), help="the device's mass (kg, default 1)")
     g.add_argument("--friction", type=nonneg(), help="its viscous damping (N s/m, default 0)")
@@ -101,6 +107,9 @@ class DeviceRunner:
         Hold when the newest command is older than this (ns).
     hold_damping : float
         The brake's damping while holding (N s/m).
+    pd : (float, float), optional
+        ``(kp, kd)`` (N/m, N s/m): render the PD on the command's set-point instead of its force (a command
+        without a set-point is applied as it is).
 
     Attributes
     ----------
@@ -110,7 +119,10 @@ class DeviceRunner:
         Live/hold transitions so far.
     """
 
-    def __init__(self, plant, timeout_ns: int, hold_damping: float):
+    def __init__(self, plant, timeout_ns: int, hold_damping: float, pd: tuple[float, float] | None = None):
+        if pd is not None and not (len(pd) == 2 and all(np.isfinite(pd)) and min(pd) >= 0):
+            raise ValueError(f"--pd wants two gains kp,kd >= 0, got {pd}")
+        self.pd = pd
         self.plant = plant
         self.dof = plant.dof
         self.timeout_ns = int(timeout_ns)
@@ -144,7 +156,15 @@ class DeviceRunner:
             self.live = live
             self.changes += 1
             self.plant.set_safe(now_ns, not live)
-        if live:
+        if live and self.pd is not None and c.x_ref.size:
+            # the set-point carried forward from the command's time along its velocity (a device faster than
+            # the daemon), the PD on our own state
+            st = self.plant.read(now_ns)
+            kp, kd = self.pd
+            ref = as_axes(c.x_ref + c.xdot_ref * ((now_ns - self.cmd_ns) * 1e-9), self.dof)
+            force = kp * (ref - st.x) + kd * (as_axes(c.xdot_ref, self.dof) - st.xdot)
+            self.plant.command(now_ns, force, damping_of(c, self.dof))
+        elif live:
             self.plant.command(now_ns, as_axes(c.force, self.dof), damping_of(c, self.dof))
         else:
             self.plant.command(now_ns, *self.hold)
@@ -169,7 +189,10 @@ def run(args: argparse.Namespace) -> int:
                                listen=tuple(args.listen or ()), connect=tuple(args.connect or ()))
     except ValueError as e:
         raise UserError(str(e)) from None
-    runner = DeviceRunner(plant, int(args.timeout * 1e9), args.hold_damping)  # --timeout is in s
+    try:
+        runner = DeviceRunner(plant, int(args.timeout * 1e9), args.hold_damping, args.pd)  # --timeout is in s
+    except ValueError as e:
+        raise UserError(str(e)) from None
     sig = SignalStop()
     stop = sig.stop
     server = DeviceServer(cfg)  # after the handlers: a signal while opening still ends in close()

@@ -139,7 +139,7 @@ class ReplayMaster:
             return DeviceState(self._axes(self._x, k), zeros(self.dof), zeros(self.dof), now_ns)
         return DeviceState(self._axes(self._x, i), self._axes(self._xdot, i), self._axes(self._f_h, i), now_ns)
 
-    def command(self, now_ns: int, force, damping=0.0) -> None:
+    def command(self, now_ns: int, force, damping=0.0, setpoint=None) -> None:
         """Force mode: one step of the mass under the recorded hand and ``force - damping * xdot`` (N); motion
         mode: ignored."""
         if self.mode != "force":

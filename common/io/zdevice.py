@@ -238,6 +238,7 @@ class ZenohDevice:
         self._safe = True  # until the core first leaves its safe state, the device holds
         self._force = np.zeros(cfg.dof)
         self._damping = np.zeros(cfg.dof)
+        self._ref = self._ref_dot = np.zeros(0)  # the set-point (none until a core gives one)
 
     def read(self, now_ns: int) -> DeviceState | None:
         """The newest sample, stamped ``now_ns`` when it arrived in this call (ns, the core's clock).
@@ -270,7 +271,8 @@ class ZenohDevice:
     def _publish(self, now_ns: int) -> bool:
         self._seq += 1
         try:
-            data = encode_command(int(now_ns), self._seq, self._safe, self._force, self._damping)
+            data = encode_command(int(now_ns), self._seq, self._safe, self._force, self._damping, self._ref,
+                                  self._ref_dot)
         except (struct.error, ValueError, TypeError, OverflowError):
             self.counters["tx_errors"] += 1  # e.g. a negative now_ns: refuse, do not raise into the loop
             return False
@@ -278,7 +280,7 @@ class ZenohDevice:
         self.counters["tx" if ok else "tx_errors"] += 1
         return ok
 
-    def command(self, now_ns: int, force, damping=0.0) -> None:
+    def command(self, now_ns: int, force, damping=0.0, setpoint=None) -> None:
         """Publish ``force - damping * xdot`` for the device to apply until the next command.
 
         Parameters
@@ -289,11 +291,18 @@ class ZenohDevice:
             Force per axis (N).
         damping : float or ndarray
             Damping (N s/m), per axis or one for all.
+        setpoint : (x_ref, xdot_ref), optional
+            What the force tracks (m, m/s per axis: the message's ``x_ref``, ``xdot_ref``); None: none sent.
         """
         try:
             self._force = np.broadcast_to(np.asarray(force, dtype=float), (self.dof,))
             self._damping = np.broadcast_to(np.asarray(damping, dtype=float), (self.dof,))
-        except (ValueError, TypeError):
+            if setpoint is None:
+                self._ref = self._ref_dot = np.zeros(0)
+            else:
+                self._ref = np.broadcast_to(np.asarray(setpoint[0], dtype=float), (self.dof,))
+                self._ref_dot = np.broadcast_to(np.asarray(setpoint[1], dtype=float), (self.dof,))
+        except (ValueError, TypeError, IndexError):
             self.counters["tx_errors"] += 1  # a wrong shape is a bug upstream; the loop must go on
             return
         self._publish(now_ns)

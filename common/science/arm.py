@@ -304,7 +304,7 @@ class PlanarArm:
         self._f_env = self.env_force(x, xdot)
         return DeviceState(x, xdot, self._f_env, now_ns)
 
-    def command(self, now_ns: int, force, damping=0.0) -> None:
+    def command(self, now_ns: int, force, damping=0.0, setpoint=None) -> None:
         p, dt = self.p, self.dt
         F = np.broadcast_to(np.asarray(force, float), (self.dof,))
         D = np.broadcast_to(np.asarray(damping, float), (self.dof,))

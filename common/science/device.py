@@ -3,10 +3,13 @@
 A core (master.core, slave.core) never touches plant dynamics. Once per tick it calls, on its
 :class:`Device`:
 
-- ``command(now_ns, force, damping)``: apply ``force - damping * xdot`` (N, per axis; damping N s/m) until
-  the next command. Naming the damping apart lets a device render it at its own rate (a haptic device's
-  local loop, a robot's impedance mode) or, as the simulator does, implicitly; the wave port's ``b * xdot``
-  term goes there, which keeps the loop well-posed for any ``b dt / m`` (common.science.plant).
+- ``command(now_ns, force, damping, setpoint=None)``: apply ``force - damping * xdot`` (N, per axis; damping
+  N s/m) until the next command. Naming the damping apart lets a device render it at its own rate (a haptic
+  device's local loop, a robot's impedance mode) or, as the simulator does, implicitly; the wave port's
+  ``b * xdot`` term goes there, which keeps the loop well-posed for any ``b dt / m`` (common.science.plant).
+  ``setpoint`` ``(x_ref, xdot_ref)`` (m, m/s), where the core has one, is what its force tracks: the slave's
+  wave-commanded position and velocity, its force the PD ``kp (x_ref - x) + kd (xdot_ref - xdot)``. A device
+  may close that PD itself at its own rate (a robot's impedance controller); the simulated plants ignore it.
 - ``read(now_ns) -> DeviceState``: position x (m), velocity xdot (m/s) and the external force F_ext (N:
   the operator's hand on a master, the environment on a slave; NaN where the device cannot measure it),
   stamped with when it was sampled on our monotonic clock. The master reads after commanding (its wave u
@@ -74,8 +77,9 @@ class Device(Protocol):
     def read(self, now_ns: int) -> DeviceState | None:
         """The newest sample (None: none yet)."""
 
-    def command(self, now_ns: int, force, damping=0.0) -> None:
-        """Apply ``force - damping * xdot`` (N) until the next command."""
+    def command(self, now_ns: int, force, damping=0.0, setpoint=None) -> None:
+        """Apply ``force - damping * xdot`` (N) until the next command; ``setpoint`` ``(x_ref, xdot_ref)``: what
+        the force tracks, if the core has one (module docstring)."""
 
     def set_safe(self, now_ns: int, safe: bool) -> None:
         """The core's watchdog state changed."""
@@ -176,7 +180,7 @@ class SimMaster:
     def read(self, now_ns: int) -> DeviceState:
         return DeviceState(self.x, self.xdot, self.f_h, now_ns)
 
-    def command(self, now_ns: int, force, damping=0.0) -> None:
+    def command(self, now_ns: int, force, damping=0.0, setpoint=None) -> None:
         mc = self._coeffs(damping)
         self.f_h = self.operator_force()
         self.x, self.xdot = master_plant_step(self.x, self.xdot, self.f_h, force, mc)
@@ -267,7 +271,7 @@ class SimSlave:
     def read(self, now_ns: int) -> DeviceState:
         return DeviceState(self.x, self.xdot, self._env_now(), now_ns)
 
-    def command(self, now_ns: int, force, damping=0.0) -> None:
+    def command(self, now_ns: int, force, damping=0.0, setpoint=None) -> None:
         f = force if (type(damping) is float and damping == 0.0) else force - damping * self.xdot
         self.x, self.xdot = slave_plant_step(self.x, self.xdot, f, self._env_now(), self.sc)
         if self.dof == 1:

@@ -9,6 +9,8 @@ with a CDR library, can speak them): a device publishes ``DeviceState``, the dae
     float64[] x      # [m]   one per axis       uint8 safe        # 1: hold (zero force + brake)
     float64[] xdot   # [m/s]                    float64[] force   # [N]     one per axis
     float64[] f_ext  # [N] NaN: not measured    float64[] damping # [N s/m] dof, 1 (all axes) or 0 values
+                                                float64[] x_ref   # [m]   the set-point: dof or 0 values
+                                                float64[] xdot_ref # [m/s] its velocity: as x_ref
 
 Encoding (OMG CDR v1, what ROS 2's rmw layers write): the 4-byte encapsulation header ``00 01 00 00``
 (CDR little-endian, options 0), then the fields in order, each primitive aligned to its size and a sequence
@@ -22,6 +24,11 @@ a count beyond :data:`MAX_LEN`, or more than 3 trailing bytes: writers may pad t
 else may follow), ``dof`` (an array of another length than the receiver's axes), ``value`` (non-finite
 positions/velocities/forces, negative damping, safe not 0/1; ``f_ext`` may be NaN -- a device that cannot
 measure its external force says so -- but not infinite).
+
+The command's set-point (``x_ref``, ``xdot_ref``): what the core's force tracks, for a device that renders
+it itself (the slave's wave-commanded position and velocity: its force is the PD ``kp (x_ref - x) + kd
+(xdot_ref - xdot)``, which a robot's own impedance controller can close at its rate); empty when the core
+has none (the master: its force is the wave port's).
 """
 
 from __future__ import annotations
@@ -40,7 +47,8 @@ COMMAND_TYPE = "waveteleop/msg/DeviceCommand"
 STATE_FIELDS: tuple[tuple[str, str], ...] = (
     ("t_ns", "uint64"), ("seq", "uint32"), ("x", "float64[]"), ("xdot", "float64[]"), ("f_ext", "float64[]"))
 COMMAND_FIELDS: tuple[tuple[str, str], ...] = (
-    ("t_ns", "uint64"), ("seq", "uint32"), ("safe", "uint8"), ("force", "float64[]"), ("damping", "float64[]"))
+    ("t_ns", "uint64"), ("seq", "uint32"), ("safe", "uint8"), ("force", "float64[]"), ("damping", "float64[]"),
+    ("x_ref", "float64[]"), ("xdot_ref", "float64[]"))
 
 # ros2msg schema texts (what an MCAP channel or a ROS 2 package's .msg file holds), units as comments
 STATE_MSG = """\
@@ -56,6 +64,8 @@ uint32 seq  # +1 per message (wraps)
 uint8 safe  # 1: the daemon is in its safe state: apply zero force and brake (hold)
 float64[] force  # [N] force to apply besides the damping, one per axis
 float64[] damping  # [N s/m] apply force - damping * xdot; dof values, 1 (every axis) or none (0)
+float64[] x_ref  # [m] the set-point the force tracks (slave: kp (x_ref - x) + kd (xdot_ref - xdot)); dof or 0 values
+float64[] xdot_ref  # [m/s] its velocity; as many values as x_ref
 """
 
 _PRIM = {"uint64": ("<Q", 8), "uint32": ("<I", 4), "uint8": ("<B", 1)}
@@ -75,13 +85,16 @@ class StateMsg(NamedTuple):
 
 class CommandMsg(NamedTuple):
     """A decoded ``DeviceCommand``: ``t_ns`` (ns, daemon clock), ``seq``, ``safe`` (0/1), ``force`` (N),
-    ``damping`` (N s/m) as float64 arrays."""
+    ``damping`` (N s/m), the set-point ``x_ref`` (m) and ``xdot_ref`` (m/s; both empty: none) as float64
+    arrays."""
 
     t_ns: int
     seq: int
     safe: int
     force: np.ndarray
     damping: np.ndarray
+    x_ref: np.ndarray
+    xdot_ref: np.ndarray
 
 
 def _pad(off: int, a: int) -> int:
@@ -167,7 +180,7 @@ def encode_state(t_ns: int, seq: int, x, xdot, f_ext) -> bytes:
     return _encode(STATE_FIELDS, (t_ns, seq & 0xFFFFFFFF, x, xdot, f_ext))
 
 
-def encode_command(t_ns: int, seq: int, safe: bool, force, damping) -> bytes:
+def encode_command(t_ns: int, seq: int, safe: bool, force, damping, x_ref=(), xdot_ref=()) -> bytes:
     """A ``DeviceCommand`` message.
 
     Parameters
@@ -182,12 +195,14 @@ def encode_command(t_ns: int, seq: int, safe: bool, force, damping) -> bytes:
         Force per axis (N).
     damping : float or array_like
         Damping per axis (N s/m), or one value for every axis, or an empty array for none.
+    x_ref, xdot_ref : array_like
+        The set-point the force tracks (m, m/s), one value per axis each; empty (the default): none.
 
     Returns
     -------
     bytes
     """
-    return _encode(COMMAND_FIELDS, (t_ns, seq & 0xFFFFFFFF, 1 if safe else 0, force, damping))
+    return _encode(COMMAND_FIELDS, (t_ns, seq & 0xFFFFFFFF, 1 if safe else 0, force, damping, x_ref, xdot_ref))
 
 
 def decode_state(data, dof: int | None = None) -> tuple[StateMsg | None, str | None]:
@@ -227,8 +242,9 @@ def decode_command(data, dof: int | None = None) -> tuple[CommandMsg | None, str
     data : bytes-like
         The message as received.
     dof : int, optional
-        The device's number of axes: force must have ``dof`` values, damping ``dof``, 1 or 0; force finite,
-        damping finite and >= 0 (a negative damping would inject energy), safe 0 or 1. None: structure only.
+        The device's number of axes: force must have ``dof`` values, damping ``dof``, 1 or 0, the set-point
+        ``dof`` or 0 (both alike); force and set-point finite, damping finite and >= 0 (a negative damping
+        would inject energy), safe 0 or 1. None: structure only.
 
     Returns
     -------
@@ -240,10 +256,12 @@ def decode_command(data, dof: int | None = None) -> tuple[CommandMsg | None, str
         return None, why
     m = CommandMsg(*vals)
     if dof is not None:
-        if m.force.size != dof or m.damping.size not in (dof, 1, 0):
+        if m.force.size != dof or m.damping.size not in (dof, 1, 0) or m.x_ref.size not in (dof, 0) \
+                or m.xdot_ref.size != m.x_ref.size:
             return None, "dof"
         if m.safe > 1 or not np.isfinite(m.force).all() or not (np.isfinite(m.damping).all()
-                                                                 and (m.damping >= 0).all()):
+                                                                 and (m.damping >= 0).all()) \
+                or not (np.isfinite(m.x_ref).all() and np.isfinite(m.xdot_ref).all()):
             return None, "value"
     return m, None
 

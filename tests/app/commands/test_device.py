@@ -239,3 +239,42 @@ def test_it_holds_a_timeout_after_the_last_command(device):
     assert [e["event"] for e in ev] == ["live", "hold"], err
     gap = ev[1]["t_ns"] - ev[0]["t_ns"]
     assert 100 * MS <= gap <= 300 * MS, gap  # not before the timeout; late by at most the loaded machine's ticks
+
+
+@pytest.mark.parametrize("dof", [1, 3])
+def test_pd_from_the_set_point_at_the_daemons_gains_and_rate_is_the_daemons_force(dof):
+    """``--pd kp,kd``: the reference device closes the slave's PD on the command's set-point itself. Fed the
+    slave core's commands at the core's rate, its plant follows the core's own simulated plant."""
+    from tests.corepair import cores, step
+
+    sent = []
+
+    class Tap(SimSlave):
+        def command(self, now_ns, force, damping=0.0, setpoint=None):
+            if setpoint is not None:
+                sent.append((now_ns, setpoint))
+            super().command(now_ns, force, damping, setpoint)
+
+    m, s, sc = cores(dof, Tap)
+    core_dev = s.dev
+    r = DeviceRunner(SimSlave(sc.plant, sc.wall, 1e-3, dof), 100 * MS, 20.0, pd=(sc.plant.kp, sc.plant.kd))
+    worst, n = 0.0, 0
+    for k in range(3000):
+        now = step(m, s, k) - 2
+        if sent and sent[-1][0] == now + 2:
+            x_ref, xd_ref = (np.atleast_1d(v) for v in sent[-1][1])
+            msg, why = decode_command(encode_command(now + 2, k, False, np.zeros(dof), [], x_ref, xd_ref), dof)
+            assert why is None
+            r.tick(now + 2, msg)
+            worst = max(worst, float(np.max(np.abs(np.atleast_1d(r.plant.x) - np.atleast_1d(core_dev.x)))))
+            n += 1
+    assert n > 2500 and r.live
+    assert np.max(np.abs(np.atleast_1d(core_dev.x))) > 0.01  # it moved (into the wall)
+    assert worst < 1e-9, worst  # the same trajectory, up to rounding
+
+
+def test_pd_gains_are_checked():
+    with pytest.raises(ValueError):
+        DeviceRunner(free_slave(), 100 * MS, 20.0, pd=(1.0,))
+    with pytest.raises(ValueError):
+        DeviceRunner(free_slave(), 100 * MS, 20.0, pd=(-1.0, 2.0))

@@ -77,6 +77,27 @@ def test_states_and_commands_both_ways(pair, dof):
     assert c.safe == 1  # the core never left its safe state
     assert dev.counters["rx"] >= 1 and srv.counters["rx"] >= 1
     assert dev.device_seq is not None and dev.device_t_ns is not None
+    assert c.x_ref.size == 0 and c.xdot_ref.size == 0  # no set-point given: none sent
+
+
+@pytest.mark.parametrize("dof", [1, 3])
+def test_the_set_point_crosses_with_the_command(pair, dof):
+    dev, srv = pair(dof)
+    ref = 0.25 if dof == 1 else np.array([0.25, -0.5, 1.0])
+    got = []
+
+    def exchange():
+        dev.command(time.monotonic_ns(), 1.0, 0.0, setpoint=(ref, -2 * np.asarray(ref)))
+        c = srv.poll_command()
+        if c is not None:
+            got.append(c)
+        return bool(got)
+
+    assert wait_for(exchange), "no command within 5 s"
+    np.testing.assert_array_equal(got[-1].x_ref, np.atleast_1d(ref))
+    np.testing.assert_array_equal(got[-1].xdot_ref, -2 * np.atleast_1d(ref))
+    dev.command(time.monotonic_ns(), 1.0, 0.0, setpoint=([1.0] * (dof + 1), [0.0] * (dof + 1)))  # wrong shape
+    assert dev.counters["tx_errors"] == 1  # counted, not raised, not sent
 
 
 def test_read_stamps_arrival_and_newest_wins(pair):

@@ -60,9 +60,14 @@ def test_byte_layout_by_hand():
     assert struct.unpack_from("<I", body, 72) == (3,)
     assert struct.unpack_from("<3d", body, 80) == (7.0, 8.0, 9.0)
     c = dm.encode_command(1, 2, False, [1.0], [])
-    # t_ns@0 seq@8 safe@12, force count@16, data@24 (aligned to 8), damping count@32 (empty: no padding)
-    assert len(c) - 4 == 36
-    assert struct.unpack_from("<QIBxxxI4xd", c, 4) == (1, 2, 0, 1, 1.0)
+    # t_ns@0 seq@8 safe@12, force count@16, data@24 (aligned to 8), damping count@32 (empty: no padding),
+    # x_ref count@36, xdot_ref count@40 (both empty)
+    assert len(c) - 4 == 44
+    assert struct.unpack_from("<QIBxxxI4xdIII", c, 4) == (1, 2, 0, 1, 1.0, 0, 0, 0)
+    c = dm.encode_command(1, 2, False, [1.0], [], [2.0], [3.0])
+    # ... x_ref count@36, data@40 (aligned to 8), xdot_ref count@48, data@56
+    assert len(c) - 4 == 64
+    assert struct.unpack_from("<QIBxxxI4xdIIdI4xd", c, 4) == (1, 2, 0, 1, 1.0, 0, 1, 2.0, 1, 3.0)
 
 
 @pytest.mark.parametrize("dof", [1, 3, 16])
@@ -77,6 +82,9 @@ def test_independent_decoder_reads_ours(dof):
         m = dec(dm.encode_command(11, 12, True, x, damping))
         assert (m.t_ns, m.seq, m.safe) == (11, 12, 1)
         assert list(m.force) == list(x) and list(m.damping) == list(np.asarray(damping, float))
+        assert len(m.x_ref) == 0 and len(m.xdot_ref) == 0
+    m = dec(dm.encode_command(11, 12, False, x, [], x / 2, x / 3))
+    assert list(m.x_ref) == list(x / 2) and list(m.xdot_ref) == list(x / 3)
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3, 16])
@@ -88,10 +96,15 @@ def test_we_read_the_independent_encoder_and_match_it_byte_for_byte(dof):
     m, why = dm.decode_state(theirs, dof)
     assert why is None and m.t_ns == 2**63 + 5 and list(m.xdot) == x[::-1]
     _, enc = ros2_codec(dm.COMMAND_TYPE, dm.COMMAND_MSG)
-    theirs = bytes(enc({"t_ns": 3, "seq": 4, "safe": 0, "force": x, "damping": []}))
+    theirs = bytes(enc({"t_ns": 3, "seq": 4, "safe": 0, "force": x, "damping": [], "x_ref": [], "xdot_ref": []}))
     assert theirs == dm.encode_command(3, 4, False, x, [])
     m, why = dm.decode_command(theirs, dof)
-    assert why is None and list(m.force) == x and m.damping.size == 0
+    assert why is None and list(m.force) == x and m.damping.size == 0 and m.x_ref.size == 0
+    ref = [v / 4 for v in x]
+    theirs = bytes(enc({"t_ns": 3, "seq": 4, "safe": 1, "force": x, "damping": [2.0], "x_ref": ref, "xdot_ref": x}))
+    assert theirs == dm.encode_command(3, 4, True, x, [2.0], ref, x)
+    m, why = dm.decode_command(theirs, dof)
+    assert why is None and list(m.x_ref) == ref and list(m.xdot_ref) == x
 
 
 def test_refusals_by_reason():
@@ -122,6 +135,14 @@ def test_refusals_by_reason():
     c[4 + 12] = 2  # safe must be 0 or 1
     assert dm.decode_command(bytes(c), 2) == (None, "value")
     assert dm.decode_command(memoryview(dm.encode_command(1, 1, True, [0.0], [])), 1)[1] is None
+    # the set-point: dof values or none, both alike, finite
+    assert dm.decode_command(dm.encode_command(1, 1, False, [0.0, 1.0], [], [1.0, 2.0], [0.0, 0.0]), 2)[1] is None
+    assert dm.decode_command(dm.encode_command(1, 1, False, [0.0, 1.0], [], [1.0], [0.0]), 2) == (None, "dof")
+    assert dm.decode_command(dm.encode_command(1, 1, False, [0.0, 1.0], [], [1.0, 2.0], []), 2) == (None, "dof")
+    assert dm.decode_command(dm.encode_command(1, 1, False, [0.0, 1.0], [], [1.0, np.nan], [0.0, 0.0]),
+                             2) == (None, "value")
+    assert dm.decode_command(dm.encode_command(1, 1, False, [0.0, 1.0], [], [1.0, 2.0], [np.inf, 0.0]),
+                             2) == (None, "value")
     assert dm.decode_command(12345, 1) == (None, "length")  # not bytes at all
 
 
