@@ -56,6 +56,7 @@ from common.wire.devicemsg import (
 from common.wire.packet import MAX_DOF, ROLES
 
 DEFAULT_PORTS = {"master": 7460, "slave": 7461}  # beside Zenoh's 7447 and the echo's 7450
+_NO_SETPOINT = np.zeros(0)  # a command's empty x_ref / xdot_ref (the master's: its force has no set-point)
 
 
 def device_keys(session: str, role: str) -> dict[str, str]:
@@ -238,7 +239,7 @@ class ZenohDevice:
         self._safe = True  # until the core first leaves its safe state, the device holds
         self._force = np.zeros(cfg.dof)
         self._damping = np.zeros(cfg.dof)
-        self._ref = self._ref_dot = np.zeros(0)  # the set-point (none until a core gives one)
+        self._ref = self._ref_dot = _NO_SETPOINT  # (none until a core gives one)
 
     def read(self, now_ns: int) -> DeviceState | None:
         """The newest sample, stamped ``now_ns`` when it arrived in this call (ns, the core's clock).
@@ -298,7 +299,7 @@ class ZenohDevice:
             self._force = np.broadcast_to(np.asarray(force, dtype=float), (self.dof,))
             self._damping = np.broadcast_to(np.asarray(damping, dtype=float), (self.dof,))
             if setpoint is None:
-                self._ref = self._ref_dot = np.zeros(0)
+                self._ref = self._ref_dot = _NO_SETPOINT
             else:
                 self._ref = np.broadcast_to(np.asarray(setpoint[0], dtype=float), (self.dof,))
                 self._ref_dot = np.broadcast_to(np.asarray(setpoint[1], dtype=float), (self.dof,))

@@ -283,17 +283,6 @@ def _axes_struct(n: int) -> struct.Struct:
     return st
 
 
-_TAIL_STRUCT: dict[int, struct.Struct] = {}
-
-
-def _tail_struct(m: int) -> struct.Struct:
-    """The 4 m f64 after the fixed body of a packet of m + 1 axes (cached per m)."""
-    st = _TAIL_STRUCT.get(m)
-    if st is None:
-        st = _TAIL_STRUCT[m] = struct.Struct(f"<{4 * m}d")
-    return st
-
-
 def encode(pkt: Packet, key: bytes | None) -> bytes:
     """Serialise a packet and append its tag.
 
@@ -377,7 +366,7 @@ def _parse(data: object, key: bytes | None, session: int | None, s2m: bool | Non
         # plain floats for the checks, then one array: numpy's per-call cost dominates at n <= 16 (the
         # numpy version of this block took 3x the whole n = 1 parse)
         m = n - 1
-        r = _tail_struct(m).unpack_from(data, _BODY.size)
+        r = _axes_struct(n).unpack_from(data)[-4 * m:]  # the further axes: the 4 m f64 after the fixed body
         if not all(map(math.isfinite, r)):
             return "non_finite"
         if not min(r[2 * m:3 * m]) > 0:
