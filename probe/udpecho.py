@@ -30,6 +30,7 @@ It never raises on input.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import hmac
 import select
@@ -315,16 +316,23 @@ def parse_hostport(s: str, default_port: int = DEFAULT_PORT) -> tuple[str, int]:
     return host or "0.0.0.0", p
 
 
-def bind_udp(bind: str | tuple[str, int]) -> socket.socket:
-    """A UDP socket bound to ``bind`` (``host:port``) with a 1 MiB receive buffer; ProberError if it cannot."""
+def bind_udp(bind: str | tuple[str, int], wait_s: float = 0.0) -> socket.socket:
+    """A UDP socket bound to ``bind`` (``host:port``) with a 1 MiB receive buffer; ProberError if it cannot.
+    ``wait_s``: while the address is in use, retry every 50 ms for this long (a restarted daemon whose killed
+    predecessor's echo process is still on its way out)."""
     host, port = parse_hostport(bind) if isinstance(bind, str) else bind
     fam = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(fam, socket.SOCK_DGRAM)
-    try:
-        sock.bind((host, port))
-    except OSError as e:
-        sock.close()
-        raise ProberError(f"cannot bind UDP {host}:{port}: {e.strerror}") from None
+    deadline = time.monotonic() + wait_s
+    while True:
+        sock = socket.socket(fam, socket.SOCK_DGRAM)
+        try:
+            sock.bind((host, port))
+            break
+        except OSError as e:
+            sock.close()
+            if e.errno != errno.EADDRINUSE or time.monotonic() >= deadline:
+                raise ProberError(f"cannot bind UDP {host}:{port}: {e.strerror}") from None
+        time.sleep(0.05)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
     return sock
 
@@ -435,13 +443,14 @@ class EchoProcess:
     before the loop asks for SCHED_FIFO), dies with its parent (PR_SET_PDEATHSIG, and a check of its parent
     pid), and prints its counters as JSON on stdout when stopped (SIGTERM): ``close()`` returns them."""
 
-    def __init__(self, bind: str | tuple[str, int], key: bytes | None = None, rate_limit: float | None = 2000.0,
-                 nice: int = 10):
+    def __init__(self, bind: str | tuple[str, int] | socket.socket, key: bytes | None = None,
+                 rate_limit: float | None = 2000.0, nice: int = 10):
+        """``bind``: an address, or a bound socket (handed to the child and closed here)."""
         import os
         import subprocess
         import sys
 
-        sock = bind_udp(bind)
+        sock = bind if isinstance(bind, socket.socket) else bind_udp(bind)
         self.address = sock.getsockname()[:2]
         self.key = key or None
         self._stats = EchoStats()
@@ -520,7 +529,10 @@ def _child_main() -> None:
         stats = srv.serve(stop)
     finally:
         srv.close()
-    print(json.dumps(stats.as_dict()), flush=True)
+    try:
+        print(json.dumps(stats.as_dict()), flush=True)
+    except (BrokenPipeError, ValueError):  # the parent is gone (SIGKILL): nobody reads the counters
+        pass
 
 
 def serve(bind: str | tuple[str, int], key: bytes | None, stop_event: threading.Event,

@@ -19,6 +19,8 @@ from common.proto.link import Link
 from common.wire.packet import load_key
 from slave.core import SlaveCore, SlaveParams
 
+ECHO_BIND_WAIT_S = 5.0  # how long a start waits for the echo port to come free (s; then the one-line error)
+
 
 @dataclass(frozen=True)
 class EchoConfig:
@@ -95,15 +97,18 @@ class SlaveSide:
         self.bind = echo_bind(cfg)
         self.keyed = False
         if self.bind:
-            from probe.udpecho import EchoProcess, EchoServer
+            from probe.udpecho import EchoProcess, EchoServer, bind_udp
 
             ekey = echo_key(cfg)
             self.keyed = ekey is not None
             try:
+                # a killed predecessor's echo process dies with it (PR_SET_PDEATHSIG), 0.13 s later on a quiet
+                # machine, but once took > 2 s under load while systemd (or a test) already restarted us
+                sock = bind_udp(self.bind, wait_s=ECHO_BIND_WAIT_S)
                 if cfg.echo.process:
-                    self.echo = EchoProcess(self.bind, ekey, cfg.echo.rate_limit)
+                    self.echo = EchoProcess(sock, ekey, cfg.echo.rate_limit)
                 else:
-                    self.echo = EchoServer(self.bind, ekey, cfg.echo.rate_limit)
+                    self.echo = EchoServer(key=ekey, rate_limit=cfg.echo.rate_limit, sock=sock)
                     self.thread = self.echo.start_thread(self.stop)
             except Exception as e:  # noqa: BLE001 -- ProberError: cannot bind
                 raise UserError(f"echo: {e}") from None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import statistics
 import threading
 import time
@@ -262,3 +263,24 @@ def test_udp_loss_counted_both_directions(require):
     assert lost == prober.stats.lost == da + db  # each probe crosses each injector at most once
     q = 1 - (1 - p) ** 2
     assert abs(lost - n * q) < 4 * (n * q * (1 - q)) ** 0.5, lost
+
+
+def test_bind_waits_a_bounded_time_for_a_port_in_use():
+    """A restarted daemon's echo port may still be held by its killed predecessor's echo process for a
+    moment: ``wait_s`` retries while the address is in use, and still refuses in one line after it."""
+    from probe.prober import ProberError
+    from probe.udpecho import bind_udp
+
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.bind(("127.0.0.1", 0))
+    port = holder.getsockname()[1]
+    with pytest.raises(ProberError, match="cannot bind UDP"):
+        bind_udp(("127.0.0.1", port))  # no wait: at once
+    t0 = time.monotonic()
+    with pytest.raises(ProberError, match="in use"):
+        bind_udp(("127.0.0.1", port), wait_s=0.3)
+    assert 0.3 <= time.monotonic() - t0 < 2.0
+    threading.Timer(0.3, holder.close).start()  # the predecessor goes away
+    s = bind_udp(("127.0.0.1", port), wait_s=5.0)
+    assert s.getsockname()[1] == port
+    s.close()
