@@ -4,8 +4,10 @@ Every update refits on the last 256 samples (refit period 1, the worst case). Bo
 the same windows of a real RIPE Atlas trace (a synthetic AR(2) series with spikes if the shared
 traces are absent). Ours: :class:`probe.ar.IncrementalYuleWalker`, ``push`` (store the value) +
 ``fit_checked`` (fold the pending lag products in and the leaving ones out: O(N); the autocovariance
-of the demeaned window from the lag sums and prefix sums; one LAPACK ``dposv`` on the (N+1) Toeplitz
-matrix: O(N^3) flops but one call, the fastest solve reachable from Python here). For reference: the
+of the demeaned window from the lag sums and prefix sums; Durbin's recursion: O(N^2)), all in one
+compiled call (:mod:`probe.arjit`, numba). Beside it the same class on its numpy path (``use_jit =
+False``: the same steps as numpy calls and one LAPACK ``dposv`` on the (N+1) Toeplitz matrix, the
+fastest solve reachable from numpy/scipy), which is what runs without numba. For reference: the
 O(N W) refit of the whole window (:class:`probe.ar.YuleWalkerKernel`), and the solve calls alone
 (``dposv`` with its matrix built, scipy's compiled Levinson kernel), which bound any refit that calls
 them. Times are process CPU time (the 2 cores are shared with other jobs, so wall time would count
@@ -54,42 +56,48 @@ def _cpu_us(fn, count: int) -> float:
 def main() -> int:
     from statsmodels.regression.linear_model import yule_walker
 
+    from probe import arjit
     from probe.ar import IncrementalYuleWalker, YuleWalkerKernel, _dposv, _levinson64
     from probe.predictors import make_predictor
 
     x, label = _series()
     windows = [x[i - WINDOW : i] for i in range(WINDOW, WINDOW + UPDATES)]
-    inc = IncrementalYuleWalker(ORDER, WINDOW)
-    for v in x[:WINDOW - 1]:
-        inc.push(v)
     ours_c, lev_c = [], []
-    for v in x[WINDOW - 1 : WINDOW - 1 + UPDATES]:
-        inc.push(v)
-        ours_c.append(inc.fit_checked()[0])
-        lev_c.append(inc.fit()[0])
+    for jit in (True, False):
+        inc = IncrementalYuleWalker(ORDER, WINDOW)
+        inc.use_jit = jit
+        for v in x[:WINDOW - 1]:
+            inc.push(v)
+        for v in x[WINDOW - 1 : WINDOW - 1 + UPDATES]:
+            inc.push(v)
+            ours_c.append(inc.fit_checked()[0])
+            lev_c.append(inc.fit()[0])
+    ref_c = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ref_c = np.array([yule_walker(w, ORDER, method="mle", result_object=True)[0] for w in windows])
+        ref_c = np.array([yule_walker(w, ORDER, method="mle", result_object=True)[0] for w in windows] * 2)
     maxdiff = max(float(np.max(np.abs(np.array(ours_c) - ref_c))), float(np.max(np.abs(np.array(lev_c) - ref_c))))
 
     tail = x[WINDOW - 1 : WINDOW - 1 + UPDATES]
     kernel = YuleWalkerKernel(ORDER, WINDOW)
     r = inc._lagsums()[0].copy()
     toep, rhs, tidx, e1 = r.take(inc._lev_idx), np.ascontiguousarray(r[1:]), inc._toep, inc._e1
-    keys = ("inc", "ref", "full", "lev", "chol", "fit", "ar24", "jump")
+    keys = ("inc", "np", "ref", "full", "lev", "chol", "fit", "ar24", "jump")
     best = dict.fromkeys(keys, np.inf)
     for _ in range(ROUNDS):
-        k = IncrementalYuleWalker(ORDER, WINDOW)
-        for v in x[:WINDOW - 1]:
-            k.push(v)
-        push, fit = k.push, k.fit_checked
+        for key, jit in (("np", False), ("inc", True)):
+            k = IncrementalYuleWalker(ORDER, WINDOW)
+            k.use_jit = jit
+            for v in x[:WINDOW - 1]:
+                k.push(v)
+            push, fit = k.push, k.fit_checked
 
-        def run_inc(push=push, fit=fit) -> None:
-            for v in tail:
-                push(v)
-                fit()
+            def run_inc(push=push, fit=fit) -> None:
+                for v in tail:
+                    push(v)
+                    fit()
 
-        best["inc"] = min(best["inc"], _cpu_us(run_inc, UPDATES))
+            best[key] = min(best[key], _cpu_us(run_inc, UPDATES))
 
         def run_fit(fit=fit) -> None:  # the refit alone, from up-to-date sums (refit_every > 1)
             for _ in range(UPDATES):
@@ -138,11 +146,12 @@ def main() -> int:
     floor = best["ref"] / best["chol"]
     print(
         f"bench_ar: rolling AR({ORDER}), W={WINDOW}, refit after every one of {UPDATES} updates of {label}: "
-        f"push + refit {best['inc']:.1f} us (the refit alone {best['fit']:.1f} us, {best['ref'] / best['fit']:.1f}x "
-        f"statsmodels; O(N W) refit {best['full']:.1f} us; the solve alone: dposv {best['chol']:.1f} us, Levinson "
-        f"{best['lev']:.1f} us), statsmodels yule_walker {best['ref']:.1f} us, max |coef diff| {maxdiff:.1e}; "
-        f"speedup {ratio:.1f}x (target {TARGET_RATIO:.0f}x {'met' if ratio >= TARGET_RATIO else 'MISSED'}; the "
-        f"solve call alone bounds any refit that calls it at {floor:.1f}x)"
+        f"push + refit {best['inc']:.1f} us ({'compiled' if arjit.kernel() is not None else 'numba OFF: numpy path'}; the "
+        f"refit alone {best['fit']:.1f} us, {best['ref'] / best['fit']:.1f}x statsmodels; the numpy path "
+        f"{best['np']:.1f} us, {best['ref'] / best['np']:.1f}x; O(N W) refit {best['full']:.1f} us; the solve alone: "
+        f"dposv {best['chol']:.1f} us, Levinson {best['lev']:.1f} us, {floor:.1f}x), statsmodels yule_walker "
+        f"{best['ref']:.1f} us, max |coef diff| {maxdiff:.1e}; speedup {ratio:.1f}x (target {TARGET_RATIO:.0f}x "
+        f"{'met' if ratio >= TARGET_RATIO else 'MISSED'})"
     )
     for key, name in (("jump", "jump-ar (default)"), ("ar24", "ar24")):
         us = best[key]

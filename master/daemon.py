@@ -27,7 +27,9 @@ class ProbeConfig:
     themselves) or "none"; target: slave host for udp/icmp; rate_hz: probes per second; predictor:
     name from probe.predictors ("jump-ar" default, "ar24" the seed's, "adaptive" the old default, ...);
     key_file: HMAC key (hex) of the UDP echo probes, default the link's key (``link.key_file``/$TELEOP_KEY; none
-    with ``link.insecure``), which is also the slave's echo default."""
+    with ``link.insecure``), which is also the slave's echo default; compiled_ar: refit the predictor's AR
+    through numba (probe.arjit). Off by default: at rate_hz fits a second the numpy path costs ~0.02 % of a
+    core, and numba would add ~110 MB (locked, under mlockall) and ~0.3 s start-up to the loop process."""
 
     kind: str = field(default="inband", metadata={"choices": ("udp", "icmp", "inband", "none")})
     target: str = ""
@@ -36,6 +38,7 @@ class ProbeConfig:
     timeout_s: float = 1.0
     predictor: str = "jump-ar"
     key_file: Path | None = None
+    compiled_ar: bool = False
 
 
 @dataclass(frozen=True)
@@ -109,7 +112,7 @@ def build_core(cfg: MasterConfig, key: bytes | None) -> MasterCore:
         from probe.predictors import make_predictor
 
         try:
-            predictor = make_predictor(cfg.probe.predictor)
+            predictor = make_predictor(cfg.probe.predictor, compiled=cfg.probe.compiled_ar)
         except ValueError as e:
             raise UserError(f"probe.predictor: {e}") from None
     link = Link(session_id(cfg.session), key, "master", insecure=key is None, dof=cfg.control.dof,

@@ -26,6 +26,8 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided
 from scipy.linalg import solve_toeplitz
 
+from probe import arjit
+
 try:  # the compiled kernel behind scipy.linalg.solve_toeplitz (private, present since scipy 0.17)
     from scipy.linalg._solve_toeplitz import levinson as _scipy_levinson
 except ImportError:  # pragma: no cover - depends on the scipy release
@@ -281,6 +283,9 @@ class IncrementalYuleWalker:
     coefficient is inside the unit circle, i.e. the fit is stable; the first column of the inverse
     is [1, -a_1 .. -a_N] / sigma^2). Both give the coefficients of
     ``statsmodels.regression.linear_model.yule_walker(window, N, method="mle", demean=...)`` to 1e-10.
+    With ``compiled`` (numba, :mod:`probe.arjit`; ``use_jit`` tells whether it loaded) both first
+    try the whole refit in one compiled call (fold, autocovariance, Durbin's recursion), which returns
+    stable fits only; a constant, unstable or singular window still goes through the solvers above.
 
     Rounding: adding and subtracting products accumulates error proportional to their size. So the
     sums are recomputed from the window (and the anchor c moved to the window mean) every ``window``
@@ -292,7 +297,7 @@ class IncrementalYuleWalker:
     ``revise_last(y)`` replaces the newest value (an outlier rule that decides one sample late).
     """
 
-    def __init__(self, order: int, window: int, demean: bool = True):
+    def __init__(self, order: int, window: int, demean: bool = True, compiled: bool = True):
         if order < 1 or window <= order + 1:
             raise ValueError(f"need 1 <= order < window - 1, got order={order}, window={window}")
         self.order, self.window, self.demean = order, window, demean
@@ -325,6 +330,18 @@ class IncrementalYuleWalker:
         self._e1 = np.zeros(p1)
         self._e1[0] = 1.0
         self.recomputes = 0
+        self._rn = np.zeros(p1)  # scratch of the compiled refit: n r[0..N]
+        self._kernel = arjit.kernel() if compiled else None
+
+    @property
+    def use_jit(self) -> bool:
+        """Whether fits try the compiled refit (:mod:`probe.arjit`) first. Set False for the numpy path;
+        set True loads numba (once per process) and stays False where it is unavailable."""
+        return self._kernel is not None
+
+    @use_jit.setter
+    def use_jit(self, on: bool) -> None:
+        self._kernel = arjit.kernel() if on else None
 
     def values(self) -> np.ndarray:
         """The window in the original units (a copy)."""
@@ -486,10 +503,34 @@ class IncrementalYuleWalker:
         r0 = r.item(0)
         return not r0 > 1e-300 or not r0 > 1e-12 * abs(self._S.item(0))
 
+    def _compiled(self) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+        """The whole refit in one compiled call (:mod:`probe.arjit`): ``(coef, reflection, sigma2,
+        mean)`` of a stable fit, or None when the numpy path must decide (numba absent, a constant
+        window, an unstable or singular fit). Re-anchors first if the rounding guard asks for it."""
+        refit = self._kernel
+        if refit is None or self.n <= self.order:
+            return None
+        p = self.order
+        a, k = np.empty(p), np.empty(p)
+        for _ in range(2):
+            e = self._end
+            status, self._mag, s2, m = refit(self._buf, self._cs, self._S, self._rn, a, k, self._e0, e,
+                                                   self._s0, self.n, self.demean, self._cum, self._mag)
+            self._e0, self._s0 = e, e - self.n
+            if status == arjit.OK:
+                return a, k, s2, m + self._c
+            if status != arjit.RECOMPUTE:
+                return None
+            self.recompute()  # then the sums are exact and the guard cannot fire again
+        return None  # pragma: no cover - a recomputed window passes the guard
+
     def fit(self, sigma2: bool = True) -> tuple[np.ndarray, np.ndarray, float, float]:
         """``(coef, reflection, sigma2, mean)`` of the window's Yule-Walker AR(N) fit (as
         :meth:`YuleWalkerKernel.fit`) by Levinson; all-zero coefficients for a constant window.
         ``sigma2=False`` skips the noise variance (returned as NaN) for callers that do not use it."""
+        got = self._compiled()
+        if got is not None:
+            return got
         r, mean = self._lagsums()
         p = self.order
         n = self.n
@@ -517,6 +558,9 @@ class IncrementalYuleWalker:
         (argument checks, four output allocations) dominates. If R is not positive definite (a
         singular or rounding-level window), :meth:`fit` decides, as before.
         """
+        got = self._compiled()
+        if got is not None:  # the compiled recursion only returns stable fits
+            return got[0], True, got[2], got[3]
         r, mean = self._lagsums()
         if self._degenerate(r):
             return np.zeros(self.order), True, 0.0, mean

@@ -97,6 +97,8 @@ class Predictor:
 
     name: str = ""
     CALIB = CalibSpec()
+    # Predictors that refit an AR take ``compiled`` (the refit through probe.arjit, see make_predictor).
+    FITS_AR = False
 
     def __init__(self) -> None:
         self.n = 0
@@ -356,13 +358,15 @@ class RollingAR(Predictor):
     samples) the forecast is the last value, so the predictor is useful from the first sample.
     """
 
-    def __init__(self, spec: RollingARSpec = RollingARSpec(), name: str = "ar24"):
+    FITS_AR = True
+
+    def __init__(self, spec: RollingARSpec = RollingARSpec(), name: str = "ar24", compiled: bool = True):
         super().__init__()
         self.spec, self.name = spec, name
         w = spec.window
         self._raw = np.empty(2 * w)  # raw values, for the band: always one contiguous view
         self._rend = 0
-        self._yw = IncrementalYuleWalker(spec.order, w - 1 if spec.diff else w, spec.demean)
+        self._yw = IncrementalYuleWalker(spec.order, w - 1 if spec.diff else w, spec.demean, compiled)
         self._since = 0
         self._lo, self._hi, self._med = -math.inf, math.inf, 0.0
         self._band_due = 0
@@ -549,10 +553,12 @@ class JumpAR(Predictor):
     last value, and a spike the path has taught us to ignore costs nothing twice.
     """
 
-    def __init__(self, spec: JumpARSpec = JumpARSpec(), name: str = "jump-ar"):
+    FITS_AR = True
+
+    def __init__(self, spec: JumpARSpec = JumpARSpec(), name: str = "jump-ar", compiled: bool = True):
         super().__init__()
         self.spec, self.name = spec, name
-        self._yw = IncrementalYuleWalker(spec.order, spec.window, demean=False)
+        self._yw = IncrementalYuleWalker(spec.order, spec.window, demean=False, compiled=compiled)
         self._gd = 1.0 - 0.5 ** (1.0 / spec.diff_halflife)
         self._ge = 1.0 - 0.5 ** (1.0 / spec.error_halflife)
         self._forget = 0.5 ** (1.0 / spec.persist_halflife)
@@ -676,10 +682,12 @@ class AdaptiveSpec:
 
 
 class Adaptive(Predictor):
-    def __init__(self, spec: AdaptiveSpec = AdaptiveSpec(), name: str = "adaptive"):
+    FITS_AR = True
+
+    def __init__(self, spec: AdaptiveSpec = AdaptiveSpec(), name: str = "adaptive", compiled: bool = True):
         super().__init__()
         self.spec, self.name = spec, name
-        self.members = [make_predictor(c) for c in spec.candidates]
+        self.members = [make_predictor(c, compiled=compiled) for c in spec.candidates]
         self._err = [math.nan] * len(self.members)
         self._lam = 0.5 ** (1.0 / spec.halflife)
         self.choice = 0
@@ -737,11 +745,13 @@ def default_spec(name: str) -> Any:
     return _REGISTRY[name][1]
 
 
-def make_predictor(name: str, spec: Any = None, **overrides: Any) -> Predictor:
+def make_predictor(name: str, spec: Any = None, *, compiled: bool = True, **overrides: Any) -> Predictor:
     """A fresh predictor by name; ``overrides`` replace fields of its default spec (unknown -> ValueError).
 
     A complete ``spec`` of the right type may be passed instead (e.g. AR with another order); the
-    predictor still reports ``name``.
+    predictor still reports ``name``. ``compiled``: AR refits through the compiled kernel
+    (:mod:`probe.arjit`, numba, loaded here once per process) where available; False keeps numba out of
+    the process and refits on the numpy path (the same fits to rounding).
     """
     cls, base = _REGISTRY.get(name, (None, None))
     if cls is None:
@@ -756,4 +766,4 @@ def make_predictor(name: str, spec: Any = None, **overrides: Any) -> Predictor:
         if bad:
             raise ValueError(f"predictor {name!r} has no parameter {', '.join(bad)}; it has {sorted(fields)}")
         spec = dataclasses.replace(spec, **overrides)
-    return cls(spec, name)
+    return cls(spec, name, compiled=compiled) if cls.FITS_AR else cls(spec, name)

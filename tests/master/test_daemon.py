@@ -39,6 +39,16 @@ def test_build_core_wires_table_policy_predictor_and_link():
     assert fixed.policy.b == 14.0 and fixed.policy.table is None
 
 
+def test_the_loop_refits_on_the_numpy_path_unless_told_otherwise():
+    # numba would put ~110 MB of LLVM into the (mlockall'd) loop process for 20 fits a second
+    from probe import arjit
+
+    cfg = replace(MasterConfig(table=DEFAULT_TABLE), probe=ProbeConfig(kind="udp"))
+    assert not cfg.probe.compiled_ar and not build_core(cfg, None).predictor._yw.use_jit
+    on = build_core(replace(cfg, probe=ProbeConfig(kind="udp", compiled_ar=True)), None)
+    assert on.predictor._yw.use_jit == (arjit.kernel() is not None)
+
+
 @pytest.mark.parametrize("cfg, match", [
     (MasterConfig(), "give a gain table"),
     (MasterConfig(table=DEFAULT_TABLE, probe=ProbeConfig(predictor="crystal-ball")), "probe.predictor: "),

@@ -9,7 +9,15 @@ from hypothesis import strategies as st
 from scipy.signal import lfilter
 from statsmodels.regression.linear_model import yule_walker
 
+from probe import arjit
 from probe.ar import ARSpec, IncrementalYuleWalker, YuleWalkerKernel, autocovariance, levinson_durbin, select_order
+
+
+def _path(inc: IncrementalYuleWalker, jit: bool) -> None:
+    """Run ``inc`` on the compiled refit (probe.arjit) or the numpy path."""
+    if jit and arjit.kernel() is None:
+        pytest.skip("numba switched off (WAVETELEOP_JIT=0)")
+    inc.use_jit = jit
 
 
 def simulate(coef, n, seed, mean=0.0, burn=500):
@@ -111,13 +119,15 @@ def _yw_ref(w, order, demean):
 
 @pytest.mark.parametrize("order, window", [(24, 256), (8, 255), (3, 10), (1, 3)])
 @pytest.mark.parametrize("demean", [True, False])
-def test_incremental_equals_statsmodels_sample_by_sample(order, window, demean):
+@pytest.mark.parametrize("jit", [True, False], ids=["compiled", "numpy"])
+def test_incremental_equals_statsmodels_sample_by_sample(order, window, demean, jit):
     # a level shift, spikes of 2 s and revisions of the newest value: the sums stay exact to 1e-10
     rng = np.random.default_rng(order + window)
     x = 100 + np.cumsum(rng.normal(size=1200)) * 0.3 + rng.standard_t(3, size=1200)
     x[600:] += 40
     x[::97] += 2000
     inc = IncrementalYuleWalker(order, window, demean)
+    _path(inc, jit)
     worst = 0.0
     for i, v in enumerate(x):
         inc.push(v)
@@ -142,7 +152,8 @@ def test_incremental_equals_statsmodels_sample_by_sample(order, window, demean):
 
 
 @pytest.mark.parametrize("demean", [True, False])
-def test_incremental_stays_exact_over_a_long_stream_with_irregular_fits(demean):
+@pytest.mark.parametrize("jit", [True, False], ids=["compiled", "numpy"])
+def test_incremental_stays_exact_over_a_long_stream_with_irregular_fits(demean, jit):
     # 60k samples (~4 h at 4 Hz): a drifting level, bursts, 100 s spikes, revisions; fits at irregular
     # gaps of 1..300 samples, so the lazy update folds in anything from one value to the most it may
     # (W - N) and the buffer wraps many times. Checked against statsmodels on the exact window.
@@ -153,6 +164,7 @@ def test_incremental_stays_exact_over_a_long_stream_with_irregular_fits(demean):
     x += rng.standard_t(2, size=n) * 3
     x[rng.integers(0, n, 200)] += 1e5  # 100 s timeouts: their squares dwarf the jitter's
     inc = IncrementalYuleWalker(order, window, demean)
+    _path(inc, jit)
     worst, checks, gap = 0.0, 0, 1
     for v in x:
         inc.push(v)
@@ -189,10 +201,12 @@ def test_lazy_update_equals_a_fit_after_every_sample():
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.lists(st.floats(0.0, 5000.0), min_size=30, max_size=200), st.integers(1, 12), st.integers(14, 60))
-def test_incremental_matches_the_batch_fit_on_arbitrary_data(values, order, window):
+@given(st.lists(st.floats(0.0, 5000.0), min_size=30, max_size=200), st.integers(1, 12), st.integers(14, 60),
+       st.booleans())
+def test_incremental_matches_the_batch_fit_on_arbitrary_data(values, order, window, jit):
     x = np.array(values)
     inc = IncrementalYuleWalker(order, window)
+    inc.use_jit = jit
     for v in x:
         inc.push(v)
     w = x[-window:]
@@ -224,3 +238,4 @@ def test_incremental_rejects_bad_use():
         inc.push(5.0)
     a, k, s2, m = inc.fit()  # constant window
     assert not np.any(a) and s2 == 0.0 and m == pytest.approx(5.0)
+
