@@ -122,3 +122,50 @@ def test_compiled_refit_leaves_unstable_and_constant_windows_to_the_numpy_path()
         const.push(5.0)
     a, k, s2, m = const.fit()
     assert not np.any(a) and s2 == 0.0 and m == pytest.approx(5.0)
+
+
+def test_the_kernel_as_plain_python_is_the_compiled_one():
+    # the same function body runs uncompiled: equal results (what numba compiles is what is tested here)
+    rng = np.random.default_rng(2)
+    inc = IncrementalYuleWalker(6, 40, compiled=False)
+    for v in 30 + rng.normal(size=37):
+        inc.push(v)
+    inc._sync()
+    for v in 30 + rng.normal(size=9):  # pending values for the fold
+        inc.push(v)
+    outs = []
+    for fn in [arjit._refit] + ([arjit.kernel()] if COMPILED else []):
+        S, rn, a, k = inc._S.copy(), np.zeros(7), np.zeros(6), np.zeros(6)
+        got = fn(inc._buf, inc._cs, S, rn, a, k, inc._e0, inc._end, inc._s0, inc.n, True, inc._cum, inc._mag)
+        outs.append((got, a, k))
+    assert outs[0][0][0] == arjit.OK
+    want = IncrementalYuleWalker(6, 40, compiled=False)
+    for v in inc.values():
+        want.push(v)
+    np.testing.assert_allclose(outs[0][1], want.fit()[0], atol=1e-12)
+    for got, a, k in outs[1:]:
+        assert got[0] == outs[0][0][0] and got[2] == pytest.approx(outs[0][0][2], rel=1e-12)
+        np.testing.assert_allclose(a, outs[0][1], atol=1e-13)
+        np.testing.assert_allclose(k, outs[0][2], atol=1e-13)
+
+
+@pytest.mark.skipif(not COMPILED, reason="numba switched off (WAVETELEOP_JIT=0)")
+def test_no_writable_cache_compiles_for_the_process_and_a_broken_numba_means_the_numpy_path(monkeypatch):
+    import numba
+
+    real = numba.njit
+
+    def no_cache(*a, **kw):
+        if kw.get("cache"):
+            raise RuntimeError("cannot cache function '_refit': no locator available")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(numba, "njit", no_cache)
+    fn = arjit.kernel.__wrapped__()
+    assert fn is not None and hasattr(fn, "signatures") and len(fn.signatures) == 1
+
+    def broken(*a, **kw):
+        raise TypeError("numba broke")
+
+    monkeypatch.setattr(numba, "njit", broken)
+    assert arjit.kernel.__wrapped__() is None
