@@ -514,8 +514,8 @@ class IncrementalYuleWalker:
         a, k = np.empty(p), np.empty(p)
         for _ in range(2):
             e = self._end
-            status, self._mag, s2, m = refit(self._buf, self._cs, self._S, self._rn, a, k, self._e0, e,
-                                                   self._s0, self.n, self.demean, self._cum, self._mag)
+            status, self._mag, s2, m = refit(self._buf, self._cs, self._S, self._rn, a, k, self._e0, e, self._s0,
+                                             self.n, self.demean, self._cum, self._mag)
             self._e0, self._s0 = e, e - self.n
             if status == arjit.OK:
                 return a, k, s2, m + self._c
