@@ -142,11 +142,12 @@ def main() -> int:
                     fu(0.95)
 
             best[key] = min(best[key], _cpu_us(run_pred, len(x) - WINDOW))
+    compiled = arjit.kernel() is not None
     ratio = best["ref"] / best["inc"]
     floor = best["ref"] / best["chol"]
     print(
         f"bench_ar: rolling AR({ORDER}), W={WINDOW}, refit after every one of {UPDATES} updates of {label}: "
-        f"push + refit {best['inc']:.1f} us ({'compiled' if arjit.kernel() is not None else 'numba OFF: numpy path'}; the "
+        f"push + refit {best['inc']:.1f} us ({'compiled' if compiled else 'numba OFF: numpy path'}; the "
         f"refit alone {best['fit']:.1f} us, {best['ref'] / best['fit']:.1f}x statsmodels; the numpy path "
         f"{best['np']:.1f} us, {best['ref'] / best['np']:.1f}x; O(N W) refit {best['full']:.1f} us; the solve alone: "
         f"dposv {best['chol']:.1f} us, Levinson {best['lev']:.1f} us, {floor:.1f}x), statsmodels yule_walker "

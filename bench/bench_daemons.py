@@ -7,6 +7,10 @@ SCHED_FIFO (what `teleop demo` does); otherwise loopback with emulated delay.
 1. Floor: a bare ``Ticker`` (no work) in its own process, with the daemons' scheduling (SCHED_FIFO when
    root), measured by the same lateness histogram as the daemons' loops (1 us bins, so its p99 is
    >= 1 us and a ratio to it is meaningful) and its CPU share.
+1b. Transport floor: per role a process with the same Ticker and scheduling and the daemons'
+   ``ZenohTransport`` (loopback), each tick one poll and one packet-sized datagram and nothing else --
+   what Zenoh and the clock cost without the controller -- and the same through a raw UDP socket. The
+   daemons' CPU is printed against it, with the controller's share (the daemon minus the floor).
 2. Quiet: per daemon the miss rate (ticks run a period or more late, plus skipped), p50/p99/max
    lateness and CPU share of a core (the loop process, steady state: ``CpuSampler``; the helper
    processes -- MCAP writer, prober, echo responder -- beside it), with ratios to the floor. Targets:
@@ -54,6 +58,64 @@ st["policy"] = rt.get("policy", "SCHED_OTHER")
 print(json.dumps(st))
 """
 
+# The transport floor: one process per role doing what a daemon's loop does minus the controller -- the
+# daemons' Ticker and scheduling, their ZenohTransport (udp/ with its tcp/ sibling, loopback), each tick a
+# poll and one datagram of the n = 1 packet's size -- so its CPU is what Zenoh and the clock cost alone.
+_ZFLOOR = """
+import json, os, sys, time
+from common.io.rtloop import Ticker, try_realtime
+from common.io.transport import TransportConfig, ZenohTransport
+from common.wire.packet import size
+role, port, ticks, kind = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[5]
+if kind == "zenoh":
+    ep = (f"udp/127.0.0.1:{port}",)
+    cfg = TransportConfig(session="zfloor", **({"listen": ep} if role == "slave" else {"connect": ep}))
+    tr = ZenohTransport(cfg, role)
+else:  # a raw UDP socket with the same two calls, for comparison
+    import socket
+    class Raw:
+        def __init__(self):
+            self.s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.s.bind(("127.0.0.1", port + (role == "master")))
+            self.s.setblocking(False)
+            self.peer = ("127.0.0.1", port + (role == "slave"))
+        def poll(self):
+            out = []
+            while True:
+                try:
+                    out.append(self.s.recv(2048))
+                except BlockingIOError:
+                    return out
+        def send(self, d):
+            try:
+                self.s.sendto(d, self.peer)
+            except OSError:
+                pass
+        def close(self):
+            self.s.close()
+    tr = Raw()
+rt = try_realtime(50) if sys.argv[4] == "1" else {}
+payload = bytes(size(1))
+t = Ticker(1000)
+got, c0, w0 = 0, None, None
+deadline = time.monotonic() + 20
+for k, now in t.ticks():
+    n = len(tr.poll())
+    got += n
+    tr.send(payload)
+    if c0 is None and (got or time.monotonic() > deadline):
+        c0, w0, k0, got = os.times(), time.monotonic(), k, 0
+    elif c0 is not None and k - k0 >= ticks:
+        break
+c1, w1 = os.times(), time.monotonic()
+for _ in range(200):  # keep sending until the peer has measured too
+    tr.send(payload)
+    time.sleep(0.001)
+print(json.dumps({"cpu_fraction": (c1.user + c1.system - c0.user - c0.system) / (w1 - w0), "received": got,
+                  "ticks": ticks, "policy": rt.get("policy", "SCHED_OTHER")}))
+tr.close()
+"""
+
 _HOG = "import time\nend = time.monotonic() + float({s})\nwhile time.monotonic() < end:\n    pass\n"
 
 
@@ -65,6 +127,33 @@ def floor(realtime: bool) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"floor loop failed: {out.stderr.strip()[-300:]}")
     return json.loads(out.stdout)
+
+
+def transport_floor(realtime: bool, ticks: int = FLOOR_TICKS, kind: str = "zenoh") -> dict:
+    """CPU share of each role's transport floor (``_ZFLOOR``; ``kind`` "zenoh" or "raw" UDP), both processes
+    at once on loopback."""
+    import socket
+
+    root = Path(__file__).resolve().parents[1]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as so:  # a free UDP port (tcp/ sibling: same number)
+        so.bind(("127.0.0.1", 0))
+        port = so.getsockname()[1]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    procs = {r: subprocess.Popen([sys.executable, "-c", _ZFLOOR, r, str(port), str(ticks), "1" if realtime else "0",
+                                  kind],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root, env=env)
+             for r in ("slave", "master")}
+    out = {}
+    for r, p in procs.items():
+        try:
+            so, se = p.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            so, se = p.communicate()
+        if p.returncode != 0:
+            raise RuntimeError(f"transport floor ({r}) failed: {se.strip()[-300:]}")
+        out[r] = json.loads(so)
+    return out
 
 
 def start_hogs(n: int, seconds: float) -> list[subprocess.Popen]:
@@ -176,12 +265,22 @@ def analyse(res) -> dict:
 def main() -> int:
     root = Path(__file__).resolve().parents[1]
     realtime = os.geteuid() == 0 and bool(RT)
+    from common.wire.packet import size
+
     fl = floor(realtime)
     print(f"floor (load average {os.getloadavg()[0]:.1f}): bare Ticker alone, {FLOOR_TICKS} ticks at 1 kHz, "
           f"{fl['policy']}: miss {100 * (fl['late'] + fl['overruns']) / max(fl['ticks'] + fl['overruns'], 1):.2f} %, "
           f"p50 {fl['p50_us']:.0f} us, "
           f"p99 {fl['p99_us']:.0f} us, max {fl['max_us']:.0f} us, spin margin {fl['spin_us']:.0f} us "
           f"(busy-wait {fl['spun_us']:.0f} us/tick), CPU {100 * fl['cpu_fraction']:.1f} % of a core")
+    zf, raw = transport_floor(realtime), transport_floor(realtime, kind="raw")
+    print(f"transport floor (load average {os.getloadavg()[0]:.1f}): per role a Ticker + ZenohTransport (udp/, "
+          f"loopback), each tick one poll and one {size(1)} B datagram, no controller, {FLOOR_TICKS} ticks: "
+          + ", ".join(f"{r} CPU {100 * z['cpu_fraction']:.1f} % of a core ({z['received']} received; a raw UDP "
+                      f"socket instead: {100 * raw[r]['cpu_fraction']:.1f} %, "
+                      f"{ratio(z['cpu_fraction'], raw[r]['cpu_fraction'])})" for r, z in zf.items())
+          + "; what a 25 % budget leaves the controller: "
+          + ", ".join(f"{r} {100 * (0.25 - z['cpu_fraction']):.1f} %" for r, z in zf.items()))
     runs = {}
     rc = 0
     for label in ("quiet", "contention"):
@@ -215,7 +314,9 @@ def main() -> int:
                     f"packets used {100 * m['used']:.1f} %; ")
             if label == "quiet":
                 line += (f"p99 vs floor {ratio(m['p99'], fl['p99_us'])}, "
-                         f"CPU vs floor {ratio(m['cpu'], fl['cpu_fraction'])}; "
+                         f"CPU vs floor {ratio(m['cpu'], fl['cpu_fraction'])}, "
+                         f"vs transport floor {ratio(m['cpu'], zf[role]['cpu_fraction'])} "
+                         f"(the controller's share {100 * (m['cpu'] - zf[role]['cpu_fraction']):.0f} % of a core); "
                          f"targets: miss <= 0.1 % {'met' if m['miss'] <= 0.001 else 'MISSED'}, "
                          f"CPU <= 25 % {'met' if m['cpu'] <= 0.25 else 'MISSED'}")
             else:
