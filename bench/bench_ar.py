@@ -98,8 +98,10 @@ def main() -> int:
                     fit()
 
             best[key] = min(best[key], _cpu_us(run_inc, UPDATES))
+            if jit:
+                compiled_fit = fit
 
-        def run_fit(fit=fit) -> None:  # the refit alone, from up-to-date sums (refit_every > 1)
+        def run_fit(fit=compiled_fit) -> None:  # the refit alone, from up-to-date sums (refit_every > 1)
             for _ in range(UPDATES):
                 fit()
 

@@ -38,6 +38,7 @@ import numpy as np
 from app.pair import RT, run_pair
 from bench import ratio
 from common.io.mcaplog import read_log
+from common.wire.packet import size
 
 DURATION = float(os.environ.get("BENCH_DAEMON_S", "10"))
 FLOOR_TICKS = 5000
@@ -97,7 +98,7 @@ else:  # a raw UDP socket with the same two calls, for comparison
 rt = try_realtime(50) if sys.argv[4] == "1" else {}
 payload = bytes(size(1))
 t = Ticker(1000)
-got, c0, w0 = 0, None, None
+got, c0 = 0, None
 deadline = time.monotonic() + 20
 for k, now in t.ticks():
     n = len(tr.poll())
@@ -265,8 +266,6 @@ def analyse(res) -> dict:
 def main() -> int:
     root = Path(__file__).resolve().parents[1]
     realtime = os.geteuid() == 0 and bool(RT)
-    from common.wire.packet import size
-
     fl = floor(realtime)
     print(f"floor (load average {os.getloadavg()[0]:.1f}): bare Ticker alone, {FLOOR_TICKS} ticks at 1 kHz, "
           f"{fl['policy']}: miss {100 * (fl['late'] + fl['overruns']) / max(fl['ticks'] + fl['overruns'], 1):.2f} %, "
