@@ -334,6 +334,11 @@ class McapLog:
         self._q: deque = deque()
         self._qmax = int(queue_max)
         self.flush_s = float(flush_s)
+        # A size-limited piece is also flushed (and checked) after this many message bytes: flushing only on
+        # the clock let a backlog the thread worked off in one go (a loaded machine) overshoot the limit by
+        # whatever had queued up. An eighth: at most that past the limit, a few more chunk indexes per piece.
+        self._flush_bytes = max(self.max_bytes // 8, 1) if self.max_bytes else None
+        self._unflushed = 0
         self._dropped_q = 0  # refused by write()/event(): queue full, closed, or the disk full
         self.errors = 0  # records the logger thread could not encode (wrong arity, bad type)
         self.written = 0
@@ -592,6 +597,7 @@ class McapLog:
     # -- logger thread ------------------------------------------------------------------------------------
     def _flush(self) -> None:
         self._w.flush()
+        self._unflushed = 0
         if self._sink.pending or self._sink.error is not None:
             self._enter_full(self._sink.error)
             return
@@ -644,6 +650,7 @@ class McapLog:
                     self._w.add_message(self._ids[ch.id], log_time=lt, publish_time=lt, data=data)
                     self.written += 1
                     self._piece_msgs += 1
+                    self._unflushed += len(data)
                 except Exception as e:  # noqa: BLE001 -- a bad record must not kill the logger
                     self.errors += 1
                     self.last_error = f"{ch.topic}: {type(e).__name__}: {e}"
@@ -654,7 +661,7 @@ class McapLog:
                     burst = 0
                     time.sleep(0)
                 now = time.monotonic()
-                if now - last_flush >= self.flush_s:
+                if now - last_flush >= self.flush_s or (self._flush_bytes and self._unflushed >= self._flush_bytes):
                     self._flush()
                     last_flush = now
             self._w.finish()

@@ -54,6 +54,24 @@ def _std_read(path) -> tuple:
     return summ, out, meta, atts
 
 
+def test_a_backlog_written_in_one_go_still_rotates_near_the_size_limit(tmp_path):
+    # no clock flush during the run (flush_s = 60 s): the size bound alone must cut the pieces, as when a
+    # loaded machine lets the logger thread work off a backlog between two of its clock flushes
+    p = tmp_path / "slave.mcap"
+    log = McapLog(p, max_bytes=30_000, flush_s=60.0, compression="none")
+    n = 4000
+    _fill(log, n, t0=1)
+    log.close()
+    assert log.errors == 0 and log.dropped == 0
+    pieces = list_pieces(p)
+    assert len(pieces) >= 4
+    assert all(f.stat().st_size < 30_000 + 30_000 // 8 + 4096 for f in pieces)
+    seqs = []
+    for f in [*pieces, p]:
+        seqs += _std_read(f)[1].get("/slave/state", [])
+    assert seqs == list(range(1, n + 1))
+
+
 def test_rotation_by_size_gives_standalone_pieces_with_the_same_schemas_metadata_and_attachments(tmp_path):
     p = tmp_path / "slave.mcap"
     log = McapLog(p, max_bytes=30_000, flush_s=0.02)
