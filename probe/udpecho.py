@@ -440,8 +440,8 @@ class EchoProcess:
 
     The parent binds the socket (so a bind error is its one-line error at start) and hands it over; the key
     goes through a pipe, never on a command line. The child runs SCHED_OTHER at ``nice`` 10 (it is started
-    before the loop asks for SCHED_FIFO), dies with its parent (PR_SET_PDEATHSIG, and a check of its parent
-    pid), and prints its counters as JSON on stdout when stopped (SIGTERM): ``close()`` returns them."""
+    before the loop asks for SCHED_FIFO), dies with its parent (PR_SET_PDEATHSIG with SIGKILL, and a check of
+    its parent pid), and prints its counters as JSON on stdout when stopped (SIGTERM): ``close()`` returns them."""
 
     def __init__(self, bind: str | tuple[str, int] | socket.socket, key: bytes | None = None,
                  rate_limit: float | None = 2000.0, nice: int = 10):
@@ -505,8 +505,11 @@ def _child_main() -> None:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    try:  # Linux: SIGTERM when the parent dies, even by SIGKILL
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    # Linux: killed when the parent dies, even by SIGKILL. SIGKILL, not SIGTERM: the kernel ends us without
+    # our running any code (nobody is left to read the counters), and so frees the port a restarted daemon
+    # binds. A SIGTERM handler in this niced process took > 2 s, once > 7 s, on a loaded CI machine.
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
     if os.getppid() != parent:  # the parent died before prctl took effect

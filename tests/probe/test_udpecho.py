@@ -284,3 +284,32 @@ def test_bind_waits_a_bounded_time_for_a_port_in_use():
     s = bind_udp(("127.0.0.1", port), wait_s=5.0)
     assert s.getsockname()[1] == port
     s.close()
+
+
+def test_the_echo_process_dies_with_its_killed_parent_even_when_it_cannot_run():
+    """SIGKILL a parent of an EchoProcess whose child is stopped (standing in for a niced child that a
+    loaded machine does not schedule): the kernel kills the child with it and frees the port at once, so
+    a restarted daemon can bind it. (A SIGTERM death signal would wait in a stopped child forever.)"""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from probe.udpecho import bind_udp
+
+    code = ("import sys, time\nfrom probe.udpecho import EchoProcess\n"
+            "e = EchoProcess(('127.0.0.1', 0), None, None)\n"
+            "print(e.address[1], e.proc.pid, flush=True)\ntime.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        port, child = map(int, parent.stdout.readline().split())
+        with UdpEchoProber("127.0.0.1", port, timeout_s=0.5) as p:  # an answer: the child serves, so it has
+            assert any(not x.lost for x in p.run(20, 50))  # set its death signal (before serving)
+        os.kill(child, signal.SIGSTOP)
+        parent.kill()
+        parent.wait(timeout=5)
+        s = bind_udp(("127.0.0.1", port), wait_s=3.0)  # ProberError if the stopped child still held it
+        s.close()
+    finally:
+        if parent.poll() is None:
+            parent.kill()
